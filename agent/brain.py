@@ -1,0 +1,322 @@
+"""One control tick of B agents: tables in, velocity commands and broadcasts out.
+
+`Brains` owns, per agent row, the six tables, the agent's own estimate of the virtual structure
+(centre, velocity, heading, route progress) and its velocity state. Each `tick` takes what the
+agents measured (own vehicle state, own obstacle sensor) and what they received since the last
+tick, and returns what they command and broadcast. An agent process has B = 1; the in-process
+runner has B = N. Nothing here knows about transports, processes or files.
+
+Virtual structure (section 3, readings in docs/algorithm.md):
+- Eq 3: the centre starts at the mean of the positions the agent knows (its own and its
+  positions table) once it knows every member or `init_wait_s` has passed.
+- Eq 18, sign and 1/N mended (paper-notes 7): V_c = clamp(V_dest - W_restore * mean(D_j)), with
+  V_dest = W_destination (target - centre): the structure is pulled toward its target and waits
+  for agents that lag.
+- Leaderless consistency: each agent nudges its centre and heading toward the mean of its
+  peers' estimates by `consensus_gain` per tick (peers broadcast their estimates).
+- Section 3.2: until the formation is first complete the target is a virtual point circling the
+  initial centre; then the route's target replaces it (`InitialFormation`).
+
+This module imports numpy, the standard library and protocol's pure type modules only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from agent.formation import slot_offsets, to_world
+from agent.kernel import ControlInput, control
+from agent.route import Route
+from agent.tables import ObstacleTable, PeerState, PeerTable, classify
+from protocol.scenario import (
+    AlgorithmConfig,
+    CommsConfig,
+    FormationConfig,
+    InitialFormation,
+    Orientation,
+    RouteConfig,
+)
+from protocol.types import Mode
+
+__all__ = ["Brains", "Structure", "TickOutput"]
+
+
+@dataclass(frozen=True)
+class Structure:
+    """Each agent's own estimate of the virtual structure. Shapes (B,) or (B, 3)."""
+
+    initialised: np.ndarray
+    formed: np.ndarray
+    centre_m: np.ndarray
+    vel_m_s: np.ndarray
+    heading_rad: np.ndarray
+    anchor_m: np.ndarray
+    start_s: np.ndarray
+    route_s_m: np.ndarray
+
+    @classmethod
+    def empty(cls, rows: int) -> Structure:
+        return cls(
+            initialised=np.zeros(rows, dtype=np.bool_),
+            formed=np.zeros(rows, dtype=np.bool_),
+            centre_m=np.zeros((rows, 3)),
+            vel_m_s=np.zeros((rows, 3)),
+            heading_rad=np.zeros(rows),
+            anchor_m=np.zeros((rows, 3)),
+            start_s=np.zeros(rows),
+            route_s_m=np.zeros(rows),
+        )
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    command_m_s: np.ndarray  # (B, 3) velocity setpoint for each vehicle
+    mode: np.ndarray  # (B,) int8 protocol.types.Mode
+    ideal_m: np.ndarray  # (B, 3)
+    broadcast: PeerState  # (B,) what each agent tells its peers
+    obstacle_points_m: np.ndarray  # (B, O, 3) own readings, broadcast too
+    obstacle_mask: np.ndarray  # (B, O)
+
+
+def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v * np.minimum(1.0, limit / np.maximum(n, 1e-12))
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _masked_mean(x: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over axis 1 of (B, K, ...) where mask (B, K); returns (mean, count)."""
+    n = mask.sum(axis=1)
+    m = mask.reshape(mask.shape + (1,) * (x.ndim - 2))
+    return (x * m).sum(axis=1) / np.maximum(n, 1).reshape((-1,) + (1,) * (x.ndim - 2)), n
+
+
+class Brains:
+    """The agent logic for B agents with ids `ids`; one instance per process or per swarm."""
+
+    def __init__(
+        self,
+        ids: np.ndarray,
+        algorithm: AlgorithmConfig,
+        formation: FormationConfig,
+        route: RouteConfig,
+        comms: CommsConfig,
+        dt_s: float,
+        obstacle_capacity: int,
+    ) -> None:
+        self.ids = np.asarray(ids, dtype=np.int64)
+        self.cfg = algorithm
+        self.formation = formation
+        self.comms = comms
+        self.dt_s = dt_s
+        lookahead = max(algorithm.structure_speed_m_s / max(algorithm.w_destination, 1e-6), 5.0)
+        self.route = Route.from_config(route, lookahead)
+        b = self.ids.shape[0]
+        self.peers = PeerTable.empty(b, comms.table_capacity)
+        self.obstacles = ObstacleTable.empty(b, obstacle_capacity)
+        self.structure = Structure.empty(b)
+        self.vel_state_m_s = np.zeros((b, 3))
+        self.seq = np.zeros(b, dtype=np.int64)
+        self.first_tick_s: float | None = None
+        self.set_members(self.ids)
+
+    # Membership ---------------------------------------------------------------------------
+    def set_members(self, member_ids: np.ndarray) -> None:
+        """The ids that make up the formation (from liveliness); slots are ranks among them."""
+        members = np.union1d(np.asarray(member_ids, dtype=np.int64), self.ids)
+        self.members = members
+        self.slot = np.searchsorted(members, self.ids)
+        self.count = np.full(self.ids.shape, members.shape[0])
+
+    def drop_peers(self, departed: np.ndarray) -> None:
+        self.peers = self.peers.drop_senders(departed)
+
+    # One tick -----------------------------------------------------------------------------
+    def tick(
+        self,
+        now_s: float,
+        pos_m: np.ndarray,
+        vel_m_s: np.ndarray,
+        sensed_points_m: np.ndarray,
+        sensed_mask: np.ndarray,
+        inbox_rows: np.ndarray,
+        inbox: PeerState,
+        inbox_points_m: np.ndarray,
+        inbox_mask: np.ndarray,
+    ) -> TickOutput:
+        """Drain the inbox into the tables, update the structure, run Algorithm 1."""
+        cfg = self.cfg
+        if self.first_tick_s is None:
+            self.first_tick_s = now_s
+        stale = self.comms.stale_after_s
+        self.peers = self.peers.merge(inbox_rows, inbox, now_s, stale)
+        own_rows = np.arange(self.ids.shape[0])
+        obs = self.obstacles.update(pos_m, own_rows, sensed_points_m, sensed_mask, now_s, stale)
+        if len(inbox):
+            obs = obs.update(pos_m, inbox_rows, inbox_points_m, inbox_mask, now_s, stale)
+        self.obstacles = obs
+
+        offsets = slot_offsets(
+            self.formation.shape, self.slot, self.count, self.formation.spacing_m,
+            self.formation.line_axis,
+        )
+        self._initialise(now_s, pos_m)
+        st = self.structure
+        ideal = to_world(st.centre_m, st.heading_rad, offsets)
+        error = np.where(st.initialised[:, None], ideal - pos_m, 0.0)
+        self._advance_structure(now_s, error)
+        st = self.structure
+        ideal = to_world(st.centre_m, st.heading_rad, offsets)
+        error = np.where(st.initialised[:, None], ideal - pos_m, 0.0)
+
+        private = classify(
+            pos_m, self.peers, self.obstacles, cfg.neighbour_radius_m,
+            cfg.exclusion_radius_m, cfg.obstacle_radius_m,
+        )
+        target = self._target(now_s)
+        inp = ControlInput(
+            pos_m=pos_m,
+            vel_m_s=self.vel_state_m_s,
+            error_m=error,
+            structure_vel_m_s=st.vel_m_s,
+            dest_error_m=target - pos_m,
+            peer_pos_m=self.peers.entries.pos_m,
+            peer_vel_m_s=self.peers.entries.vel_m_s,
+            neighbours=private.neighbours,
+            risk_agents=private.risk_agents,
+            obstacle_points_m=self.obstacles.point_m,
+            risk_obstacles=private.risk_obstacles,
+            escape_preference=self._escape_preference(offsets),
+        )
+        cmd, mode = control(inp, cfg)
+        # Before the structure exists the agent only avoids; otherwise it slows to a hover.
+        idle = ~st.initialised & (mode == Mode.FORMATION)
+        cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)
+        self.vel_state_m_s = cmd
+        self.seq = self.seq + 1
+        self._update_formed(error)
+        st = self.structure
+        broadcast = PeerState(
+            sender=self.ids.copy(),
+            seq=self.seq.copy(),
+            pos_m=np.array(pos_m, dtype=np.float64),
+            vel_m_s=np.array(vel_m_s, dtype=np.float64),
+            error_m=error,
+            centre_m=st.centre_m.copy(),
+            heading_rad=st.heading_rad.copy(),
+            mode=mode,
+            structure_ok=st.initialised.copy(),
+            formed=st.formed.copy(),
+        )
+        return TickOutput(cmd, mode, ideal, broadcast, sensed_points_m, sensed_mask)
+
+    # Virtual structure ----------------------------------------------------------------------
+    def _initialise(self, now_s: float, pos_m: np.ndarray) -> None:
+        st = self.structure
+        waited = now_s - (self.first_tick_s or now_s) >= self.cfg.init_wait_s
+        ready = ~st.initialised & ((self.peers.count() + 1 >= self.count) | waited)
+        if not ready.any():
+            return
+        mean_pos, n = _masked_mean(self.peers.entries.pos_m, self.peers.valid)
+        centre = (mean_pos * n[:, None] + pos_m) / (n + 1)[:, None]  # Eq 3
+        if self.formation.orientation is Orientation.TRAVEL:
+            d = self.route.first_direction(centre)
+            heading = np.arctan2(d[:, 1], d[:, 0])
+        else:
+            heading = np.full(centre.shape[0], np.deg2rad(self.formation.heading_deg))
+        r = ready[:, None]
+        self.structure = replace(
+            st,
+            initialised=st.initialised | ready,
+            centre_m=np.where(r, centre, st.centre_m),
+            anchor_m=np.where(r, centre, st.anchor_m),
+            heading_rad=np.where(ready, heading, st.heading_rad),
+            start_s=np.where(ready, now_s, st.start_s),
+        )
+
+    def _target(self, now_s: float) -> np.ndarray:
+        st = self.structure
+        route_target = self.route.point_at(st.route_s_m)
+        mode = self.cfg.initial_formation
+        if mode is InitialFormation.NONE:
+            return route_target
+        if mode is InitialFormation.HOLD:
+            early = st.anchor_m
+        else:
+            phase = self.cfg.virtual_target_rate_rad_s * (now_s - st.start_s)
+            ring = np.stack([np.cos(phase), np.sin(phase), np.zeros_like(phase)], -1)
+            early = st.anchor_m + self.cfg.virtual_target_radius_m * ring
+        return np.where(st.formed[:, None], route_target, early)
+
+    def _advance_structure(self, now_s: float, own_error_m: np.ndarray) -> None:
+        cfg, st, dt = self.cfg, self.structure, self.dt_s
+        known = self.peers.valid & self.peers.entries.structure_ok
+        peer_centre, n = _masked_mean(self.peers.entries.centre_m, known)
+        peer_err, _ = _masked_mean(self.peers.entries.error_m, known)
+        mean_err = (peer_err * n[:, None] + own_error_m) / (n + 1)[:, None]
+        target = self._target(now_s)
+        v_dest = _clamp_norm(cfg.w_destination * (target - st.centre_m), cfg.structure_speed_m_s)
+        v_c = _clamp_norm(v_dest - cfg.w_restore * mean_err, cfg.structure_speed_m_s)  # Eq 18
+        has = (n > 0)[:, None]
+        centre = st.centre_m + v_c * dt
+        centre = centre + np.where(has, cfg.consensus_gain * (peer_centre - st.centre_m), 0.0)
+        heading = self._turn(st, v_dest, known)
+        route_s = np.where(
+            st.formed,
+            self.route.advance(st.route_s_m, centre, cfg.structure_speed_m_s * dt),
+            st.route_s_m,
+        )
+        on = st.initialised
+        self.structure = replace(
+            st,
+            centre_m=np.where(on[:, None], centre, st.centre_m),
+            vel_m_s=np.where(on[:, None], v_c, 0.0),
+            heading_rad=np.where(on, heading, st.heading_rad),
+            route_s_m=route_s,
+        )
+
+    def _turn(self, st: Structure, v_dest: np.ndarray, known: np.ndarray) -> np.ndarray:
+        heading = st.heading_rad
+        if self.formation.orientation is Orientation.TRAVEL:
+            speed_xy = np.hypot(v_dest[:, 0], v_dest[:, 1])
+            desired = np.where(
+                (speed_xy > 0.5) & st.formed, np.arctan2(v_dest[:, 1], v_dest[:, 0]), heading
+            )
+            step = np.deg2rad(self.formation.max_turn_rate_deg_s) * self.dt_s
+            heading = heading + np.clip(_wrap(desired - heading), -step, step)
+        # Consensus on heading: circular mean of the peers' estimates.
+        h = self.peers.entries.heading_rad
+        c, n = _masked_mean(np.cos(h), known)
+        s, _ = _masked_mean(np.sin(h), known)
+        delta = np.where(n > 0, _wrap(np.arctan2(s, c) - heading), 0.0)
+        return _wrap(heading + self.cfg.consensus_gain * delta)
+
+    def _update_formed(self, own_error_m: np.ndarray) -> None:
+        st = self.structure
+        tol = self.cfg.formation_tolerance_m
+        known = self.peers.valid
+        peer_ok = ~known | (
+            self.peers.entries.structure_ok
+            & (np.linalg.norm(self.peers.entries.error_m, axis=-1) <= tol)
+        )
+        complete = st.initialised & (np.linalg.norm(own_error_m, axis=-1) <= tol)
+        complete &= peer_ok.all(axis=1)
+        heard = (known & self.peers.entries.formed).any(axis=1)
+        formed = st.formed | complete | (heard & st.initialised)
+        self.structure = replace(st, formed=formed)
+
+    def _escape_preference(self, offsets: np.ndarray) -> np.ndarray:
+        """Per-agent detour direction: toward its own side of the formation, and up for even
+        slots, down for odd ones (so that a swarm parts above and below a flat obstacle)."""
+        lateral = np.sign(offsets[:, 1])
+        lateral = np.where(lateral == 0, np.where(self.slot % 2 == 0, 1.0, -1.0), lateral)
+        vertical = np.where(self.slot % 2 == 0, 1.0, -1.0)
+        h = self.structure.heading_rad
+        left = np.stack([-np.sin(h), np.cos(h), np.zeros_like(h)], -1)
+        pref = lateral[:, None] * left * 0.5 + vertical[:, None] * np.array([0.0, 0.0, 1.0])
+        return pref / np.linalg.norm(pref, axis=-1, keepdims=True)

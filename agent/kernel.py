@@ -1,0 +1,248 @@
+"""The paper's control law, one rule per function: formation motion (Eqs 14-17), avoidance
+(Eqs 19-23), mode selection and the velocity update (Algorithm 1).
+
+Batch-first and pure: ego arrays (B, 3); peer arrays (B, K, 3) with a (B, K) mask for padding,
+staleness and membership of the private table in question; obstacle points (B, O, 3) with a
+(B, O) mask. No I/O, no clocks, no logging. An agent process calls `control` with B = 1, the
+in-process runner with B = N: there is no second implementation.
+
+Velocities are m/s in the world frame (ENU); gains multiplying a distance have unit 1/s.
+Readings of the printed equations are documented in docs/algorithm.md.
+
+This module imports numpy, the standard library and protocol's pure type modules only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.scenario import AlgorithmConfig, FormationLaw, ObstacleRepulsion
+from protocol.types import Mode
+
+__all__ = [
+    "ControlInput",
+    "alignment",
+    "avoidance_velocity",
+    "clamp_speed",
+    "cohesion",
+    "control",
+    "escape",
+    "formation_velocity",
+    "obstacle_repulsion",
+    "select_mode",
+    "separation",
+    "smooth",
+]
+
+_EPS = 1e-9
+
+
+def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unit vectors, norms) of (..., 3); a zero vector gives a zero unit vector."""
+    n = np.linalg.norm(v, axis=-1)
+    return v / np.maximum(n, _EPS)[..., None], n
+
+
+def _fallback_direction(k: int) -> np.ndarray:
+    """(k, 3) distinct horizontal unit vectors, to part coincident points without NaN."""
+    a = np.arange(k) * 2.399963229728653  # golden angle
+    return np.stack([np.cos(a), np.sin(a), np.zeros(k)], -1)
+
+
+def formation_velocity(
+    law: FormationLaw,
+    vel_m_s: np.ndarray,
+    error_m: np.ndarray,
+    structure_vel_m_s: np.ndarray,
+    dest_error_m: np.ndarray,
+    cfg: AlgorithmConfig,
+) -> np.ndarray:
+    """Eqs 14-17. `error_m` is D_i = P_ideal - P (Eq 14), `dest_error_m` is Eq 16's D_dest.
+
+    `structure`: V_new = (1 - W_vector)(V_c + W_from D_i) + W_vector V_i (damped: V_c is the
+    virtual structure's velocity; the destination acts on the structure, see agent.structure).
+    `paper`: V_new = (1 - W_vector)(V_i + W_from D_i) + W_vector V_i + W_dest D_dest, as printed.
+    """
+    wv = cfg.w_vector
+    if law is FormationLaw.STRUCTURE:
+        return (1.0 - wv) * (structure_vel_m_s + cfg.w_from * error_m) + wv * vel_m_s
+    temp = vel_m_s + cfg.w_from * error_m
+    return (1.0 - wv) * temp + wv * vel_m_s + cfg.w_destination * dest_error_m
+
+
+def obstacle_repulsion(
+    pos_m: np.ndarray,
+    points_m: np.ndarray,
+    mask: np.ndarray,
+    radius_m: float,
+    weight: float,
+    mode: ObstacleRepulsion,
+) -> np.ndarray:
+    """Eqs 19-21 with the direction Eq 21 omits (paper-notes 8): (B, 3).
+
+    `mean`: f = W (R - |P_av - P|) unit(P_av - P), P_av the mean of the points (Eq 19).
+    `sum`: f = sum_k W (R - |p_k - P|) unit(p_k - P) (no cancelling between two obstacles).
+    W is negative, so f points away. Points beyond R contribute nothing.
+    """
+    m = mask[..., None]
+    if mode is ObstacleRepulsion.MEAN:
+        n = mask.sum(axis=1)
+        p_av = (points_m * m).sum(axis=1) / np.maximum(n, 1)[:, None]
+        u, d = _unit(p_av - pos_m)
+        gain = np.where(n > 0, weight * np.clip(radius_m - d, 0.0, None), 0.0)
+        return gain[:, None] * u
+    u, d = _unit(points_m - pos_m[:, None, :])
+    gain = weight * np.clip(radius_m - d, 0.0, None) * mask
+    return (gain[..., None] * u).sum(axis=1)
+
+
+def separation(
+    pos_m: np.ndarray, peer_pos_m: np.ndarray, mask: np.ndarray, radius_m: float, weight: float
+) -> np.ndarray:
+    """Boids separation from collision-risk agents, as a negative potential field: (B, 3).
+
+    F = sum_j W_sep (r - |P_j - P|) unit(P_j - P) over agents inside the exclusion radius r.
+    Coincident agents are parted along distinct fallback directions, never NaN.
+    """
+    diff = peer_pos_m - pos_m[:, None, :]
+    u, d = _unit(diff)
+    coincident = d < 1e-6
+    if coincident.any():
+        fb = _fallback_direction(diff.shape[1])[None, :, :]
+        u = np.where(coincident[..., None], fb, u)
+    gain = weight * np.clip(radius_m - d, 0.0, None) * mask
+    return (gain[..., None] * u).sum(axis=1)
+
+
+def cohesion(
+    pos_m: np.ndarray, peer_pos_m: np.ndarray, mask: np.ndarray, weight: float
+) -> np.ndarray:
+    """Boids cohesion: W_coh (mean neighbour position - P); zero without neighbours. (B, 3)."""
+    n = mask.sum(axis=1)
+    mean = (peer_pos_m * mask[..., None]).sum(axis=1) / np.maximum(n, 1)[:, None]
+    return np.where((n > 0)[:, None], weight * (mean - pos_m), 0.0)
+
+
+def alignment(
+    vel_m_s: np.ndarray, peer_vel_m_s: np.ndarray, mask: np.ndarray, weight: float
+) -> np.ndarray:
+    """Boids alignment: W_ali (mean neighbour velocity - V); zero without neighbours. (B, 3)."""
+    n = mask.sum(axis=1)
+    mean = (peer_vel_m_s * mask[..., None]).sum(axis=1) / np.maximum(n, 1)[:, None]
+    return np.where((n > 0)[:, None], weight * (mean - vel_m_s), 0.0)
+
+
+def escape(
+    goal_vel_m_s: np.ndarray, repulsion: np.ndarray, preferred: np.ndarray, weight: float
+) -> np.ndarray:
+    """Tangential escape (a documented addition, docs/algorithm.md): (B, 3).
+
+    A potential field stalls an agent whose goal lies straight behind an obstacle face. Keep the
+    part of the goal velocity that does not push into the obstacle; where little is left (head
+    on), add the agent's preferred detour direction projected onto the obstacle's tangent plane,
+    at the goal speed. Zero where there is no repulsion.
+    """
+    n_hat, f = _unit(repulsion)
+    into = np.minimum((goal_vel_m_s * n_hat).sum(-1), 0.0)
+    tangential = goal_vel_m_s - into[:, None] * n_hat
+    speed = np.linalg.norm(goal_vel_m_s, axis=-1)
+    blocked = np.clip(1.0 - np.linalg.norm(tangential, axis=-1) / np.maximum(speed, _EPS), 0, 1)
+    pref_t = preferred - (preferred * n_hat).sum(-1)[:, None] * n_hat
+    pref_u, _ = _unit(pref_t)
+    out = weight * (tangential + (blocked * speed)[:, None] * pref_u)
+    return np.where((f > _EPS)[:, None], out, 0.0)
+
+
+def avoidance_velocity(
+    vel_m_s: np.ndarray,
+    f_obstacle: np.ndarray,
+    f_separation: np.ndarray,
+    f_cohesion: np.ndarray,
+    f_alignment: np.ndarray,
+    f_escape: np.ndarray,
+    w_adjust: float,
+) -> np.ndarray:
+    """Eqs 22-23: F_avoid = f_oc + V_i; V_new = (1 - W_adj) V_i + W_adj (F_avoid + F_sep + F_coh
+    + F_ali), i.e. V_i + W_adj (sum of the forces): the agent keeps its momentum and turns away.
+    The escape term joins the forces."""
+    forces = f_obstacle + f_separation + f_cohesion + f_alignment + f_escape
+    return (1.0 - w_adjust) * vel_m_s + w_adjust * (vel_m_s + forces)
+
+
+def select_mode(risk_agents: np.ndarray, risk_obstacles: np.ndarray) -> np.ndarray:
+    """Algorithm 1, lines 8-14: avoidance if any collision-risk agent or obstacle. (B,) int8."""
+    avoid = risk_agents.any(axis=1) | risk_obstacles.any(axis=1)
+    return np.where(avoid, Mode.AVOIDANCE, Mode.FORMATION).astype(np.int8)
+
+
+def smooth(vel_m_s: np.ndarray, new_vel_m_s: np.ndarray, alpha: float) -> np.ndarray:
+    """Algorithm 1, line 16: v = (1 - alpha) v + alpha v_new."""
+    return (1.0 - alpha) * vel_m_s + alpha * new_vel_m_s
+
+
+def clamp_speed(vel_m_s: np.ndarray, v_min_m_s: float, v_max_m_s: float) -> np.ndarray:
+    """Algorithm 1, line 17: scale each velocity so its speed lies in [v_min, v_max].
+
+    A zero velocity stays zero (it has no direction to scale along); non-finite rows become zero.
+    """
+    v = np.where(np.isfinite(vel_m_s).all(-1, keepdims=True), vel_m_s, 0.0)
+    speed = np.linalg.norm(v, axis=-1)
+    target = np.clip(speed, v_min_m_s, v_max_m_s)
+    scale = np.where(speed > _EPS, target / np.maximum(speed, _EPS), 0.0)
+    return v * scale[:, None]
+
+
+@dataclass(frozen=True)
+class ControlInput:
+    """Everything `control` reads for B agents (see the module docstring for shapes)."""
+
+    pos_m: np.ndarray  # (B, 3) own position
+    vel_m_s: np.ndarray  # (B, 3) own velocity state v_b (the last commanded velocity)
+    error_m: np.ndarray  # (B, 3) D_i = P_ideal - P
+    structure_vel_m_s: np.ndarray  # (B, 3) V_c of the agent's virtual-structure estimate
+    dest_error_m: np.ndarray  # (B, 3) D_dest of Eq 16 (used by the `paper` law only)
+    peer_pos_m: np.ndarray  # (B, K, 3)
+    peer_vel_m_s: np.ndarray  # (B, K, 3)
+    neighbours: np.ndarray  # (B, K) bool
+    risk_agents: np.ndarray  # (B, K) bool
+    obstacle_points_m: np.ndarray  # (B, O, 3)
+    risk_obstacles: np.ndarray  # (B, O) bool
+    escape_preference: np.ndarray  # (B, 3) unit vectors
+
+
+def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.ndarray]:
+    """One tick of Algorithm 1 for B agents: (new velocity (B, 3), mode (B,) int8)."""
+    v_form = formation_velocity(
+        cfg.formation_law,
+        inp.vel_m_s,
+        inp.error_m,
+        inp.structure_vel_m_s,
+        inp.dest_error_m,
+        cfg,
+    )
+    mode = select_mode(inp.risk_agents, inp.risk_obstacles)
+    avoid = mode == Mode.AVOIDANCE
+    v_new = v_form
+    if avoid.any():
+        f_obs = obstacle_repulsion(
+            inp.pos_m,
+            inp.obstacle_points_m,
+            inp.risk_obstacles,
+            cfg.obstacle_radius_m,
+            cfg.w_obstacle,
+            cfg.obstacle_repulsion,
+        )
+        f_sep = separation(
+            inp.pos_m, inp.peer_pos_m, inp.risk_agents, cfg.exclusion_radius_m, cfg.w_separation
+        )
+        f_coh = cohesion(inp.pos_m, inp.peer_pos_m, inp.neighbours, cfg.w_cohesion)
+        f_ali = alignment(inp.vel_m_s, inp.peer_vel_m_s, inp.neighbours, cfg.w_alignment)
+        f_esc = escape(v_form, f_obs + f_sep, inp.escape_preference, cfg.w_escape)
+        v_avoid = avoidance_velocity(
+            inp.vel_m_s, f_obs, f_sep, f_coh, f_ali, f_esc, cfg.w_adjust
+        )
+        v_new = np.where(avoid[:, None], v_avoid, v_form)
+    v = smooth(inp.vel_m_s, v_new, cfg.alpha)
+    return clamp_speed(v, cfg.v_min_m_s, cfg.v_max_m_s), mode

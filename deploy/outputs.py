@@ -1,0 +1,84 @@
+"""Fly a scenario on a backend and write everything a user looks at afterwards.
+
+Writes, in the output folder: `scenario.json` (the resolved scenario, every value used),
+`metrics.json` (world.metrics plus run facts), `trajectories.npz` (world.recording's format) and
+the PNG plots of deploy.plots.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy.inproc import InprocRun, run_inproc
+from deploy.progress import progress_bar
+from protocol.errors import ConfigError
+from protocol.scenario import Scenario
+from protocol.scenario_file import scenario_to_dict
+from world.metrics import compute_metrics
+
+__all__ = ["fly", "fly_and_report", "scenario_metrics"]
+
+
+def fly(scenario: Scenario, *, backend: str = "inproc", quiet: bool = True) -> InprocRun:
+    """Fly `scenario` on `backend` and return the run (recording, obstacles, arrival)."""
+    if backend != "inproc":
+        raise ConfigError("--backend", "inproc", backend)
+    frames = int(round(scenario.run.max_duration_s * scenario.run.control_rate_hz))
+    with progress_bar(frames, f"{scenario.name} ({scenario.agents.count} agents)", quiet) as bar:
+        return run_inproc(scenario, progress=bar)
+
+
+def scenario_metrics(run: InprocRun) -> dict[str, Any]:
+    """world.metrics for a finished run, with the scenario's own settings beside them."""
+    s = run.scenario
+    end = np.asarray(run.recording.meta.get("route_end_m", s.route.destination_m))
+    m = compute_metrics(
+        run.recording,
+        run.field,
+        formation_tolerance_m=s.algorithm.formation_tolerance_m,
+        obstacle_radius_m=s.algorithm.obstacle_radius_m,
+        collision_distance_m=s.metrics.collision_distance_m,
+        destination_m=end,
+        arrive_radius_m=s.route.arrive_radius_m,
+    )
+    m["arrived"] = bool(run.arrived or m["arrived"])
+    m["formation"] = s.formation.shape.value
+    m["scenario"] = s.name
+    m["seed"] = s.seed
+    m["backend"] = run.recording.meta.get("backend", "inproc")
+    m["settings"] = {
+        "control_rate_hz": s.run.control_rate_hz,
+        "spacing_m": s.formation.spacing_m,
+        "v_max_m_s": s.algorithm.v_max_m_s,
+        "structure_speed_m_s": s.algorithm.structure_speed_m_s,
+        "max_accel_m_s2": s.vehicle.max_accel_m_s2,
+        "broadcast_radius_m": s.comms.broadcast_radius_m,
+    }
+    return m
+
+
+def fly_and_report(
+    scenario: Scenario, out_dir: Path, *, backend: str, plots: bool, quiet: bool
+) -> dict[str, Any]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(scenario), indent=2))
+    run = fly(scenario, backend=backend, quiet=quiet)
+    metrics = scenario_metrics(run)
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    run.recording.save(out_dir / "trajectories.npz")
+    if plots:
+        from deploy.plots import write_run_plots
+
+        write_run_plots(
+            run.recording,
+            run.field,
+            out_dir,
+            title=f"{scenario.name}: {scenario.agents.count} agents, {scenario.formation.shape}",
+            collision_distance_m=scenario.metrics.collision_distance_m,
+            formation_tolerance_m=scenario.algorithm.formation_tolerance_m,
+        )
+    return metrics

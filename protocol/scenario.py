@@ -1,0 +1,286 @@
+"""The scenario model: everything one run needs, as frozen dataclasses.
+
+A scenario crosses a file boundary (TOML files, shipped or the user's), so it lives in `protocol`:
+both `agent` (the algorithm parameters) and `world` (vehicles, obstacles, wind) read it and neither
+may import the other. Loading and validation live in `protocol.scenario_file`; this module holds
+only the types and their defaults. Every length is metres, every time seconds, the frame is ENU
+(x east, y north, z up). Defaults are the project's documented choices (docs/algorithm.md).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+__all__ = [
+    "AgentsConfig",
+    "AlgorithmConfig",
+    "CommsConfig",
+    "FormationConfig",
+    "FormationLaw",
+    "InitialFormation",
+    "LineAxis",
+    "MetricsConfig",
+    "ObstacleConfig",
+    "ObstacleKind",
+    "ObstacleRepulsion",
+    "Orientation",
+    "RouteConfig",
+    "RouteKind",
+    "RunConfig",
+    "Scenario",
+    "SensorConfig",
+    "Shape",
+    "VehicleConfig",
+    "WindAxis",
+    "WindConfig",
+]
+
+Vec3 = tuple[float, float, float]
+
+
+class Shape(enum.StrEnum):
+    """Formation shapes of the paper (Eqs 4-13)."""
+
+    LINE = "line"
+    CIRCLE = "circle"
+    TRIANGLE = "triangle"
+
+
+class Orientation(enum.StrEnum):
+    """How the virtual structure is turned: fixed heading, or along the direction of travel."""
+
+    FIXED = "fixed"
+    TRAVEL = "travel"
+
+
+class LineAxis(enum.StrEnum):
+    """The axis Eq 4 leaves open: abreast (across the heading) or in file (along the heading)."""
+
+    LATERAL = "lateral"
+    LONGITUDINAL = "longitudinal"
+
+
+class FormationLaw(enum.StrEnum):
+    """Reading of Eqs 15-17 (paper-notes 5).
+
+    `paper`: V_new = V_i + (1 - W_vector) W_from D_i + W_destination D_dest (as printed; undamped).
+    `structure`: the V_i of Eq 15 is the virtual structure's velocity, the V_i term of Eq 17 is the
+    agent's own: V_new = (1 - W_vector)(V_c + W_from D_i) + W_vector V_i (damped; the default).
+    """
+
+    PAPER = "paper"
+    STRUCTURE = "structure"
+
+
+class ObstacleRepulsion(enum.StrEnum):
+    """Eq 19: repel from the mean of the obstacle points (`mean`) or sum per point (`sum`)."""
+
+    MEAN = "mean"
+    SUM = "sum"
+
+
+class InitialFormation(enum.StrEnum):
+    """Section 3.2: how the structure moves before the formation is first complete.
+
+    `virtual-target`: toward a virtual target point circling the swarm (the paper's strategy);
+    `hold`: the structure waits at its initial centre; `none`: straight to the destination.
+    """
+
+    VIRTUAL_TARGET = "virtual-target"
+    HOLD = "hold"
+    NONE = "none"
+
+
+class RouteKind(enum.StrEnum):
+    POINT = "point"
+    WAYPOINTS = "waypoints"
+    FIGURE_EIGHT = "figure-eight"
+
+
+class ObstacleKind(enum.StrEnum):
+    BOX = "box"
+    SPHERE = "sphere"
+    CYLINDER = "cylinder"
+    UNION = "union"
+
+
+class WindAxis(enum.StrEnum):
+    X = "x"
+    Y = "y"
+    Z = "z"
+
+
+@dataclass(frozen=True)
+class AgentsConfig:
+    """The swarm at start: `count` agents, uniformly random in a box, random speeds.
+
+    Positions are drawn so that no two agents start closer than `min_start_separation_m`.
+    """
+
+    count: int = 10
+    start_centre_m: Vec3 = (0.0, 0.0, 20.0)
+    start_extent_m: Vec3 = (40.0, 40.0, 10.0)
+    start_speed_max_m_s: float = 2.0
+    min_start_separation_m: float = 5.0
+
+
+@dataclass(frozen=True)
+class FormationConfig:
+    """Shape and spacing D of the virtual structure (Eqs 4-13), horizontal by default."""
+
+    shape: Shape = Shape.LINE
+    spacing_m: float = 6.0
+    orientation: Orientation = Orientation.FIXED
+    heading_deg: float = 0.0
+    line_axis: LineAxis = LineAxis.LATERAL
+    max_turn_rate_deg_s: float = 30.0
+
+
+@dataclass(frozen=True)
+class RouteConfig:
+    """Where the structure goes. `point`: to `destination_m`; `waypoints`: through `waypoints_m`
+    in order; `figure-eight`: two circles of `radius_m` around `centre_m`, `laps` times."""
+
+    kind: RouteKind = RouteKind.POINT
+    destination_m: Vec3 = (150.0, 0.0, 20.0)
+    waypoints_m: tuple[Vec3, ...] = ()
+    centre_m: Vec3 = (0.0, 0.0, 20.0)
+    radius_m: float = 65.0
+    laps: int = 1
+    arrive_radius_m: float = 2.0
+    waypoint_radius_m: float = 8.0
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    """One obstacle. `box`: `centre_m`, `size_m` (full extents), `yaw_deg`; `sphere`: `centre_m`,
+    `radius_m`; `cylinder` (vertical): `centre_m` (centre of the base), `radius_m`, `height_m`;
+    `union`: `parts` (boxes, spheres, cylinders), treated as one obstacle."""
+
+    kind: ObstacleKind
+    name: str = ""
+    centre_m: Vec3 = (0.0, 0.0, 0.0)
+    size_m: Vec3 = (1.0, 1.0, 1.0)
+    yaw_deg: float = 0.0
+    radius_m: float = 1.0
+    height_m: float = 1.0
+    parts: tuple[ObstacleConfig, ...] = ()
+
+
+@dataclass(frozen=True)
+class WindConfig:
+    """Perlin-noise wind on one axis (section 5.6): `intensity_m_s` scales the gust speed,
+    `turbulence` (0..1) the share of the fast octaves, `frequency_hz` how fast it varies."""
+
+    enabled: bool = False
+    axis: WindAxis = WindAxis.Y
+    intensity_m_s: float = 1.0
+    turbulence: float = 0.3
+    frequency_hz: float = 0.7
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """A multicopter tracking velocity setpoints: first-order lag `response_time_s`, limited by
+    `max_accel_m_s2` and `max_speed_m_s`; a command older than `command_timeout_s` means hold."""
+
+    max_speed_m_s: float = 12.0
+    max_accel_m_s2: float = 8.0
+    response_time_s: float = 0.15
+    command_timeout_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Range-limited obstacle sensor: the closest surface point of each obstacle in range."""
+
+    range_m: float = 15.0
+
+
+@dataclass(frozen=True)
+class CommsConfig:
+    """Broadcast radius R and message staleness. Impairment fields are for the live transport."""
+
+    broadcast_radius_m: float = 60.0
+    stale_after_s: float = 1.0
+    table_capacity: int = 64
+    latency_ms: float = 0.0
+    jitter_ms: float = 0.0
+    dropout: float = 0.0
+    burst: float = 0.0
+
+
+@dataclass(frozen=True)
+class AlgorithmConfig:
+    """Every weight and radius of the paper's algorithm (docs/algorithm.md, equation by equation).
+
+    Radii: `neighbour_radius_m` (neighbour boundary), `exclusion_radius_m` (exclusion boundary:
+    collision-risk agents, and obstacles), `obstacle_radius_m` (obstacle boundary R of Eq 21).
+    Weights of Table 1 (`w_obstacle`, `w_separation`, `w_cohesion`, `w_alignment`) and the ones
+    the paper leaves open. Gains that multiply a distance have unit 1/s.
+    """
+
+    neighbour_radius_m: float = 20.0
+    exclusion_radius_m: float = 3.0
+    obstacle_radius_m: float = 8.0
+    w_obstacle: float = -1.2
+    w_separation: float = -1.0
+    w_cohesion: float = 0.15
+    w_alignment: float = 0.01
+    w_adjust: float = 0.5
+    alpha: float = 0.25
+    w_from: float = 1.2
+    w_vector: float = 0.0
+    w_destination: float = 0.5
+    w_restore: float = 0.5
+    v_min_m_s: float = 0.0
+    v_max_m_s: float = 10.0
+    structure_speed_m_s: float = 5.0
+    formation_law: FormationLaw = FormationLaw.STRUCTURE
+    obstacle_repulsion: ObstacleRepulsion = ObstacleRepulsion.SUM
+    initial_formation: InitialFormation = InitialFormation.VIRTUAL_TARGET
+    virtual_target_radius_m: float = 5.0
+    virtual_target_rate_rad_s: float = 0.3
+    formation_tolerance_m: float = 1.0
+    consensus_gain: float = 0.2
+    w_escape: float = 0.5
+    init_wait_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Rates and length: one frame is one control tick of `1 / control_rate_hz` seconds."""
+
+    control_rate_hz: float = 50.0
+    max_duration_s: float = 120.0
+    stop_on_arrival: bool = True
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """Agents closer than `collision_distance_m` (centre to centre) count as a collision."""
+
+    collision_distance_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = "unnamed"
+    description: str = ""
+    seed: int = 0
+    agents: AgentsConfig = field(default_factory=AgentsConfig)
+    formation: FormationConfig = field(default_factory=FormationConfig)
+    route: RouteConfig = field(default_factory=RouteConfig)
+    obstacles: tuple[ObstacleConfig, ...] = ()
+    wind: WindConfig = field(default_factory=WindConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    comms: CommsConfig = field(default_factory=CommsConfig)
+    algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.run.control_rate_hz

@@ -1,0 +1,405 @@
+"""Run metrics: what a `Recording` says about formation, recovery, separation and safety.
+
+This module owns every number a run report states (formation time, recovery time per obstacle
+encounter, minimum separation, obstacle clearance, collisions, arrival, jitter) and their
+per-frame series. It reads a `world.recording.Recording` and an obstacle field (anything with
+`__len__` and `signed_distance`, e.g. `world.obstacles.ObstacleField`) and returns plain
+JSON-able values. Numpy, scipy and the standard library only; it must not import `agent` or
+`deploy`, and it does no I/O.
+
+Definitions (frame k is the state after k ticks of `dt_s`; only agents with `alive[k]` count):
+- formation complete at k: at least one agent alive and every alive agent's formation error
+  |positions_m - ideal_m| <= formation_tolerance_m (the paper: "within 1 unit").
+- encounter with obstacle j (paper section 5.5): a maximal run of frames in which some alive agent
+  has signed distance <= obstacle_radius_m to j's surface; runs with the same obstacle separated
+  by fewer than `MERGE_GAP_FRAMES` frames are merged. Its end frame is the first frame after the
+  run (the last agent has left the risk zone); recovery = first complete frame >= end, minus end.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from protocol.types import Mode
+from world.recording import Recording
+
+__all__ = [
+    "MERGE_GAP_FRAMES",
+    "SignedDistanceField",
+    "clearance_series",
+    "compute_metrics",
+    "formation_complete_series",
+    "formation_error_series",
+    "obstacle_encounters",
+    "separation_series",
+]
+
+MERGE_GAP_FRAMES = 5
+"""Encounters with one obstacle separated by fewer frames than this are one encounter."""
+
+_CHUNK_POINTS = 200_000  # points per signed-distance call: bounds memory at N = 1000
+_MAX_EXAMPLES = 10
+
+
+class SignedDistanceField(Protocol):
+    """The part of `world.obstacles.ObstacleField` the metrics use."""
+
+    def __len__(self) -> int: ...
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """(M, 3) points -> (M, n_obstacles) signed distances in metres, negative inside."""
+        ...
+
+
+# --------------------------------------------------------------------------- per-frame series
+
+
+def formation_error_series(rec: Recording) -> np.ndarray:
+    """(F, 2): max and mean formation error (m) over alive agents per frame; NaN if none alive."""
+    err = rec.formation_error_m
+    alive = rec.alive.astype(bool)
+    count = alive.sum(axis=1)
+    out = np.full((err.shape[0], 2), np.nan)
+    has = count > 0
+    out[has, 0] = np.where(alive, err, -np.inf).max(axis=1)[has]
+    out[has, 1] = np.where(alive, err, 0.0).sum(axis=1)[has] / count[has]
+    return out
+
+
+def formation_complete_series(rec: Recording, formation_tolerance_m: float) -> np.ndarray:
+    """(F,) bool: some agent alive and every alive agent within tolerance of its ideal slot."""
+    alive = rec.alive.astype(bool)
+    within = (rec.formation_error_m <= formation_tolerance_m) | ~alive
+    return within.all(axis=1) & alive.any(axis=1)
+
+
+@dataclass(frozen=True)
+class _SeparationPass:
+    series_m: np.ndarray  # (F,) min pairwise distance of alive agents, NaN if < 2 alive
+    pairs: dict[tuple[int, int], tuple[int, float]]  # (i, j) -> (first frame, distance)
+
+
+def _separation_pass(rec: Recording, collision_distance_m: float) -> _SeparationPass:
+    """One KD-tree per frame: min separation, and pairs closer than collision_distance_m."""
+    positions = rec.positions_m
+    alive = rec.alive.astype(bool)
+    series = np.full(positions.shape[0], np.nan)
+    pairs: dict[tuple[int, int], tuple[int, float]] = {}
+    for k in range(positions.shape[0]):
+        idx = np.flatnonzero(alive[k])
+        if idx.size < 2:
+            continue
+        pts = positions[k, idx]
+        tree = cKDTree(pts)
+        dist, _ = tree.query(pts, k=2)
+        series[k] = float(dist[:, 1].min())
+        if series[k] >= collision_distance_m:
+            continue  # no pair can be closer: skip the pair search on almost every frame
+        close = tree.query_pairs(collision_distance_m, output_type="ndarray")
+        d = np.linalg.norm(pts[close[:, 0]] - pts[close[:, 1]], axis=1)
+        hit = d < collision_distance_m  # query_pairs is inclusive; a collision is strict
+        for (a, b), dab in zip(close[hit], d[hit], strict=True):
+            key = (int(min(idx[a], idx[b])), int(max(idx[a], idx[b])))
+            if key not in pairs:
+                pairs[key] = (k, float(dab))
+    return _SeparationPass(series, pairs)
+
+
+def separation_series(rec: Recording) -> np.ndarray:
+    """(F,): minimum pairwise distance (m) between alive agents; NaN where fewer than 2 alive."""
+    return _separation_pass(rec, 0.0).series_m
+
+
+@dataclass(frozen=True)
+class _ObstaclePass:
+    clearance_m: np.ndarray  # (F,) min signed distance over alive agents and obstacles
+    near: np.ndarray  # (F, n_obs) bool: some alive agent within the risk radius
+    first_penetration: np.ndarray  # (N, n_obs) int: first frame with sd < 0, -1 if never
+    penetration_depth_m: np.ndarray  # (N, n_obs) signed distance at that first frame
+
+
+def _obstacle_pass(
+    rec: Recording, field: SignedDistanceField, obstacle_radius_m: float
+) -> _ObstaclePass:
+    """Signed distances of every alive agent-frame to every obstacle, in chunks of frames."""
+    F, N = rec.alive.shape
+    n_obs = len(field)
+    clearance = np.full(F, np.inf if n_obs == 0 else np.nan)
+    near = np.zeros((F, n_obs), dtype=bool)
+    first = np.full((N, n_obs), -1, dtype=np.int64)
+    depth = np.full((N, n_obs), np.nan)
+    if n_obs == 0:
+        clearance[~rec.alive.any(axis=1)] = np.nan
+        return _ObstaclePass(clearance, near, first, depth)
+    step = max(1, _CHUNK_POINTS // max(N, 1))
+    for k0 in range(0, F, step):
+        k1 = min(F, k0 + step)
+        alive = rec.alive[k0:k1].astype(bool)
+        sd = field.signed_distance(rec.positions_m[k0:k1].reshape(-1, 3))
+        sd = np.where(alive[:, :, None], sd.reshape(k1 - k0, N, n_obs), np.inf)
+        per_frame = sd.min(axis=(1, 2))
+        clearance[k0:k1] = np.where(alive.any(axis=1), per_frame, np.nan)
+        near[k0:k1] = (sd <= obstacle_radius_m).any(axis=1)
+        inside = sd < 0.0
+        hit = inside.any(axis=0) & (first < 0)
+        if hit.any():
+            k_first = inside.argmax(axis=0)  # (N, n_obs) first True within the chunk
+            first[hit] = k0 + k_first[hit]
+            agent, obs = np.nonzero(hit)
+            depth[hit] = sd[k_first[hit], agent, obs]
+    return _ObstaclePass(clearance, near, first, depth)
+
+
+def clearance_series(rec: Recording, field: SignedDistanceField) -> np.ndarray:
+    """(F,): min over alive agents and obstacles of the signed distance (m, negative inside).
+
+    +inf on every frame when there are no obstacles; NaN on frames with no agent alive.
+    """
+    return _obstacle_pass(rec, field, 0.0).clearance_m
+
+
+# --------------------------------------------------------------------------- encounters
+
+
+def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs of True in a 1-D bool array as (start, end) with end exclusive."""
+    padded = np.concatenate(([False], flags.astype(bool), [False]))
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return [(int(s), int(e)) for s, e in zip(edges[0::2], edges[1::2], strict=True)]
+
+
+def _encounters_from_near(
+    near: np.ndarray, merge_gap_frames: int = MERGE_GAP_FRAMES
+) -> list[tuple[int, int, int]]:
+    out: list[tuple[int, int, int]] = []
+    for j in range(near.shape[1]):
+        merged: list[list[int]] = []
+        for start, end in _runs(near[:, j]):
+            if merged and start - merged[-1][1] < merge_gap_frames:
+                merged[-1][1] = end
+            else:
+                merged.append([start, end])
+        out.extend((j, s, e) for s, e in merged)
+    out.sort(key=lambda t: (t[1], t[0]))
+    return out
+
+
+def obstacle_encounters(
+    rec: Recording,
+    field: SignedDistanceField,
+    obstacle_radius_m: float,
+    *,
+    merge_gap_frames: int = MERGE_GAP_FRAMES,
+) -> list[tuple[int, int, int]]:
+    """Encounters as (obstacle index, start frame, end frame), sorted by start.
+
+    An encounter is a maximal run of frames in which at least one alive agent has signed distance
+    <= obstacle_radius_m to the obstacle; `end` is the first frame after the run (equal to the
+    number of recorded frames if the run lasts to the end). Runs with the same obstacle whose gap
+    (next start - previous end) is below merge_gap_frames are merged.
+    """
+    near = _obstacle_pass(rec, field, obstacle_radius_m).near
+    return _encounters_from_near(near, merge_gap_frames)
+
+
+def _next_true(flags: np.ndarray) -> np.ndarray:
+    """(F + 1,): index of the first True at or after k, or -1; entry F is -1."""
+    F = flags.shape[0]
+    idx = np.where(flags, np.arange(F), F)
+    nxt = np.minimum.accumulate(idx[::-1])[::-1]
+    nxt = np.append(nxt, F)
+    return np.where(nxt >= F, -1, nxt)
+
+
+# --------------------------------------------------------------------------- scalar metrics
+
+
+def _num(x: float | np.floating[Any] | None) -> float | None:
+    """A finite Python float, or None (JSON has no inf or NaN)."""
+    if x is None:
+        return None
+    v = float(x)
+    return v if math.isfinite(v) else None
+
+
+def _nanmin(series: np.ndarray) -> float | None:
+    finite = series[np.isfinite(series)]
+    return float(finite.min()) if finite.size else None
+
+
+def _centre_spread(rec: Recording, from_frame: int) -> float | None:
+    """Max over frames >= from_frame of the largest distance of an alive agent's centre estimate
+    from the mean of the alive agents' estimates."""
+    alive = rec.alive[from_frame:].astype(bool)
+    centre = rec.centre_m[from_frame:]
+    count = alive.sum(axis=1)
+    has = count > 0
+    if not has.any():
+        return None
+    mean = np.where(alive[:, :, None], centre, 0.0).sum(axis=1) / np.maximum(count, 1)[:, None]
+    dist = np.linalg.norm(centre - mean[:, None, :], axis=-1)
+    return float(np.where(alive, dist, -np.inf)[has].max())
+
+
+def _jitter(rec: Recording, formation_frames: int | None) -> dict[str, Any]:
+    """Oscillation in formation flight; see `compute_metrics` for the definition."""
+    empty: dict[str, Any] = {
+        "formation_accel_rms_m_s2": None,
+        "formation_error_overshoot_m": None,
+        "frames": 0,
+    }
+    F = rec.alive.shape[0]
+    if formation_frames is None or formation_frames + 1 >= F:
+        return empty
+    alive = rec.alive.astype(bool)
+    in_formation = (rec.modes == int(Mode.FORMATION)) | ~alive
+    k = np.arange(1, F)
+    valid = (
+        (k - 1 >= formation_frames)
+        & (alive[1:] == alive[:-1]).all(axis=1)
+        & alive[1:].any(axis=1)
+        & in_formation[1:].all(axis=1)
+        & in_formation[:-1].all(axis=1)
+    )
+    if not valid.any():
+        return empty
+    frames = k[valid]
+    mask = alive[frames]  # (V, N): same alive set at k and k - 1
+    accel = (rec.velocities_m_s[frames] - rec.velocities_m_s[frames - 1]) / rec.dt_s
+    count = mask.sum(axis=1)
+    mean_accel = np.where(mask[:, :, None], accel, 0.0).sum(axis=1) / count[:, None]
+    rel_sq = np.sum((accel - mean_accel[:, None, :]) ** 2, axis=-1)
+    rms = math.sqrt(float(rel_sq[mask].sum()) / float(mask.sum()))
+    overshoot = float(np.where(mask, rec.formation_error_m[frames], -np.inf).max())
+    return {
+        "formation_accel_rms_m_s2": rms,
+        "formation_error_overshoot_m": overshoot,
+        "frames": int(frames.size),
+    }
+
+
+def _mode_counts(rec: Recording) -> tuple[int, int]:
+    """(formation<->avoidance switches over all agents, agent-frames in avoidance)."""
+    alive = rec.alive.astype(bool)
+    modes = rec.modes.astype(np.int64)
+    both = alive[1:] & alive[:-1]
+    changes = int(((modes[1:] != modes[:-1]) & both).sum())
+    avoidance = int(((modes == int(Mode.AVOIDANCE)) & alive).sum())
+    return changes, avoidance
+
+
+def _arrived(
+    rec: Recording,
+    destination_m: np.ndarray | None,
+    arrive_radius_m: float,
+    complete_final: bool,
+) -> bool | None:
+    if destination_m is None:
+        return None
+    alive = rec.alive[-1].astype(bool)
+    if not alive.any():
+        return False
+    centre = rec.centre_m[-1, alive].mean(axis=0)
+    close = (
+        float(np.linalg.norm(centre - np.asarray(destination_m, dtype=float))) <= arrive_radius_m
+    )
+    return bool(close and complete_final)
+
+
+def _collisions(sep: _SeparationPass, obs: _ObstaclePass) -> dict[str, Any]:
+    pairs = sorted(sep.pairs.items(), key=lambda kv: (kv[1][0], kv[0]))
+    first_pairs = [[i, j, k, d] for (i, j), (k, d) in pairs[:_MAX_EXAMPLES]]
+    agent, ob = np.nonzero(obs.first_penetration >= 0)
+    pens = sorted(
+        (int(obs.first_penetration[a, o]), int(a), int(o), float(obs.penetration_depth_m[a, o]))
+        for a, o in zip(agent, ob, strict=True)
+    )
+    first_pens = [[a, o, k, d] for k, a, o, d in pens[:_MAX_EXAMPLES]]
+    return {
+        "agent_pairs": len(pairs),
+        "first_pairs": first_pairs,
+        "obstacle_penetrations": len(pens),
+        "first_penetrations": first_pens,
+        "total": len(pairs) + len(pens),
+    }
+
+
+def compute_metrics(
+    rec: Recording,
+    field: SignedDistanceField,
+    *,
+    formation_tolerance_m: float,
+    obstacle_radius_m: float,
+    collision_distance_m: float,
+    destination_m: np.ndarray | None,
+    arrive_radius_m: float,
+) -> dict[str, Any]:
+    """Every run metric as a JSON-able dict (None where a value does not exist).
+
+    Keys: `agents`, `frames` (ticks, F - 1), `dt_s`, `duration_s`; `formation_frames` /
+    `formation_s` (first complete frame); `formation_complete_final`; `recovery_frames` (one
+    entry per encounter: obstacle, start_frame, end_frame, recovery_frames, recovery_s);
+    `min_separation_m`; `min_obstacle_clearance_m` (None without obstacles); `collisions`
+    (distinct agent pairs closer than collision_distance_m and distinct agent-obstacle pairs with
+    signed distance < 0, with the first examples as [i, j, frame, distance] and
+    [agent, obstacle, frame, signed distance]); `arrived`; `final_formation_error_m`;
+    `centre_spread_m`; `jitter`; `mode_changes`; `avoidance_frames`; `alive_final`.
+
+    `jitter` is measured on the transitions k - 1 -> k with k - 1 >= formation_frames, the same
+    alive set at k - 1 and k, and every alive agent in Mode.FORMATION at both. Each agent's
+    acceleration a_i = (v_i[k] - v_i[k-1]) / dt, minus the structure's acceleration (the finite
+    difference of the mean velocity, i.e. the mean of a_i); `formation_accel_rms_m_s2` is the RMS
+    of its norm over all those agent-transitions (0 for a rigid formation, however it
+    accelerates), `formation_error_overshoot_m` the max formation error at those frames k, and
+    `frames` their number. Both values are None when there is no such frame.
+    """
+    F = rec.alive.shape[0]
+    complete = formation_complete_series(rec, formation_tolerance_m)
+    next_complete = _next_true(complete)
+    formation_frames = int(next_complete[0]) if next_complete[0] >= 0 else None
+
+    sep = _separation_pass(rec, collision_distance_m)
+    obs = _obstacle_pass(rec, field, obstacle_radius_m)
+
+    recovery: list[dict[str, Any]] = []
+    for j, start, end in _encounters_from_near(obs.near):
+        done = int(next_complete[end])
+        frames = done - end if done >= 0 else None
+        recovery.append(
+            {
+                "obstacle": j,
+                "start_frame": start,
+                "end_frame": end,
+                "recovery_frames": frames,
+                "recovery_s": None if frames is None else frames * rec.dt_s,
+            }
+        )
+
+    err = formation_error_series(rec)
+    mode_changes, avoidance_frames = _mode_counts(rec)
+    complete_final = bool(complete[-1])
+    return {
+        "agents": rec.agents,
+        "frames": rec.frames,
+        "dt_s": float(rec.dt_s),
+        "duration_s": rec.frames * float(rec.dt_s),
+        "formation_frames": formation_frames,
+        "formation_s": None if formation_frames is None else formation_frames * float(rec.dt_s),
+        "formation_complete_final": complete_final,
+        "recovery_frames": recovery,
+        "min_separation_m": _nanmin(sep.series_m),
+        "min_obstacle_clearance_m": None if len(field) == 0 else _nanmin(obs.clearance_m),
+        "collisions": _collisions(sep, obs),
+        "arrived": _arrived(rec, destination_m, arrive_radius_m, complete_final),
+        "final_formation_error_m": _num(err[-1, 0]),
+        "centre_spread_m": _centre_spread(rec, formation_frames or 0),
+        "jitter": _jitter(rec, formation_frames),
+        "mode_changes": mode_changes,
+        "avoidance_frames": avoidance_frames,
+        "alive_final": int(rec.alive[F - 1].sum()),
+    }
