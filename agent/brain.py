@@ -162,7 +162,10 @@ class Brains:
         self.obstacles = obs
 
         offsets = slot_offsets(
-            self.formation.shape, self.slot, self.count, self.formation.spacing_m,
+            self.formation.shape,
+            self.slot,
+            self.count,
+            self.formation.spacing_m,
             self.formation.line_axis,
         )
         self._initialise(now_s, pos_m)
@@ -175,8 +178,12 @@ class Brains:
         error = np.where(st.initialised[:, None], ideal - pos_m, 0.0)
 
         private = classify(
-            pos_m, self.peers, self.obstacles, cfg.neighbour_radius_m,
-            cfg.exclusion_radius_m, cfg.obstacle_radius_m,
+            pos_m,
+            self.peers,
+            self.obstacles,
+            cfg.neighbour_radius_m,
+            cfg.exclusion_radius_m,
+            cfg.obstacle_radius_m,
         )
         target = self._target(now_s)
         inp = ControlInput(

@@ -240,9 +240,7 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
         f_coh = cohesion(inp.pos_m, inp.peer_pos_m, inp.neighbours, cfg.w_cohesion)
         f_ali = alignment(inp.vel_m_s, inp.peer_vel_m_s, inp.neighbours, cfg.w_alignment)
         f_esc = escape(v_form, f_obs + f_sep, inp.escape_preference, cfg.w_escape)
-        v_avoid = avoidance_velocity(
-            inp.vel_m_s, f_obs, f_sep, f_coh, f_ali, f_esc, cfg.w_adjust
-        )
+        v_avoid = avoidance_velocity(inp.vel_m_s, f_obs, f_sep, f_coh, f_ali, f_esc, cfg.w_adjust)
         v_new = np.where(avoid[:, None], v_avoid, v_form)
     v = smooth(inp.vel_m_s, v_new, cfg.alpha)
     return clamp_speed(v, cfg.v_min_m_s, cfg.v_max_m_s), mode

@@ -109,7 +109,9 @@ class PeerTable:
         old_rows, old_cols = np.nonzero(self.valid)
         old = self.entries
         cand = {
-            f.name: np.concatenate([getattr(old, f.name)[old_rows, old_cols], getattr(msgs, f.name)])
+            f.name: np.concatenate(
+                [getattr(old, f.name)[old_rows, old_cols], getattr(msgs, f.name)]
+            )
             for f in fields(PeerState)
         }
         cand_rows = np.concatenate([old_rows, np.asarray(rows, dtype=np.int64)])

@@ -88,17 +88,25 @@ def run_run(
     quiet: bool,
 ) -> int:
     from deploy.outputs import fly_and_report
-
     from protocol.scenario_file import load_scenario, with_overrides
 
-    scenario = with_overrides(load_scenario(scenario_ref), agents=agents, shape=formation, seed=seed)
+    scenario = with_overrides(
+        load_scenario(scenario_ref), agents=agents, shape=formation, seed=seed
+    )
     out_dir = out if out is not None else Path("out") / scenario.name
     metrics = fly_and_report(scenario, out_dir, backend=backend, plots=plots, quiet=quiet)
     summary = {
         k: metrics[k]
         for k in (
-            "agents", "formation", "frames", "formation_frames", "recovery_frames",
-            "min_separation_m", "min_obstacle_clearance_m", "arrived", "final_formation_error_m",
+            "agents",
+            "formation",
+            "frames",
+            "formation_frames",
+            "recovery_frames",
+            "min_separation_m",
+            "min_obstacle_clearance_m",
+            "arrived",
+            "final_formation_error_m",
         )
     }
     summary["collisions"] = metrics["collisions"]["total"]

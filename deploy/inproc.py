@@ -74,8 +74,12 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
     n = s.agents.count
     brains = Brains(np.arange(n), s.algorithm, s.formation, s.route, s.comms, dt, len(field))
     frames = int(round(s.run.max_duration_s / dt))
-    meta = {"scenario": s.name, "seed": s.seed, "backend": "inproc",
-            "route_end_m": brains.route.end_m.tolist()}
+    meta = {
+        "scenario": s.name,
+        "seed": s.seed,
+        "backend": "inproc",
+        "route_end_m": brains.route.end_m.tolist(),
+    }
     rec = Recorder(dt, meta)
     outbox: TickOutput | None = None
     alive = np.ones(n, dtype=np.bool_)
@@ -122,8 +126,15 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
 
 def _state_dict(brains: Brains, pos: np.ndarray) -> dict[str, np.ndarray]:
     b = PeerState(
-        sender=brains.ids, seq=brains.seq, pos_m=pos, vel_m_s=pos, error_m=pos, centre_m=pos,
-        heading_rad=brains.ids.astype(float), mode=brains.ids.astype(np.int8),
-        structure_ok=brains.ids > 0, formed=brains.ids > 0,
+        sender=brains.ids,
+        seq=brains.seq,
+        pos_m=pos,
+        vel_m_s=pos,
+        error_m=pos,
+        centre_m=pos,
+        heading_rad=brains.ids.astype(float),
+        mode=brains.ids.astype(np.int8),
+        structure_ok=brains.ids > 0,
+        formed=brains.ids > 0,
     )
     return {f: getattr(b, f) for f in b.__dataclass_fields__}

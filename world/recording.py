@@ -101,7 +101,7 @@ class Recorder:
 
     def finish(self) -> Recording:
         dtypes = {"modes": np.int8, "alive": np.bool_}
-        stacked = {
+        stacked: dict[str, np.ndarray] = {
             k: np.stack(v).astype(dtypes.get(k, np.float64)) for k, v in self._rows.items()
         }
         return Recording(dt_s=self._dt_s, meta=self._meta, **stacked)
