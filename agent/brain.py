@@ -198,6 +198,7 @@ class Brains:
             risk_agents=private.risk_agents,
             obstacle_points_m=self.obstacles.point_m,
             risk_obstacles=private.risk_obstacles,
+            sensed_obstacles=self.obstacles.valid,
             escape_preference=self._escape_preference(offsets),
         )
         cmd, mode = control(inp, cfg)

@@ -25,6 +25,7 @@ __all__ = [
     "ControlInput",
     "alignment",
     "avoidance_velocity",
+    "brake",
     "clamp_speed",
     "cohesion",
     "control",
@@ -155,6 +156,32 @@ def escape(
     return np.where((f > _EPS)[:, None], out, 0.0)
 
 
+def brake(
+    vel_m_s: np.ndarray,
+    pos_m: np.ndarray,
+    points_m: np.ndarray,
+    mask: np.ndarray,
+    points_vel_m_s: np.ndarray | None,
+    accel_m_s2: float,
+    margin_m: float,
+) -> np.ndarray:
+    """Braking-distance limit (a documented addition, docs/algorithm.md): (B, 3).
+
+    Toward each masked point (B, K, 3), the closing speed may not exceed sqrt(2 a (d - margin)),
+    the speed from which the vehicle can still stop before `margin_m`; any excess is removed
+    along that direction. `points_vel_m_s` (B, K, 3) makes the limit apply to the relative
+    velocity (moving peers). The potential field alone is blind to the vehicle's inertia: an
+    agent entering the obstacle boundary fast cannot turn in time.
+    """
+    diff = points_m - pos_m[:, None, :]
+    n_hat, d = _unit(diff)
+    rel = vel_m_s[:, None, :] if points_vel_m_s is None else vel_m_s[:, None, :] - points_vel_m_s
+    closing = (rel * n_hat).sum(-1)
+    allowed = np.sqrt(2.0 * accel_m_s2 * np.clip(d - margin_m, 0.0, None))
+    excess = np.where(mask, np.clip(closing - allowed, 0.0, None), 0.0)
+    return vel_m_s - (excess[..., None] * n_hat).sum(axis=1)
+
+
 def avoidance_velocity(
     vel_m_s: np.ndarray,
     f_obstacle: np.ndarray,
@@ -209,6 +236,7 @@ class ControlInput:
     risk_agents: np.ndarray  # (B, K) bool
     obstacle_points_m: np.ndarray  # (B, O, 3)
     risk_obstacles: np.ndarray  # (B, O) bool
+    sensed_obstacles: np.ndarray  # (B, O) bool: every known obstacle point (for braking)
     escape_preference: np.ndarray  # (B, 3) unit vectors
 
 
@@ -242,5 +270,24 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
         f_esc = escape(v_form, f_obs + f_sep, inp.escape_preference, cfg.w_escape)
         v_avoid = avoidance_velocity(inp.vel_m_s, f_obs, f_sep, f_coh, f_ali, f_esc, cfg.w_adjust)
         v_new = np.where(avoid[:, None], v_avoid, v_form)
-    v = smooth(inp.vel_m_s, v_new, cfg.alpha)
-    return clamp_speed(v, cfg.v_min_m_s, cfg.v_max_m_s), mode
+    v = clamp_speed(smooth(inp.vel_m_s, v_new, cfg.alpha), cfg.v_min_m_s, cfg.v_max_m_s)
+    if cfg.brake_accel_m_s2 > 0.0:
+        v = brake(
+            v,
+            inp.pos_m,
+            inp.obstacle_points_m,
+            inp.sensed_obstacles,
+            None,
+            cfg.brake_accel_m_s2,
+            cfg.brake_margin_m,
+        )
+        v = brake(
+            v,
+            inp.pos_m,
+            inp.peer_pos_m,
+            inp.neighbours,
+            inp.peer_vel_m_s,
+            cfg.brake_accel_m_s2,
+            cfg.brake_margin_agent_m,
+        )
+    return v, mode

@@ -70,9 +70,10 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
     pos, vel = spawn(s.agents, rng)
     wind = Wind.from_config(s.wind, np.random.default_rng([s.seed, 1]))
     field = ObstacleField.from_configs(s.obstacles)
+    sensed_field = field.convex_parts()
     limits = VehicleLimits.from_config(s.vehicle)
     n = s.agents.count
-    brains = Brains(np.arange(n), s.algorithm, s.formation, s.route, s.comms, dt, len(field))
+    brains = Brains(np.arange(n), s.algorithm, s.formation, s.route, s.comms, dt, len(sensed_field))
     frames = int(round(s.run.max_duration_s / dt))
     meta = {
         "scenario": s.name,
@@ -87,7 +88,7 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
     arrived = False
     for k in range(frames + 1):
         now = k * dt
-        points, mask = sense(field, pos, s.sensor.range_m)
+        points, mask = sense(sensed_field, pos, s.sensor.range_m)
         if outbox is None:
             rows = np.zeros(0, dtype=np.int64)
             inbox = PeerState(**{f: v[:0] for f, v in _state_dict(brains, pos).items()})

@@ -245,6 +245,9 @@ class AlgorithmConfig:
     formation_tolerance_m: float = 1.0
     consensus_gain: float = 0.2
     w_escape: float = 0.5
+    brake_accel_m_s2: float = 4.0
+    brake_margin_m: float = 1.5
+    brake_margin_agent_m: float = 1.5
     init_wait_s: float = 0.5
 
 

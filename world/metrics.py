@@ -12,7 +12,9 @@ Definitions (frame k is the state after k ticks of `dt_s`; only agents with `ali
   |positions_m - ideal_m| <= formation_tolerance_m (the paper: "within 1 unit").
 - encounter with obstacle j (paper section 5.5): a maximal run of frames in which some alive agent
   has signed distance <= obstacle_radius_m to j's surface; runs with the same obstacle separated
-  by fewer than `MERGE_GAP_FRAMES` frames are merged. Its end frame is the first frame after the
+  by fewer than `MERGE_GAP_FRAMES` frames, or with no complete formation between them, are merged
+  (an agent that leaves the risk zone and comes back before the formation recovered is still in
+  the same encounter). Its end frame is the first frame after the
   run (the last agent has left the risk zone); recovery = first complete frame >= end, minus end.
 """
 
@@ -174,13 +176,19 @@ def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _encounters_from_near(
-    near: np.ndarray, merge_gap_frames: int = MERGE_GAP_FRAMES
+    near: np.ndarray,
+    merge_gap_frames: int = MERGE_GAP_FRAMES,
+    complete: np.ndarray | None = None,
 ) -> list[tuple[int, int, int]]:
     out: list[tuple[int, int, int]] = []
     for j in range(near.shape[1]):
         merged: list[list[int]] = []
         for start, end in _runs(near[:, j]):
-            if merged and start - merged[-1][1] < merge_gap_frames:
+            gap = start - merged[-1][1] if merged else 0
+            unrecovered = (
+                complete is not None and merged and not complete[merged[-1][1] : start].any()
+            )
+            if merged and (gap < merge_gap_frames or unrecovered):
                 merged[-1][1] = end
             else:
                 merged.append([start, end])
@@ -367,7 +375,7 @@ def compute_metrics(
     obs = _obstacle_pass(rec, field, obstacle_radius_m)
 
     recovery: list[dict[str, Any]] = []
-    for j, start, end in _encounters_from_near(obs.near):
+    for j, start, end in _encounters_from_near(obs.near, complete=complete):
         done = int(next_complete[end])
         frames = done - end if done >= 0 else None
         recovery.append(

@@ -334,6 +334,17 @@ class ObstacleField:
             tuple(obstacle_from_config(cfg, f"{path}[{i}]") for i, cfg in enumerate(configs))
         )
 
+    def convex_parts(self) -> ObstacleField:
+        """The same obstacles with every union split into its convex parts.
+
+        The sensor reads this field: a union's single closest point hides its other faces (in
+        the cross's concave corners an agent sliding along one bar cannot see the other).
+        """
+        flat: list[Obstacle] = []
+        for ob in self.obstacles:
+            flat.extend(ob.parts if isinstance(ob, Union) else (ob,))
+        return ObstacleField(tuple(flat))
+
     def __len__(self) -> int:
         return len(self.obstacles)
 
