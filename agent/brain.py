@@ -52,6 +52,7 @@ class Structure:
     centre_m: np.ndarray
     vel_m_s: np.ndarray
     heading_rad: np.ndarray
+    turn_rate_rad_s: np.ndarray
     anchor_m: np.ndarray
     start_s: np.ndarray
     route_s_m: np.ndarray
@@ -64,6 +65,7 @@ class Structure:
             centre_m=np.zeros((rows, 3)),
             vel_m_s=np.zeros((rows, 3)),
             heading_rad=np.zeros(rows),
+            turn_rate_rad_s=np.zeros(rows),
             anchor_m=np.zeros((rows, 3)),
             start_s=np.zeros(rows),
             route_s_m=np.zeros(rows),
@@ -132,6 +134,20 @@ class Brains:
         self.members = members
         self.slot = np.searchsorted(members, self.ids)
         self.count = np.full(self.ids.shape, members.shape[0])
+        # Turning the structure moves the outermost slot at omega * r: keep that within half
+        # the agents' spare speed, so that they can follow a turn without lagging.
+        all_offsets = slot_offsets(
+            self.formation.shape,
+            np.arange(members.shape[0]),
+            np.full(members.shape[0], members.shape[0]),
+            self.formation.spacing_m,
+            self.formation.line_axis,
+        )
+        reach = float(np.linalg.norm(all_offsets, axis=-1).max(initial=0.0))
+        spare = max(self.cfg.v_max_m_s - self.cfg.structure_speed_m_s, 0.5)
+        self.max_turn_rate_rad_s = min(
+            np.deg2rad(self.formation.max_turn_rate_deg_s), 0.5 * spare / max(reach, 1e-6)
+        )
 
     def drop_peers(self, departed: np.ndarray) -> None:
         self.peers = self.peers.drop_senders(departed)
@@ -177,6 +193,11 @@ class Brains:
         ideal = to_world(st.centre_m, st.heading_rad, offsets)
         error = np.where(st.initialised[:, None], ideal - pos_m, 0.0)
 
+        # Eq 15's V_i read as the rigid structure's velocity at the agent's slot.
+        lever = ideal - st.centre_m
+        slot_vel = st.vel_m_s + st.turn_rate_rad_s[:, None] * np.stack(
+            [-lever[:, 1], lever[:, 0], np.zeros_like(lever[:, 0])], -1
+        )
         private = classify(
             pos_m,
             self.peers,
@@ -190,7 +211,7 @@ class Brains:
             pos_m=pos_m,
             vel_m_s=self.vel_state_m_s,
             error_m=error,
-            structure_vel_m_s=st.vel_m_s,
+            structure_vel_m_s=slot_vel,
             dest_error_m=target - pos_m,
             peer_pos_m=self.peers.entries.pos_m,
             peer_vel_m_s=self.peers.entries.vel_m_s,
@@ -274,6 +295,7 @@ class Brains:
         centre = st.centre_m + v_c * dt
         centre = centre + np.where(has, cfg.consensus_gain * (peer_centre - st.centre_m), 0.0)
         heading = self._turn(st, v_dest, known)
+        turn_rate = _wrap(heading - st.heading_rad) / dt
         route_s = np.where(
             st.formed,
             self.route.advance(st.route_s_m, centre, cfg.structure_speed_m_s * dt),
@@ -285,6 +307,7 @@ class Brains:
             centre_m=np.where(on[:, None], centre, st.centre_m),
             vel_m_s=np.where(on[:, None], v_c, 0.0),
             heading_rad=np.where(on, heading, st.heading_rad),
+            turn_rate_rad_s=np.where(on, turn_rate, 0.0),
             route_s_m=route_s,
         )
 
@@ -295,7 +318,7 @@ class Brains:
             desired = np.where(
                 (speed_xy > 0.5) & st.formed, np.arctan2(v_dest[:, 1], v_dest[:, 0]), heading
             )
-            step = np.deg2rad(self.formation.max_turn_rate_deg_s) * self.dt_s
+            step = self.max_turn_rate_rad_s * self.dt_s
             heading = heading + np.clip(_wrap(desired - heading), -step, step)
         # Consensus on heading: circular mean of the peers' estimates.
         h = self.peers.entries.heading_rad

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.scenario import AlgorithmConfig, FormationLaw, ObstacleRepulsion
+from protocol.scenario import AlgorithmConfig, AvoidanceLaw, FormationLaw, ObstacleRepulsion
 from protocol.types import Mode
 
 __all__ = [
@@ -183,6 +183,7 @@ def brake(
 
 
 def avoidance_velocity(
+    law: AvoidanceLaw,
     vel_m_s: np.ndarray,
     f_obstacle: np.ndarray,
     f_separation: np.ndarray,
@@ -191,11 +192,15 @@ def avoidance_velocity(
     f_escape: np.ndarray,
     w_adjust: float,
 ) -> np.ndarray:
-    """Eqs 22-23: F_avoid = f_oc + V_i; V_new = (1 - W_adj) V_i + W_adj (F_avoid + F_sep + F_coh
-    + F_ali), i.e. V_i + W_adj (sum of the forces): the agent keeps its momentum and turns away.
-    The escape term joins the forces."""
+    """Eqs 22-23: V_new = (1 - W_adj) V_i + W_adj (F_avoid + F_sep + F_coh + F_ali).
+
+    `momentum` (as printed): F_avoid = f_oc + V_i, so V_new = V_i + W_adj (sum of the forces):
+    the agent keeps its momentum and turns away. `damped` (paper-notes 9, V_i counted once):
+    F_avoid = f_oc, so the velocity relaxes toward the forces. The escape term joins the forces.
+    """
     forces = f_obstacle + f_separation + f_cohesion + f_alignment + f_escape
-    return (1.0 - w_adjust) * vel_m_s + w_adjust * (vel_m_s + forces)
+    f_avoid_v = vel_m_s if law is AvoidanceLaw.MOMENTUM else 0.0
+    return (1.0 - w_adjust) * vel_m_s + w_adjust * (f_avoid_v + forces)
 
 
 def select_mode(risk_agents: np.ndarray, risk_obstacles: np.ndarray) -> np.ndarray:
@@ -268,7 +273,9 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
         f_coh = cohesion(inp.pos_m, inp.peer_pos_m, inp.neighbours, cfg.w_cohesion)
         f_ali = alignment(inp.vel_m_s, inp.peer_vel_m_s, inp.neighbours, cfg.w_alignment)
         f_esc = escape(v_form, f_obs + f_sep, inp.escape_preference, cfg.w_escape)
-        v_avoid = avoidance_velocity(inp.vel_m_s, f_obs, f_sep, f_coh, f_ali, f_esc, cfg.w_adjust)
+        v_avoid = avoidance_velocity(
+            cfg.avoidance_law, inp.vel_m_s, f_obs, f_sep, f_coh, f_ali, f_esc, cfg.w_adjust
+        )
         v_new = np.where(avoid[:, None], v_avoid, v_form)
     v = clamp_speed(smooth(inp.vel_m_s, v_new, cfg.alpha), cfg.v_min_m_s, cfg.v_max_m_s)
     if cfg.brake_accel_m_s2 > 0.0:

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 __all__ = [
     "AgentsConfig",
     "AlgorithmConfig",
+    "AvoidanceLaw",
     "CommsConfig",
     "FormationConfig",
     "FormationLaw",
@@ -71,6 +72,17 @@ class FormationLaw(enum.StrEnum):
 
     PAPER = "paper"
     STRUCTURE = "structure"
+
+
+class AvoidanceLaw(enum.StrEnum):
+    """Reading of Eqs 22-23 (paper-notes 9).
+
+    `momentum`: F_avoid = f_oc + V_i as printed, so V_new = V_i + W_adjust * (forces).
+    `damped`: V_i counted once, V_new = (1 - W_adjust) V_i + W_adjust * (forces).
+    """
+
+    MOMENTUM = "momentum"
+    DAMPED = "damped"
 
 
 class ObstacleRepulsion(enum.StrEnum):
@@ -230,7 +242,7 @@ class AlgorithmConfig:
     w_alignment: float = 0.01
     w_adjust: float = 0.5
     alpha: float = 0.25
-    w_from: float = 1.2
+    w_from: float = 2.0
     w_vector: float = 0.0
     w_destination: float = 0.5
     w_restore: float = 0.5
@@ -239,12 +251,13 @@ class AlgorithmConfig:
     structure_speed_m_s: float = 5.0
     formation_law: FormationLaw = FormationLaw.STRUCTURE
     obstacle_repulsion: ObstacleRepulsion = ObstacleRepulsion.SUM
+    avoidance_law: AvoidanceLaw = AvoidanceLaw.DAMPED
     initial_formation: InitialFormation = InitialFormation.VIRTUAL_TARGET
     virtual_target_radius_m: float = 5.0
     virtual_target_rate_rad_s: float = 0.3
     formation_tolerance_m: float = 1.0
     consensus_gain: float = 0.2
-    w_escape: float = 0.5
+    w_escape: float = 1.0
     brake_accel_m_s2: float = 4.0
     brake_margin_m: float = 1.5
     brake_margin_agent_m: float = 1.5

@@ -254,7 +254,7 @@ def _centre_spread(rec: Recording, from_frame: int) -> float | None:
     return float(np.where(alive, dist, -np.inf)[has].max())
 
 
-def _jitter(rec: Recording, formation_frames: int | None) -> dict[str, Any]:
+def _jitter(rec: Recording, formation_frames: int | None, complete: np.ndarray) -> dict[str, Any]:
     """Oscillation in formation flight; see `compute_metrics` for the definition."""
     empty: dict[str, Any] = {
         "formation_accel_rms_m_s2": None,
@@ -276,6 +276,10 @@ def _jitter(rec: Recording, formation_frames: int | None) -> dict[str, Any]:
     )
     if not valid.any():
         return empty
+    overshoot = float(np.where(alive[k[valid]], rec.formation_error_m[k[valid]], -np.inf).max())
+    valid &= complete[1:] & complete[:-1]
+    if not valid.any():
+        return {**empty, "formation_error_overshoot_m": overshoot}
     frames = k[valid]
     mask = alive[frames]  # (V, N): same alive set at k and k - 1
     accel = (rec.velocities_m_s[frames] - rec.velocities_m_s[frames - 1]) / rec.dt_s
@@ -283,7 +287,6 @@ def _jitter(rec: Recording, formation_frames: int | None) -> dict[str, Any]:
     mean_accel = np.where(mask[:, :, None], accel, 0.0).sum(axis=1) / count[:, None]
     rel_sq = np.sum((accel - mean_accel[:, None, :]) ** 2, axis=-1)
     rms = math.sqrt(float(rel_sq[mask].sum()) / float(mask.sum()))
-    overshoot = float(np.where(mask, rec.formation_error_m[frames], -np.inf).max())
     return {
         "formation_accel_rms_m_s2": rms,
         "formation_error_overshoot_m": overshoot,
@@ -352,19 +355,20 @@ def compute_metrics(
     Keys: `agents`, `frames` (ticks, F - 1), `dt_s`, `duration_s`; `formation_frames` /
     `formation_s` (first complete frame); `formation_complete_final`; `recovery_frames` (one
     entry per encounter: obstacle, start_frame, end_frame, recovery_frames, recovery_s);
-    `min_separation_m`; `min_obstacle_clearance_m` (None without obstacles); `collisions`
+    `min_separation_m`; `min_separation_formed_m` (from formation_frames on); `min_obstacle_clearance_m` (None without obstacles); `collisions`
     (distinct agent pairs closer than collision_distance_m and distinct agent-obstacle pairs with
     signed distance < 0, with the first examples as [i, j, frame, distance] and
     [agent, obstacle, frame, signed distance]); `arrived`; `final_formation_error_m`;
     `centre_spread_m`; `jitter`; `mode_changes`; `avoidance_frames`; `alive_final`.
 
     `jitter` is measured on the transitions k - 1 -> k with k - 1 >= formation_frames, the same
-    alive set at k - 1 and k, and every alive agent in Mode.FORMATION at both. Each agent's
-    acceleration a_i = (v_i[k] - v_i[k-1]) / dt, minus the structure's acceleration (the finite
-    difference of the mean velocity, i.e. the mean of a_i); `formation_accel_rms_m_s2` is the RMS
-    of its norm over all those agent-transitions (0 for a rigid formation, however it
-    accelerates), `formation_error_overshoot_m` the max formation error at those frames k, and
-    `frames` their number. Both values are None when there is no such frame.
+    alive set at k - 1 and k, and every alive agent in Mode.FORMATION at both;
+    `formation_error_overshoot_m` is the max formation error at those frames k. The RMS is taken
+    over the subset where the formation is also complete at k - 1 and k (steady formation
+    flight, not convergence): each agent's acceleration a_i = (v_i[k] - v_i[k-1]) / dt, minus
+    the structure's acceleration (the mean of a_i); `formation_accel_rms_m_s2` is the RMS of its
+    norm over those agent-transitions (0 for a rigid formation, however it accelerates), and
+    `frames` their number. Values are None when there is no such frame.
     """
     F = rec.alive.shape[0]
     complete = formation_complete_series(rec, formation_tolerance_m)
@@ -401,12 +405,15 @@ def compute_metrics(
         "formation_complete_final": complete_final,
         "recovery_frames": recovery,
         "min_separation_m": _nanmin(sep.series_m),
+        "min_separation_formed_m": (
+            None if formation_frames is None else _nanmin(sep.series_m[formation_frames:])
+        ),
         "min_obstacle_clearance_m": None if len(field) == 0 else _nanmin(obs.clearance_m),
         "collisions": _collisions(sep, obs),
         "arrived": _arrived(rec, destination_m, arrive_radius_m, complete_final),
         "final_formation_error_m": _num(err[-1, 0]),
         "centre_spread_m": _centre_spread(rec, formation_frames or 0),
-        "jitter": _jitter(rec, formation_frames),
+        "jitter": _jitter(rec, formation_frames, complete),
         "mode_changes": mode_changes,
         "avoidance_frames": avoidance_frames,
         "alive_final": int(rec.alive[F - 1].sum()),
