@@ -86,6 +86,8 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
     alive = np.ones(n, dtype=np.bool_)
     w = wind.velocity_m_s(0.0, pos)
     arrived = False
+    encountered = False
+    tol = s.algorithm.formation_tolerance_m
     for k in range(frames + 1):
         now = k * dt
         points, mask = sense(sensed_field, pos, s.sensor.range_m)
@@ -112,11 +114,17 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
         )
         if progress is not None:
             progress(k, frames)
-        if s.run.stop_on_arrival and _arrived(
-            brains, out, pos, s.algorithm.formation_tolerance_m, s.route.arrive_radius_m
-        ):
+        if s.run.stop_on_arrival and _arrived(brains, out, pos, tol, s.route.arrive_radius_m):
             arrived = True
             break
+        complete = bool(np.linalg.norm(out.ideal_m - pos, axis=-1).max() <= tol)
+        if s.run.stop_on_formation and complete:
+            break
+        if s.run.stop_after_recovery and len(field):
+            near = bool(field.min_clearance(pos).min() <= s.algorithm.obstacle_radius_m)
+            if encountered and not near and complete:
+                break
+            encountered |= near
         if k == frames:
             break
         w = wind.velocity_m_s(now, pos)

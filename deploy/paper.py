@@ -1,11 +1,354 @@
-"""Reproductions of the paper's experiments (section 5)."""
+"""`skyflock paper EXPERIMENT`: the paper's experiments (section 5), run on the in-process backend.
+
+Each experiment writes `OUT/EXPERIMENT.json` (settings, one row per run, the summary table) and
+PNG plots in the style of the paper's figures, and prints its table beside the paper's stated
+results (paper-notes.md). Runs are spread over the machine's cores, one process per run.
+
+| experiment    | paper          | what is varied                                                |
+|---------------|----------------|---------------------------------------------------------------|
+| formation     | Fig 7          | N = 3..18 x line, circle, triangle x seeds; frames to form    |
+| figure-eight  | Figs 9-11      | the three shapes along two circles of radius 65 m             |
+| obstacles     | Figs 13-15     | the three shapes through the cross, and through several       |
+| recovery      | Figs 17-19     | N = 3..18 x shapes x seeds; frames to re-form after the cross  |
+| wind          | Fig 20         | line formation, no wind and the paper's two Perlin winds      |
+"""
 
 from __future__ import annotations
 
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
-EXPERIMENTS = ("formation", "figure-eight", "obstacles", "recovery", "wind")
+import numpy as np
+
+from deploy.outputs import fly, scenario_metrics
+from deploy.progress import progress_bar
+from protocol.scenario import Scenario, Shape, WindConfig
+from protocol.scenario_file import load_scenario, with_overrides
+
+__all__ = ["EXPERIMENTS", "PAPER_RESULTS", "run_experiments", "trimmed_mean"]
+
+SHAPES = (Shape.LINE, Shape.CIRCLE, Shape.TRIANGLE)
+COUNTS = tuple(range(3, 19))
+
+PAPER_RESULTS: dict[str, str] = {
+    "formation": "line fastest, then circle, triangle far slower; mostly below 1000 frames; "
+    "triangle fast only for complete layers (N = 3, 9, 18)",
+    "figure-eight": "minimum inter-agent distance 6.2, all three shapes, no jitter",
+    "obstacles": "minimum agent-obstacle distance greater than 0",
+    "recovery": "line and triangle always under 65 frames, mostly 20-40; circle grows with N; "
+    "10-agent line gap near 0 after about 150 frames",
+    "wind": "largest deviation in the second segment, nearly gone by the fourth",
+}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One run: a scenario, and what to keep of it besides the metrics."""
+
+    key: dict[str, Any]
+    scenario: Scenario
+    series: bool = False
+
+
+def trimmed_mean(values: Sequence[float]) -> float | None:
+    """The paper's statistic: drop the highest and the lowest value, average the rest."""
+    v = sorted(values)
+    if len(v) >= 3:
+        v = v[1:-1]
+    return float(np.mean(v)) if v else None
+
+
+def _run_job(job: Job) -> dict[str, Any]:
+    run = fly(job.scenario)
+    m = scenario_metrics(run)
+    row: dict[str, Any] = {**job.key, "metrics": m}
+    if job.series:
+        rec = run.recording
+        from world.metrics import clearance_series, separation_series
+
+        gap = rec.ideal_m - rec.positions_m
+        row["series"] = {
+            "dt_s": rec.dt_s,
+            "min_separation_m": separation_series(rec).tolist(),
+            "clearance_m": clearance_series(rec, run.field).tolist() if len(run.field) else [],
+            "gap_abs_mean_m": np.abs(gap).mean(axis=1).tolist(),
+            "gap_norm_mean_m": np.linalg.norm(gap, axis=-1).mean(axis=1).tolist(),
+            "mean_pos_m": rec.positions_m.mean(axis=1).tolist(),
+            "positions_m": rec.positions_m[::10].tolist(),
+            "modes": rec.modes[::10].tolist(),
+        }
+    return row
+
+
+def _run_all(jobs: list[Job], label: str, quiet: bool) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    workers = max(1, min(len(jobs), os.cpu_count() or 1))
+    with progress_bar(len(jobs), label, quiet) as bar:
+        if workers == 1:
+            for i, job in enumerate(jobs):
+                rows.append(_run_job(job))
+                bar(i, len(jobs))
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for i, row in enumerate(pool.map(_run_job, jobs)):
+                    rows.append(row)
+                    bar(i, len(jobs))
+    return rows
+
+
+def _stop(s: Scenario, **flags: bool) -> Scenario:
+    return replace(s, run=replace(s.run, stop_on_arrival=False, **flags))
+
+
+# Experiments ------------------------------------------------------------------------------
+def formation_jobs(seeds: int) -> list[Job]:
+    base = _stop(load_scenario("formation"), stop_on_formation=True)
+    return [
+        Job(
+            {"shape": str(shape), "agents": n, "seed": seed},
+            with_overrides(base, agents=n, shape=str(shape), seed=seed),
+        )
+        for shape in SHAPES
+        for n in COUNTS
+        for seed in range(seeds)
+    ]
+
+
+def formation_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    table: dict[str, Any] = {}
+    for shape in SHAPES:
+        per_n = {}
+        for n in COUNTS:
+            frames = [
+                r["metrics"]["formation_frames"]
+                for r in rows
+                if r["shape"] == shape and r["agents"] == n
+            ]
+            ok = [f for f in frames if f is not None]
+            per_n[n] = {
+                "runs": len(frames),
+                "success": len(ok) / max(len(frames), 1),
+                "median_frames": float(np.median(ok)) if ok else None,
+                "max_frames": max(ok) if ok else None,
+            }
+        all_ok = [v["median_frames"] for v in per_n.values() if v["median_frames"] is not None]
+        table[str(shape)] = {
+            "per_agents": per_n,
+            "success": float(np.mean([v["success"] for v in per_n.values()])),
+            "median_of_medians_frames": float(np.median(all_ok)) if all_ok else None,
+        }
+    return table
+
+
+def figure_eight_jobs(seeds: int) -> list[Job]:
+    base = load_scenario("figure-eight")
+    return [
+        Job(
+            {"shape": str(shape), "seed": seed},
+            with_overrides(base, shape=str(shape), seed=seed),
+            series=seed == 0,
+        )
+        for shape in SHAPES
+        for seed in range(seeds)
+    ]
+
+
+def figure_eight_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    out = {}
+    for shape in SHAPES:
+        rs = [r["metrics"] for r in rows if r["shape"] == shape]
+        out[str(shape)] = {
+            "runs": len(rs),
+            "min_separation_formed_m": min(
+                (
+                    m["min_separation_formed_m"]
+                    for m in rs
+                    if m["min_separation_formed_m"] is not None
+                ),
+                default=None,
+            ),
+            "collisions": sum(m["collisions"]["total"] for m in rs),
+            "max_error_in_formation_m": max(
+                (m["jitter"]["formation_error_overshoot_m"] or 0.0) for m in rs
+            ),
+            "jitter_rms_m_s2": float(
+                np.mean([m["jitter"]["formation_accel_rms_m_s2"] or 0.0 for m in rs])
+            ),
+            "completed": sum(bool(m["arrived"]) for m in rs),
+        }
+    return out
+
+
+def obstacles_jobs(seeds: int) -> list[Job]:
+    jobs = []
+    for name in ("cross", "obstacles"):
+        base = load_scenario(name)
+        for shape in SHAPES:
+            for seed in range(seeds):
+                jobs.append(
+                    Job(
+                        {"scenario": name, "shape": str(shape), "seed": seed},
+                        with_overrides(base, shape=str(shape), seed=seed),
+                        series=seed == 0,
+                    )
+                )
+    return jobs
+
+
+def obstacles_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name in ("cross", "obstacles"):
+        for shape in SHAPES:
+            rs = [r["metrics"] for r in rows if r["scenario"] == name and r["shape"] == shape]
+            out[f"{name}/{shape}"] = {
+                "runs": len(rs),
+                "min_obstacle_clearance_m": min(m["min_obstacle_clearance_m"] for m in rs),
+                "min_separation_m": min(m["min_separation_m"] for m in rs),
+                "collisions": sum(m["collisions"]["total"] for m in rs),
+                "arrived": sum(bool(m["arrived"]) for m in rs),
+            }
+    return out
+
+
+def recovery_jobs(seeds: int) -> list[Job]:
+    base = _stop(load_scenario("recovery"), stop_after_recovery=True)
+    jobs = [
+        Job(
+            {"shape": str(shape), "agents": n, "seed": seed},
+            with_overrides(base, agents=n, shape=str(shape), seed=seed),
+        )
+        for shape in SHAPES
+        for n in COUNTS
+        for seed in range(seeds)
+    ]
+    gap = replace(load_scenario("recovery"), seed=0)
+    gap = replace(gap, run=replace(gap.run, stop_on_arrival=False, max_duration_s=60.0))
+    jobs.append(Job({"shape": "line", "agents": 10, "seed": 0, "gap": True}, gap, series=True))
+    return jobs
+
+
+def recovery_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for shape in SHAPES:
+        per_n = {}
+        for n in COUNTS:
+            vals, missing = [], 0
+            for r in rows:
+                if r["shape"] != shape or r["agents"] != n or r.get("gap"):
+                    continue
+                enc = r["metrics"]["recovery_frames"]
+                f = enc[-1]["recovery_frames"] if enc else None
+                if f is None:
+                    missing += 1
+                else:
+                    vals.append(f)
+            per_n[n] = {
+                "trimmed_mean_frames": trimmed_mean(vals),
+                "max_frames": max(vals, default=None),
+                "not_recovered": missing,
+                "runs": len(vals),
+            }
+        means = [
+            v["trimmed_mean_frames"] for v in per_n.values() if v["trimmed_mean_frames"] is not None
+        ]
+        out[str(shape)] = {
+            "per_agents": per_n,
+            "max_trimmed_mean_frames": max(means, default=None),
+            "under_65": sum(m < 65 for m in means),
+            "configs": len(means),
+        }
+    return out
+
+
+def wind_jobs(seeds: int) -> list[Job]:
+    base = load_scenario("wind")
+    winds = {
+        "none": replace(base.wind, enabled=False),
+        "curve1": WindConfig(
+            enabled=True, axis=base.wind.axis, intensity_m_s=1.0, turbulence=0.3, frequency_hz=0.7
+        ),
+        "curve2": WindConfig(
+            enabled=True, axis=base.wind.axis, intensity_m_s=2.0, turbulence=0.5, frequency_hz=1.0
+        ),
+    }
+    return [
+        Job({"wind": k, "seed": 0}, replace(base, wind=w), series=True) for k, w in winds.items()
+    ]
+
+
+def wind_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    base = next(r for r in rows if r["wind"] == "none")["series"]
+    ref = np.asarray(base["mean_pos_m"])
+    for r in rows:
+        pos = np.asarray(r["series"]["mean_pos_m"])
+        gap = np.asarray(r["series"]["gap_norm_mean_m"])
+        n = min(len(pos), len(ref))
+        dev = np.linalg.norm(pos[:n, :2] - ref[:n, :2], axis=1)
+        segments = np.array_split(np.arange(n), 4)
+        out[r["wind"]] = {
+            "max_deviation_from_no_wind_m_per_segment": [float(dev[s].max()) for s in segments],
+            "mean_formation_gap_m_per_segment": [float(gap[s].mean()) for s in segments],
+            "collisions": r["metrics"]["collisions"]["total"],
+            "arrived": r["metrics"]["arrived"],
+        }
+    return out
+
+
+@dataclass(frozen=True)
+class Experiment:
+    jobs: Callable[[int], list[Job]]
+    table: Callable[[list[dict[str, Any]]], dict[str, Any]]
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    "formation": Experiment(formation_jobs, formation_table),
+    "figure-eight": Experiment(figure_eight_jobs, figure_eight_table),
+    "obstacles": Experiment(obstacles_jobs, obstacles_table),
+    "recovery": Experiment(recovery_jobs, recovery_table),
+    "wind": Experiment(wind_jobs, wind_table),
+}
+
+
+def _print_table(name: str, table: dict[str, Any]) -> None:
+    print(f"\n== {name}")
+    print(f"paper: {PAPER_RESULTS[name]}")
+    for key, value in table.items():
+        shown = {k: v for k, v in value.items() if k != "per_agents"}
+        print(f"  {key}: {json.dumps(shown)}")
+        if "per_agents" in value:
+            cells = []
+            for n, v in value["per_agents"].items():
+                x = v.get("median_frames", v.get("trimmed_mean_frames"))
+                cells.append(f"{n}:{'-' if x is None else round(x)}")
+            print("    N:frames " + " ".join(cells))
 
 
 def run_experiments(name: str, out: Path, *, seeds: int | None, quiet: bool) -> None:
-    raise NotImplementedError(name)
+    """Run one experiment or `all`; write OUT/NAME.json and plots; print the tables."""
+    from deploy.paper_plots import PLOTTERS
+
+    names = list(EXPERIMENTS) if name == "all" else [name]
+    out.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        exp = EXPERIMENTS[n]
+        jobs = exp.jobs(10 if seeds is None else seeds)
+        rows = _run_all(jobs, f"paper {n}", quiet)
+        table = exp.table(rows)
+        doc = {
+            "experiment": n,
+            "paper": PAPER_RESULTS[n],
+            "table": table,
+            "settings": rows[0]["metrics"]["settings"] if rows else {},
+            "runs": [{k: v for k, v in r.items() if k != "series"} for r in rows],
+        }
+        (out / f"{n}.json").write_text(json.dumps(doc, indent=1))
+        PLOTTERS[n](rows, table, out)
+        _print_table(n, table)
+    print(f"\nwrote {out}/", file=sys.stderr)

@@ -266,11 +266,18 @@ class AlgorithmConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Rates and length: one frame is one control tick of `1 / control_rate_hz` seconds."""
+    """Rates and length: one frame is one control tick of `1 / control_rate_hz` seconds.
+
+    A run ends at `max_duration_s`, or earlier: on arrival (`stop_on_arrival`), when the formation
+    is first complete (`stop_on_formation`), or when it is complete again after every agent has
+    left the obstacles' boundaries (`stop_after_recovery`; the experiments use these).
+    """
 
     control_rate_hz: float = 50.0
     max_duration_s: float = 120.0
     stop_on_arrival: bool = True
+    stop_on_formation: bool = False
+    stop_after_recovery: bool = False
 
 
 @dataclass(frozen=True)

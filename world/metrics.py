@@ -355,7 +355,8 @@ def compute_metrics(
     Keys: `agents`, `frames` (ticks, F - 1), `dt_s`, `duration_s`; `formation_frames` /
     `formation_s` (first complete frame); `formation_complete_final`; `recovery_frames` (one
     entry per encounter: obstacle, start_frame, end_frame, recovery_frames, recovery_s);
-    `min_separation_m`; `min_separation_formed_m` (from formation_frames on); `min_obstacle_clearance_m` (None without obstacles); `collisions`
+    `min_separation_m`; `min_separation_formed_m` (from formation_frames on);
+    `min_obstacle_clearance_m` (None without obstacles); `collisions`
     (distinct agent pairs closer than collision_distance_m and distinct agent-obstacle pairs with
     signed distance < 0, with the first examples as [i, j, frame, distance] and
     [agent, obstacle, frame, signed distance]); `arrived`; `final_formation_error_m`;

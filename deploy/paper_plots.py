@@ -1,0 +1,214 @@
+"""Plots of `skyflock paper`, in the style of the paper's figures (one function per figure)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["PLOTTERS"]
+
+Rows = list[dict[str, Any]]
+COLOURS = {"line": "tab:blue", "circle": "tab:orange", "triangle": "tab:green"}
+
+
+def _save(fig: Any, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _time(series: dict[str, Any], key: str) -> tuple[np.ndarray, np.ndarray]:
+    y = np.asarray(series[key], dtype=float)
+    return np.arange(y.shape[0]) * series["dt_s"], y
+
+
+def plot_formation(rows: Rows, table: dict[str, Any], out: Path) -> None:
+    """Fig 7: frames to form vs number of agents, per shape (median, min-max band)."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for shape, t in table.items():
+        ns = sorted(int(n) for n in t["per_agents"])
+        med = [t["per_agents"][n]["median_frames"] for n in ns]
+        lo, hi = [], []
+        for n in ns:
+            f = [
+                r["metrics"]["formation_frames"]
+                for r in rows
+                if r["shape"] == shape
+                and r["agents"] == n
+                and r["metrics"]["formation_frames"] is not None
+            ]
+            lo.append(min(f) if f else np.nan)
+            hi.append(max(f) if f else np.nan)
+        med_f = [np.nan if m is None else m for m in med]
+        ax.plot(ns, med_f, "o-", color=COLOURS[shape], label=f"{shape} (median)")
+        ax.fill_between(ns, lo, hi, color=COLOURS[shape], alpha=0.15)
+    ax.axhline(1000, ls="--", c="grey", lw=1, label="paper's bound (1000 frames)")
+    ax.set_xlabel("number of agents N")
+    ax.set_ylabel("frames to form (1 frame = 1/50 s)")
+    ax.set_title("Formation generation (paper Fig 7)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    _save(fig, out / "formation_fig7.png")
+
+
+def _series_rows(rows: Rows, **match: Any) -> Rows:
+    return [r for r in rows if "series" in r and all(r.get(k) == v for k, v in match.items())]
+
+
+def _trajectory_panels(
+    rows: Rows,
+    out: Path,
+    name: str,
+    title: str,
+    axes: tuple[int, int],
+    labels: tuple[str, str],
+    every: int = 6,
+) -> None:
+    fig, axs = plt.subplots(1, len(rows), figsize=(5 * len(rows), 4.5), squeeze=False)
+    for ax, r in zip(axs[0], rows, strict=True):
+        pos = np.asarray(r["series"]["positions_m"])  # every 10th frame
+        for i in range(pos.shape[1]):
+            ax.plot(pos[:, i, axes[0]], pos[:, i, axes[1]], lw=0.6)
+        for k in range(0, pos.shape[0], every):  # every 60 frames, as in the paper
+            ax.plot(pos[k, :, axes[0]], pos[k, :, axes[1]], ".", c="k", ms=2)
+        ax.set_title(r.get("shape", ""))
+        ax.set_xlabel(labels[0])
+        ax.set_ylabel(labels[1])
+        ax.set_aspect("equal", adjustable="datalim")
+    fig.suptitle(title)
+    _save(fig, out / name)
+
+
+def plot_figure_eight(rows: Rows, table: dict[str, Any], out: Path) -> None:
+    srows = _series_rows(rows)
+    _trajectory_panels(
+        srows,
+        out,
+        "figure_eight_fig9.png",
+        "Figure-eight, snapshots every 60 frames (paper Figs 9-10)",
+        (0, 1),
+        ("x east (m)", "y north (m)"),
+    )
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for r in srows:
+        t, y = _time(r["series"], "min_separation_m")
+        ax.plot(t, y, color=COLOURS[r["shape"]], label=r["shape"])
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("shortest inter-agent distance (m)")
+    ax.set_title("Figure-eight: shortest distance between agents (paper Fig 11)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    _save(fig, out / "figure_eight_fig11.png")
+
+
+def plot_obstacles(rows: Rows, table: dict[str, Any], out: Path) -> None:
+    for name, fig_no in (("cross", "13"), ("obstacles", "14")):
+        srows = _series_rows(rows, scenario=name)
+        _trajectory_panels(
+            srows,
+            out,
+            f"obstacles_{name}_side_fig{fig_no}.png",
+            f"{name}: side view (paper Fig {fig_no})",
+            (0, 2),
+            ("x east (m)", "z up (m)"),
+            every=10**9,
+        )
+        _trajectory_panels(
+            srows,
+            out,
+            f"obstacles_{name}_top_fig{fig_no}.png",
+            f"{name}: top view (paper Fig {fig_no})",
+            (0, 1),
+            ("x east (m)", "y north (m)"),
+            every=10**9,
+        )
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for r in _series_rows(rows, scenario="obstacles"):
+        t, y = _time(r["series"], "clearance_m")
+        ax.plot(t, y, color=COLOURS[r["shape"]], label=r["shape"])
+    ax.axhline(0, c="r", lw=1, ls="--", label="contact")
+    ax.set_ylim(bottom=min(-0.5, ax.get_ylim()[0]), top=20)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("shortest agent-obstacle distance (m)")
+    ax.set_title("Several obstacles: shortest agent-obstacle distance (paper Fig 15)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    _save(fig, out / "obstacles_fig15.png")
+
+
+def plot_recovery(rows: Rows, table: dict[str, Any], out: Path) -> None:
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for shape, t in table.items():
+        ns = sorted(int(n) for n in t["per_agents"])
+        y = [t["per_agents"][n]["trimmed_mean_frames"] for n in ns]
+        ax.plot(
+            ns, [np.nan if v is None else v for v in y], "o-", color=COLOURS[shape], label=shape
+        )
+    ax.axhline(65, ls="--", c="grey", lw=1, label="paper's bound (65 frames)")
+    ax.set_xlabel("number of agents N")
+    ax.set_ylabel("recovery frames (trimmed mean of 8 of 10)")
+    ax.set_title("Formation recovery after the cross (paper Fig 17)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    _save(fig, out / "recovery_fig17.png")
+    gap_rows = [r for r in rows if r.get("gap")]
+    if not gap_rows:
+        return
+    s = gap_rows[0]["series"]
+    t, per_axis = _time(s, "gap_abs_mean_m")
+    _, overall = _time(s, "gap_norm_mean_m")
+    fig, axs = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for k, lab in enumerate("xyz"):
+        axs[0].plot(t, per_axis[:, k], label=f"{lab} axis")
+    axs[0].set_ylabel("mean |gap| (m)")
+    axs[0].set_title("10-agent line: recovery gap per axis (paper Fig 18)")
+    axs[0].legend()
+    axs[1].plot(t, overall, c="k")
+    axs[1].set_ylabel("mean |gap| (m)")
+    axs[1].set_xlabel("time (s)")
+    axs[1].set_title("overall recovery gap (paper Fig 19)")
+    for ax in axs:
+        ax.grid(alpha=0.3)
+    _save(fig, out / "recovery_fig18_19.png")
+
+
+def plot_wind(rows: Rows, table: dict[str, Any], out: Path) -> None:
+    fig, axs = plt.subplots(2, 1, figsize=(9, 6))
+    ref = None
+    for r in rows:
+        pos = np.asarray(r["series"]["mean_pos_m"])
+        if r["wind"] == "none":
+            ref = pos
+        axs[0].plot(pos[:, 0], pos[:, 1], label=r["wind"])
+    for r in rows:
+        pos = np.asarray(r["series"]["mean_pos_m"])
+        if ref is not None:
+            n = min(len(pos), len(ref))
+            t = np.arange(n) * r["series"]["dt_s"]
+            axs[1].plot(t, pos[:n, 1] - ref[:n, 1], label=r["wind"])
+    axs[0].set_xlabel("x east (m)")
+    axs[0].set_ylabel("y north (m)")
+    axs[0].set_title("Line formation in crosswind: mean trajectory (paper Fig 20, top)")
+    axs[1].set_xlabel("time (s)")
+    axs[1].set_ylabel("deviation from no wind (m)")
+    axs[1].set_title("deviation along the wind axis (paper Fig 20, bottom)")
+    for ax in axs:
+        ax.legend()
+        ax.grid(alpha=0.3)
+    _save(fig, out / "wind_fig20.png")
+
+
+PLOTTERS: dict[str, Callable[[Rows, dict[str, Any], Path], None]] = {
+    "formation": plot_formation,
+    "figure-eight": plot_figure_eight,
+    "obstacles": plot_obstacles,
+    "recovery": plot_recovery,
+    "wind": plot_wind,
+}
