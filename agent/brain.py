@@ -221,6 +221,8 @@ class Brains:
             risk_obstacles=private.risk_obstacles,
             sensed_obstacles=self.obstacles.valid,
             escape_preference=self._escape_preference(offsets),
+            ids=self.ids,
+            peer_ids=self.peers.entries.sender,
         )
         cmd, mode = control(inp, cfg)
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
@@ -247,7 +249,8 @@ class Brains:
     # Virtual structure ----------------------------------------------------------------------
     def _initialise(self, now_s: float, pos_m: np.ndarray) -> None:
         st = self.structure
-        waited = now_s - (self.first_tick_s or now_s) >= self.cfg.init_wait_s
+        first = now_s if self.first_tick_s is None else self.first_tick_s
+        waited = now_s - first >= self.cfg.init_wait_s
         ready = ~st.initialised & ((self.peers.count() + 1 >= self.count) | waited)
         if not ready.any():
             return

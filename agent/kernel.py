@@ -38,6 +38,7 @@ __all__ = [
 ]
 
 _EPS = 1e-9
+_BRAKE_PASSES = 12
 
 
 def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -46,10 +47,19 @@ def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v / np.maximum(n, _EPS)[..., None], n
 
 
-def _fallback_direction(k: int) -> np.ndarray:
-    """(k, 3) distinct horizontal unit vectors, to part coincident points without NaN."""
-    a = np.arange(k) * 2.399963229728653  # golden angle
-    return np.stack([np.cos(a), np.sin(a), np.zeros(k)], -1)
+def _fallback_direction(ids: np.ndarray | None, peer_ids: np.ndarray | None, k: int) -> np.ndarray:
+    """(B or 1, k, 3) horizontal unit vectors standing in for unit(P_j - P_i) when the two
+    points coincide. With ids the direction depends on the pair and flips with its order, so
+    both agents of a coincident pair are pushed apart; without them, on the column alone."""
+    if ids is None or peer_ids is None:
+        a = np.arange(k)[None, :] * 2.399963229728653  # golden angle
+        sign = np.ones_like(a)
+    else:
+        lo = np.minimum(ids[:, None], peer_ids)
+        hi = np.maximum(ids[:, None], peer_ids)
+        a = (lo * 7919 + hi).astype(np.float64) * 2.399963229728653
+        sign = np.where(ids[:, None] < peer_ids, 1.0, -1.0)
+    return sign[..., None] * np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], -1)
 
 
 def formation_velocity(
@@ -100,18 +110,25 @@ def obstacle_repulsion(
 
 
 def separation(
-    pos_m: np.ndarray, peer_pos_m: np.ndarray, mask: np.ndarray, radius_m: float, weight: float
+    pos_m: np.ndarray,
+    peer_pos_m: np.ndarray,
+    mask: np.ndarray,
+    radius_m: float,
+    weight: float,
+    ids: np.ndarray | None = None,
+    peer_ids: np.ndarray | None = None,
 ) -> np.ndarray:
     """Boids separation from collision-risk agents, as a negative potential field: (B, 3).
 
     F = sum_j W_sep (r - |P_j - P|) unit(P_j - P) over agents inside the exclusion radius r.
-    Coincident agents are parted along distinct fallback directions, never NaN.
+    Coincident agents are parted along fallback directions, never NaN; given the agents' `ids`
+    (B,) and `peer_ids` (B, K), the two agents of a coincident pair get opposite pushes.
     """
     diff = peer_pos_m - pos_m[:, None, :]
     u, d = _unit(diff)
     coincident = d < 1e-6
     if coincident.any():
-        fb = _fallback_direction(diff.shape[1])[None, :, :]
+        fb = _fallback_direction(ids, peer_ids, diff.shape[1])
         u = np.where(coincident[..., None], fb, u)
     gain = weight * np.clip(radius_m - d, 0.0, None) * mask
     return (gain[..., None] * u).sum(axis=1)
@@ -175,11 +192,28 @@ def brake(
     """
     diff = points_m - pos_m[:, None, :]
     n_hat, d = _unit(diff)
-    rel = vel_m_s[:, None, :] if points_vel_m_s is None else vel_m_s[:, None, :] - points_vel_m_s
-    closing = (rel * n_hat).sum(-1)
     allowed = np.sqrt(2.0 * accel_m_s2 * np.clip(d - margin_m, 0.0, None))
-    excess = np.where(mask, np.clip(closing - allowed, 0.0, None), 0.0)
-    return vel_m_s - (excess[..., None] * n_hat).sum(axis=1)
+    other = 0.0 if points_vel_m_s is None else (points_vel_m_s * n_hat).sum(-1)
+    v = vel_m_s
+    if points_m.shape[1] == 0:
+        return v
+    rows = np.arange(v.shape[0])
+    # Alternating projections onto the half-spaces {v : v.n_k - other_k <= allowed_k}: each
+    # pass removes the largest remaining excess of every row; a few passes settle them all.
+    for _ in range(_BRAKE_PASSES):
+        excess = np.where(mask, (v[:, None, :] * n_hat).sum(-1) - other - allowed, 0.0)
+        worst = np.argmax(excess, axis=1)
+        amount = np.clip(excess[rows, worst], 0.0, None)
+        if not (amount > 1e-12).any():
+            break
+        v = v - amount[:, None] * n_hat[rows, worst]
+    # Projections converge slowly between nearly opposed faces: scale what is still too fast.
+    closing = (v[:, None, :] * n_hat).sum(-1)
+    over = mask & (closing - other - allowed > 1e-12) & (closing > 0)
+    if over.any():
+        ratio = np.where(over, (allowed + other) / np.maximum(closing, _EPS), 1.0)
+        v = v * np.clip(ratio.min(axis=1), 0.0, 1.0)[:, None]
+    return v
 
 
 def avoidance_velocity(
@@ -243,6 +277,8 @@ class ControlInput:
     risk_obstacles: np.ndarray  # (B, O) bool
     sensed_obstacles: np.ndarray  # (B, O) bool: every known obstacle point (for braking)
     escape_preference: np.ndarray  # (B, 3) unit vectors
+    ids: np.ndarray | None = None  # (B,) own agent ids (to part coincident pairs)
+    peer_ids: np.ndarray | None = None  # (B, K) the peers' ids
 
 
 def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -268,7 +304,13 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
             cfg.obstacle_repulsion,
         )
         f_sep = separation(
-            inp.pos_m, inp.peer_pos_m, inp.risk_agents, cfg.exclusion_radius_m, cfg.w_separation
+            inp.pos_m,
+            inp.peer_pos_m,
+            inp.risk_agents,
+            cfg.exclusion_radius_m,
+            cfg.w_separation,
+            inp.ids,
+            inp.peer_ids,
         )
         f_coh = cohesion(inp.pos_m, inp.peer_pos_m, inp.neighbours, cfg.w_cohesion)
         f_ali = alignment(inp.vel_m_s, inp.peer_vel_m_s, inp.neighbours, cfg.w_alignment)
@@ -279,15 +321,7 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
         v_new = np.where(avoid[:, None], v_avoid, v_form)
     v = clamp_speed(smooth(inp.vel_m_s, v_new, cfg.alpha), cfg.v_min_m_s, cfg.v_max_m_s)
     if cfg.brake_accel_m_s2 > 0.0:
-        v = brake(
-            v,
-            inp.pos_m,
-            inp.obstacle_points_m,
-            inp.sensed_obstacles,
-            None,
-            cfg.brake_accel_m_s2,
-            cfg.brake_margin_m,
-        )
+        # Peers first, obstacles last: the obstacle limit is the one that must hold.
         v = brake(
             v,
             inp.pos_m,
@@ -297,4 +331,14 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
             cfg.brake_accel_m_s2,
             cfg.brake_margin_agent_m,
         )
+        v = brake(
+            v,
+            inp.pos_m,
+            inp.obstacle_points_m,
+            inp.sensed_obstacles,
+            None,
+            cfg.brake_accel_m_s2,
+            cfg.brake_margin_m,
+        )
+        v = clamp_speed(v, 0.0, cfg.v_max_m_s)  # braking may slow below v_min, never above max
     return v, mode

@@ -198,7 +198,7 @@ class VehicleConfig:
     `max_accel_m_s2` and `max_speed_m_s`; a command older than `command_timeout_s` means hold."""
 
     max_speed_m_s: float = 12.0
-    max_accel_m_s2: float = 8.0
+    max_accel_m_s2: float = 10.0
     response_time_s: float = 0.15
     command_timeout_s: float = 0.5
 
@@ -235,7 +235,7 @@ class AlgorithmConfig:
 
     neighbour_radius_m: float = 20.0
     exclusion_radius_m: float = 3.0
-    obstacle_radius_m: float = 8.0
+    obstacle_radius_m: float = 6.0
     w_obstacle: float = -1.2
     w_separation: float = -1.0
     w_cohesion: float = 0.15

@@ -1,0 +1,111 @@
+"""The dependency rules of docs/architecture.md, checked on the source with `ast`."""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("agent", "world", "protocol", "deploy")
+STDLIB = frozenset(sys.stdlib_module_names)
+PURE_KERNELS = (
+    "agent/formation.py",
+    "agent/kernel.py",
+    "agent/tables.py",
+    "agent/route.py",
+    "agent/brain.py",
+    "world/kinematics.py",
+    "world/obstacles.py",
+    "world/sensor.py",
+    "world/wind.py",
+)
+IMPURE = frozenset({"logging", "time", "socket", "random"})
+
+
+def modules(package: str) -> list[Path]:
+    return sorted((ROOT / package).rglob("*.py"))
+
+
+def rel(path: Path) -> str:
+    return path.relative_to(ROOT).as_posix()
+
+
+def imported(path: Path, *, top_level_only: bool = False, own: str | None = None) -> set[str]:
+    """Top-level names of every module `path` imports; relative imports name its own package."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    own = rel(path).split("/")[0] if own is None else own
+    names: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        if top_level_only and isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            return
+        if isinstance(node, ast.Import):
+            names.update(a.name.split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                names.add(own)
+            elif node.module:
+                names.add(node.module.split(".")[0])
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(tree)
+    return names
+
+
+def test_packages_exist() -> None:
+    for package in PACKAGES:
+        assert (ROOT / package / "__init__.py").is_file()
+    assert len(modules("agent")) >= 6 and len(modules("world")) >= 6
+
+
+@pytest.mark.parametrize("path", modules("agent") + modules("world"), ids=rel)
+def test_agent_and_world_import_only_allowed_modules(path: Path) -> None:
+    own = rel(path).split("/")[0]
+    allowed = {"numpy", "protocol", own} | STDLIB
+    if rel(path) == "world/metrics.py":
+        allowed.add("scipy")
+    assert imported(path) - allowed == set()
+
+
+@pytest.mark.parametrize("path", modules("agent"), ids=rel)
+def test_agent_never_imports_world_or_deploy(path: Path) -> None:
+    assert imported(path) & {"world", "deploy"} == set()
+
+
+@pytest.mark.parametrize("path", modules("world"), ids=rel)
+def test_world_never_imports_agent_or_deploy(path: Path) -> None:
+    assert imported(path) & {"agent", "deploy"} == set()
+
+
+@pytest.mark.parametrize("path", modules("protocol"), ids=rel)
+def test_protocol_never_imports_agent_world_deploy_at_top_level(path: Path) -> None:
+    assert imported(path, top_level_only=True) & {"agent", "world", "deploy"} == set()
+
+
+@pytest.mark.parametrize("path", [ROOT / p for p in PURE_KERNELS], ids=rel)
+def test_pure_kernels_have_no_io_clock_logging_or_global_random(path: Path) -> None:
+    assert path.is_file()
+    assert imported(path) & IMPURE == set()
+
+
+@pytest.mark.parametrize("library", ["zenoh", "pymavlink"])
+def test_at_most_one_module_imports_each_adapter_library(library: str) -> None:
+    users = [rel(p) for pkg in PACKAGES for p in modules(pkg) if library in imported(p)]
+    assert len(users) <= 1, users
+
+
+def test_checker_sees_every_kind_of_import(tmp_path: Path) -> None:
+    src = tmp_path / "m.py"
+    src.write_text(
+        "import os.path\nfrom . import sibling\nfrom numpy import linalg\n"
+        "if True:\n    import zenoh\n"
+        "def f():\n    import deploy.cli\n"
+        "class C:\n    from time import sleep\n",
+        encoding="utf-8",
+    )
+    assert imported(src, own="pkg") == {"os", "pkg", "numpy", "zenoh", "deploy", "time"}
+    assert imported(src, own="pkg", top_level_only=True) == {"os", "pkg", "numpy", "zenoh", "time"}
