@@ -29,7 +29,7 @@ import numpy as np
 from agent.formation import slot_offsets, to_world
 from agent.kernel import ControlInput, control
 from agent.route import Route
-from agent.tables import ObstacleTable, PeerState, PeerTable, classify
+from agent.tables import ObstacleTable, PeerState, PeerTable, classify, compact
 from protocol.scenario import (
     AlgorithmConfig,
     CommsConfig,
@@ -94,8 +94,9 @@ def _wrap(a: np.ndarray) -> np.ndarray:
 def _masked_mean(x: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean over axis 1 of (B, K, ...) where mask (B, K); returns (mean, count)."""
     n = mask.sum(axis=1)
-    m = mask.reshape(mask.shape + (1,) * (x.ndim - 2))
-    return (x * m).sum(axis=1) / np.maximum(n, 1).reshape((-1,) + (1,) * (x.ndim - 2)), n
+    w = mask.astype(np.float64)
+    total = np.einsum("bk,bk...->b...", w, x)
+    return total / np.maximum(n, 1).reshape((-1,) + (1,) * (x.ndim - 2)), n
 
 
 class Brains:
@@ -164,16 +165,22 @@ class Brains:
         inbox: PeerState,
         inbox_points_m: np.ndarray,
         inbox_mask: np.ndarray,
+        inbox_index: np.ndarray | None = None,
     ) -> TickOutput:
-        """Drain the inbox into the tables, update the structure, run Algorithm 1."""
+        """Drain the inbox into the tables, update the structure, run Algorithm 1.
+
+        Message m goes to row `inbox_rows[m]` and is `inbox[m]`, or `inbox[inbox_index[m]]`
+        when an index is given (one broadcast delivered to many rows); `inbox_points_m` and
+        `inbox_mask` have one row per message.
+        """
         cfg = self.cfg
         if self.first_tick_s is None:
             self.first_tick_s = now_s
         stale = self.comms.stale_after_s
-        self.peers = self.peers.merge(inbox_rows, inbox, now_s, stale)
+        self.peers = self.peers.merge(inbox_rows, inbox, now_s, stale, inbox_index)
         own_rows = np.arange(self.ids.shape[0])
         obs = self.obstacles.update(pos_m, own_rows, sensed_points_m, sensed_mask, now_s, stale)
-        if len(inbox):
+        if len(inbox_rows):
             obs = obs.update(pos_m, inbox_rows, inbox_points_m, inbox_mask, now_s, stale)
         self.obstacles = obs
 
@@ -207,22 +214,26 @@ class Brains:
             cfg.obstacle_radius_m,
         )
         target = self._target(now_s)
+        # The kernel sees the neighbour table only (risk agents are a subset of it).
+        idx, near = compact(private.neighbours)
+        take = np.arange(idx.shape[0])[:, None], idx
+        e = self.peers.entries
         inp = ControlInput(
             pos_m=pos_m,
             vel_m_s=self.vel_state_m_s,
             error_m=error,
             structure_vel_m_s=slot_vel,
             dest_error_m=target - pos_m,
-            peer_pos_m=self.peers.entries.pos_m,
-            peer_vel_m_s=self.peers.entries.vel_m_s,
-            neighbours=private.neighbours,
-            risk_agents=private.risk_agents,
+            peer_pos_m=e.pos_m[take],
+            peer_vel_m_s=e.vel_m_s[take],
+            neighbours=near,
+            risk_agents=private.risk_agents[take] & near,
             obstacle_points_m=self.obstacles.point_m,
             risk_obstacles=private.risk_obstacles,
             sensed_obstacles=self.obstacles.valid,
             escape_preference=self._escape_preference(offsets),
             ids=self.ids,
-            peer_ids=self.peers.entries.sender,
+            peer_ids=e.sender[take],
         )
         cmd, mode = control(inp, cfg)
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
@@ -334,9 +345,9 @@ class Brains:
         st = self.structure
         tol = self.cfg.formation_tolerance_m
         known = self.peers.valid
+        err = self.peers.entries.error_m
         peer_ok = ~known | (
-            self.peers.entries.structure_ok
-            & (np.linalg.norm(self.peers.entries.error_m, axis=-1) <= tol)
+            self.peers.entries.structure_ok & (np.einsum("bki,bki->bk", err, err) <= tol**2)
         )
         complete = st.initialised & (np.linalg.norm(own_error_m, axis=-1) <= tol)
         complete &= peer_ok.all(axis=1)

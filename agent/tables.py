@@ -22,7 +22,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-__all__ = ["ObstacleTable", "PeerState", "PeerTable", "PrivateTables", "classify"]
+__all__ = ["ObstacleTable", "PeerState", "PeerTable", "PrivateTables", "classify", "compact"]
 
 
 @dataclass(frozen=True)
@@ -98,13 +98,96 @@ class PeerTable:
         return np.where(self.valid, now_s - self.received_s, np.inf)
 
     def merge(
-        self, rows: np.ndarray, msgs: PeerState, now_s: float, stale_after_s: float
+        self,
+        rows: np.ndarray,
+        msgs: PeerState,
+        now_s: float,
+        stale_after_s: float,
+        index: np.ndarray | None = None,
     ) -> PeerTable:
         """Add broadcasts `msgs` received by `rows` (M,) at `now_s`; expire old entries.
 
-        Per (row, sender) the highest sequence number wins. When a row holds more senders than
-        its capacity, the most recently received are kept.
+        With `index` (M,), message m is `msgs[index[m]]`: one broadcast delivered to many rows
+        is then not copied once per receiver.
+
+        Per (row, sender) the highest sequence number wins (an equal one refreshes the entry).
+        When a row holds more senders than its capacity, the most recently received are kept.
+        Known senders are updated in place and new ones take free columns; only a row that
+        overflows its capacity takes the full sort.
         """
+        rows = np.asarray(rows, dtype=np.int64)
+        b, c = self.valid.shape
+        valid = self.valid & (now_s - self.received_s <= stale_after_s)
+        if rows.shape[0] == 0:
+            return replace(self, valid=valid)
+        pick = np.arange(len(msgs)) if index is None else np.asarray(index, dtype=np.int64)
+        sender, seq = msgs.sender[pick], msgs.seq[pick]
+        span = int(max(self.entries.sender.max(initial=0), sender.max(initial=0))) + 1
+        key = rows * span + sender
+        if (key[1:] > key[:-1]).all():
+            inc = np.arange(key.shape[0])  # already one per (row, sender), sorted by row
+        else:
+            order = np.lexsort((-seq, key))
+            first = np.ones(order.shape, dtype=np.bool_)
+            first[1:] = key[order][1:] != key[order][:-1]
+            inc = order[first]  # one message per (row, sender), the newest; sorted by row
+        er, ec = np.nonzero(valid)
+        ekey = er * span + self.entries.sender[er, ec]
+        eorder = np.argsort(ekey, kind="stable")
+        ekey_sorted = ekey[eorder]
+        pos = np.searchsorted(ekey_sorted, key[inc])
+        if ekey_sorted.shape[0]:
+            pos_c = np.minimum(pos, ekey_sorted.shape[0] - 1)
+            found = (pos < ekey_sorted.shape[0]) & (ekey_sorted[pos_c] == key[inc])
+        else:
+            pos_c, found = pos, np.zeros(pos.shape, dtype=np.bool_)
+        # Known senders: write where the message is at least as new.
+        upd = inc[found]
+        at = eorder[pos_c[found]]
+        ur, uc = er[at], ec[at]
+        newer = seq[upd] >= self.entries.seq[ur, uc]
+        upd, ur, uc = upd[newer], ur[newer], uc[newer]
+        # New senders: the q-th new message of a row takes that row's q-th free column. A row
+        # without room first evicts its least recently received entries not refreshed now;
+        # messages that still do not fit are dropped (capacity keeps the most recently heard).
+        new = inc[~found]
+        nr = rows[new]
+        q = np.arange(new.shape[0]) - np.searchsorted(nr, np.arange(b))[nr]
+        valid = valid.copy()
+        need = np.bincount(nr, minlength=b) - (c - valid.sum(axis=1))
+        if (need > 0).any():
+            refreshed = np.zeros((b, c), dtype=np.bool_)
+            refreshed[ur, uc] = True
+            vr, vc = np.nonzero(valid & ~refreshed & (need > 0)[:, None])
+            o = np.lexsort((self.received_s[vr, vc], vr))
+            vr, vc = vr[o], vc[o]
+            rank = np.arange(vr.shape[0]) - np.searchsorted(vr, np.arange(b))[vr]
+            out = rank < need[vr]
+            valid[vr[out], vc[out]] = False
+        fr, fc = np.nonzero(~valid)
+        fstart = np.searchsorted(fr, np.arange(b))
+        fits = q < np.bincount(fr, minlength=b)[nr]
+        new, nr, q = new[fits], nr[fits], q[fits]
+        ncol = fc[fstart[nr] + q]
+        all_msg = pick[np.concatenate([upd, new])]
+        all_r = np.concatenate([ur, nr])
+        all_c = np.concatenate([uc, ncol])
+        flat = all_r * c + all_c
+        entries = {}
+        for f in fields(PeerState):
+            arr = getattr(self.entries, f.name).copy()
+            src = getattr(msgs, f.name)
+            arr.reshape((b * c,) + src.shape[1:])[flat] = src.take(all_msg, axis=0)
+            entries[f.name] = arr
+        valid.reshape(-1)[flat] = True
+        received = self.received_s.copy()
+        received.reshape(-1)[flat] = now_s
+        return PeerTable(entries=PeerState(**entries), valid=valid, received_s=received)
+
+    def _merge_sorted(
+        self, rows: np.ndarray, msgs: PeerState, now_s: float, stale_after_s: float
+    ) -> PeerTable:
+        """`merge` by one sort of every entry and message: the rule, spelled out."""
         b, c = self.valid.shape
         old_rows, old_cols = np.nonzero(self.valid)
         old = self.entries
@@ -229,11 +312,30 @@ def classify(
     boundary is the smaller one), so the collision-risk obstacles are those of the obstacle
     boundary (paper-notes 11).
     """
-    d_peer = np.linalg.norm(peers.entries.pos_m - pos_m[:, None, :], axis=-1)
-    d_obs = np.linalg.norm(obstacles.point_m - pos_m[:, None, :], axis=-1)
+    dp = peers.entries.pos_m - pos_m[:, None, :]
+    d2_peer = np.einsum("bki,bki->bk", dp, dp)
+    do = obstacles.point_m - pos_m[:, None, :]
+    d2_obs = np.einsum("bki,bki->bk", do, do)
     radius_obs = max(obstacle_radius_m, exclusion_radius_m)
     return PrivateTables(
-        neighbours=peers.valid & (d_peer <= neighbour_radius_m),
-        risk_agents=peers.valid & (d_peer <= exclusion_radius_m),
-        risk_obstacles=obstacles.valid & (d_obs <= radius_obs),
+        neighbours=peers.valid & (d2_peer <= neighbour_radius_m**2),
+        risk_agents=peers.valid & (d2_peer <= exclusion_radius_m**2),
+        risk_obstacles=obstacles.valid & (d2_obs <= radius_obs**2),
     )
+
+
+def compact(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Columns of the True entries of `mask` (B, C), packed left: (index (B, K), valid (B, K)).
+
+    K is the largest count in any row; padding points at column 0 and is not valid. Gathering
+    with `index` hands the kernel only a private table's members instead of every peer.
+    """
+    r, c = np.nonzero(mask)
+    count = np.bincount(r, minlength=mask.shape[0])
+    k = int(count.max(initial=0))
+    rank = np.arange(r.shape[0]) - np.searchsorted(r, np.arange(mask.shape[0]))[r]
+    index = np.zeros((mask.shape[0], k), dtype=np.int64)
+    valid = np.zeros((mask.shape[0], k), dtype=np.bool_)
+    index[r, rank] = c
+    valid[r, rank] = True
+    return index, valid

@@ -34,13 +34,15 @@ Progress = Callable[[int, int], None]
 def radius_pairs(
     sender_pos_m: np.ndarray, receiver_pos_m: np.ndarray, radius_m: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(receiver rows, sender rows) of every pair within `radius_m`, self-pairs excluded."""
+    """(receiver rows, sender rows) of every pair within `radius_m`, self-pairs excluded,
+    sorted by receiver, then sender."""
     if sender_pos_m.shape[0] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     recv_tree, send_tree = cKDTree(receiver_pos_m), cKDTree(sender_pos_m)
-    coo = recv_tree.sparse_distance_matrix(send_tree, radius_m, output_type="coo_matrix")
-    rows, cols = coo.row.astype(np.int64), coo.col.astype(np.int64)
-    # sparse_distance_matrix drops exact zero distances; coincident pairs are added back.
+    csr = recv_tree.sparse_distance_matrix(send_tree, radius_m, output_type="coo_matrix").tocsr()
+    csr.sort_indices()
+    rows = np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr))
+    cols = csr.indices.astype(np.int64)
     keep = rows != cols
     return rows[keep], cols[keep]
 
@@ -92,15 +94,17 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
         now = k * dt
         points, mask = sense(sensed_field, pos, s.sensor.range_m)
         if outbox is None:
-            rows = np.zeros(0, dtype=np.int64)
+            rows = cols = np.zeros(0, dtype=np.int64)
             inbox = PeerState(**{f: v[:0] for f, v in _state_dict(brains, pos).items()})
             in_pts, in_mask = points[:0], mask[:0]
         else:
             rows, cols = radius_pairs(outbox.broadcast.pos_m, pos, s.comms.broadcast_radius_m)
-            inbox = outbox.broadcast.take(cols)
+            inbox = outbox.broadcast
             in_pts, in_mask = outbox.obstacle_points_m[cols], outbox.obstacle_mask[cols]
         ground = ground_velocity(vel, w)
-        out = brains.tick(now, pos, ground, points, mask, rows, inbox, in_pts, in_mask)
+        out = brains.tick(
+            now, pos, ground, points, mask, rows, inbox, in_pts, in_mask, inbox_index=cols
+        )
         rec.append(
             positions_m=pos,
             velocities_m_s=ground,
