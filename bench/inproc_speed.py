@@ -13,7 +13,6 @@ import argparse
 import os
 import platform
 import time
-from dataclasses import replace
 
 import numpy as np
 
