@@ -267,7 +267,7 @@ class Brains:
             return
         mean_pos, n = _masked_mean(self.peers.entries.pos_m, self.peers.valid)
         centre = (mean_pos * n[:, None] + pos_m) / (n + 1)[:, None]  # Eq 3
-        if self.formation.orientation is Orientation.TRAVEL:
+        if self.formation.orientation == Orientation.TRAVEL:
             d = self.route.first_direction(centre)
             heading = np.arctan2(d[:, 1], d[:, 0])
         else:
@@ -286,9 +286,9 @@ class Brains:
         st = self.structure
         route_target = self.route.point_at(st.route_s_m)
         mode = self.cfg.initial_formation
-        if mode is InitialFormation.NONE:
+        if mode == InitialFormation.NONE:
             return route_target
-        if mode is InitialFormation.HOLD:
+        if mode == InitialFormation.HOLD:
             early = st.anchor_m
         else:
             phase = self.cfg.virtual_target_rate_rad_s * (now_s - st.start_s)
@@ -327,7 +327,7 @@ class Brains:
 
     def _turn(self, st: Structure, v_dest: np.ndarray, known: np.ndarray) -> np.ndarray:
         heading = st.heading_rad
-        if self.formation.orientation is Orientation.TRAVEL:
+        if self.formation.orientation == Orientation.TRAVEL:
             speed_xy = np.hypot(v_dest[:, 0], v_dest[:, 1])
             desired = np.where(
                 (speed_xy > 0.5) & st.formed, np.arctan2(v_dest[:, 1], v_dest[:, 0]), heading

@@ -43,7 +43,7 @@ def line_offsets(
     n = np.asarray(count, dtype=np.float64)
     along = s * spacing_m - (n - 1.0) * spacing_m / 2.0
     out = np.zeros(s.shape + (3,))
-    out[..., 1 if axis is LineAxis.LATERAL else 0] = along
+    out[..., 1 if axis == LineAxis.LATERAL else 0] = along
     return out
 
 
@@ -105,11 +105,11 @@ def slot_offsets(
     line_axis: LineAxis = LineAxis.LATERAL,
 ) -> np.ndarray:
     """Offset of each slot from the structure's centre in the local frame. (B,) -> (B, 3)."""
-    if shape is Shape.LINE:
+    if shape == Shape.LINE:
         return line_offsets(slot, count, spacing_m, line_axis)
-    if shape is Shape.CIRCLE:
+    if shape == Shape.CIRCLE:
         return circle_offsets(slot, count, spacing_m)
-    if shape is Shape.TRIANGLE:
+    if shape == Shape.TRIANGLE:
         return triangle_offsets(slot, spacing_m)
     raise ValueError(f"unknown formation shape {shape!r}")
 

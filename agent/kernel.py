@@ -77,7 +77,7 @@ def formation_velocity(
     `paper`: V_new = (1 - W_vector)(V_i + W_from D_i) + W_vector V_i + W_dest D_dest, as printed.
     """
     wv = cfg.w_vector
-    if law is FormationLaw.STRUCTURE:
+    if law == FormationLaw.STRUCTURE:
         return (1.0 - wv) * (structure_vel_m_s + cfg.w_from * error_m) + wv * vel_m_s
     temp = vel_m_s + cfg.w_from * error_m
     return (1.0 - wv) * temp + wv * vel_m_s + cfg.w_destination * dest_error_m
@@ -98,7 +98,7 @@ def obstacle_repulsion(
     W is negative, so f points away. Points beyond R contribute nothing.
     """
     m = mask[..., None]
-    if mode is ObstacleRepulsion.MEAN:
+    if mode == ObstacleRepulsion.MEAN:
         n = mask.sum(axis=1)
         p_av = (points_m * m).sum(axis=1) / np.maximum(n, 1)[:, None]
         u, d = _unit(p_av - pos_m)
@@ -233,7 +233,7 @@ def avoidance_velocity(
     F_avoid = f_oc, so the velocity relaxes toward the forces. The escape term joins the forces.
     """
     forces = f_obstacle + f_separation + f_cohesion + f_alignment + f_escape
-    f_avoid_v = vel_m_s if law is AvoidanceLaw.MOMENTUM else 0.0
+    f_avoid_v = vel_m_s if law == AvoidanceLaw.MOMENTUM else 0.0
     return (1.0 - w_adjust) * vel_m_s + w_adjust * (f_avoid_v + forces)
 
 

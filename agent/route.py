@@ -39,9 +39,9 @@ class Route:
 
     @classmethod
     def from_config(cls, cfg: RouteConfig, lookahead_m: float) -> Route:
-        if cfg.kind is RouteKind.POINT:
+        if cfg.kind == RouteKind.POINT:
             pts = np.asarray([cfg.destination_m], dtype=np.float64)
-        elif cfg.kind is RouteKind.WAYPOINTS:
+        elif cfg.kind == RouteKind.WAYPOINTS:
             pts = np.asarray(cfg.waypoints_m, dtype=np.float64)
         else:
             pts = figure_eight_points(np.asarray(cfg.centre_m), cfg.radius_m, cfg.laps)

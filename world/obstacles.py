@@ -294,17 +294,17 @@ def obstacle_from_config(cfg: ObstacleConfig, path: str = "obstacle") -> Obstacl
     non-positive sizes, non-finite numbers or an empty union.
     """
     centre = _finite_vec3(f"{path}.centre_m", cfg.centre_m)
-    if cfg.kind is ObstacleKind.BOX:
+    if cfg.kind == ObstacleKind.BOX:
         size = tuple(_positive(f"{path}.size_m", v) for v in cfg.size_m)
         if not math.isfinite(cfg.yaw_deg):
             raise ConfigError(f"{path}.yaw_deg", "finite float", cfg.yaw_deg)
         return Box(centre, _finite_vec3(f"{path}.size_m", size), float(cfg.yaw_deg))
-    if cfg.kind is ObstacleKind.SPHERE:
+    if cfg.kind == ObstacleKind.SPHERE:
         return Sphere(centre, _positive(f"{path}.radius_m", cfg.radius_m))
-    if cfg.kind is ObstacleKind.CYLINDER:
+    if cfg.kind == ObstacleKind.CYLINDER:
         radius = _positive(f"{path}.radius_m", cfg.radius_m)
         return Cylinder(centre, radius, _positive(f"{path}.height_m", cfg.height_m))
-    if cfg.kind is ObstacleKind.UNION:
+    if cfg.kind == ObstacleKind.UNION:
         if not cfg.parts:
             raise ConfigError(f"{path}.parts", "at least one part", cfg.parts)
         parts = tuple(
