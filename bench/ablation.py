@@ -108,7 +108,7 @@ def main() -> None:
             recs = [r["recovery"] for r in rs if r["recovery"] is not None]
             unrec = sum(r["unrecovered"] for r in rs)
             clr = [r["clr"] for r in rs if r["clr"] is not None]
-            label = ", ".join(f"{k} = {v}" for k, v in change.items())
+            label = ", ".join(f"{k} = {v!s}" for k, v in change.items())
             rec_s = _fmt(max(recs) if recs else None, 0) + (f" ({unrec} never)" if unrec else "")
             print(
                 f"| {label} | {sum(r['formed'] for r in rs)}/{len(rs)} | "

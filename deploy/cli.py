@@ -29,7 +29,26 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "and write DIR/metrics.json, DIR/trajectories.npz, DIR/scenario.json and PNG plots.",
     )
     p.add_argument("scenario", nargs="?", default="demo", help="name or path (default: demo)")
-    p.add_argument("--backend", choices=["inproc"], default="inproc", help="where agents run")
+    p.add_argument(
+        "--backend",
+        choices=["processes", "inproc"],
+        default="processes",
+        help="processes: a router, the world and one process per agent over Zenoh (default); "
+        "inproc: the whole swarm in this process",
+    )
+    p.add_argument(
+        "--clock",
+        choices=["lockstep", "realtime"],
+        default="lockstep",
+        help="processes backend: lockstep (reproducible, faster than real time) or "
+        "realtime (wall clock at the control rate)",
+    )
+    p.add_argument("--latency-ms", type=float, help="added one-way latency per message")
+    p.add_argument("--jitter-ms", type=float, help="uniform extra delay in [0, J] ms")
+    p.add_argument("--dropout", type=float, help="long-run message loss fraction in [0, 1)")
+    p.add_argument(
+        "--burst", type=float, help="mean loss burst length in messages (0: independent)"
+    )
     p.add_argument("--agents", type=int, help="number of agents (overrides the scenario)")
     p.add_argument("--formation", choices=[s.value for s in Shape], help="formation shape")
     p.add_argument("--seed", type=int, help="random seed (overrides the scenario)")
@@ -53,6 +72,54 @@ def _add_paper(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_net(p: argparse.ArgumentParser) -> None:
+    from protocol.zenoh_bus import DEFAULT_ENDPOINT
+
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh router to connect to (default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument("--swarm", default="default", help="swarm name (key prefix skyflock/SWARM)")
+
+
+def _add_processes(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("router", help="a Zenoh router (Python, router mode, no multicast)")
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on (default tcp/127.0.0.1:7447)",
+    )
+    p = sub.add_parser("world", help="the simulated vehicles, obstacles and wind, on the bus")
+    p.add_argument("scenario", help="name or path")
+    _add_net(p)
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--out", type=Path, default=Path("out/world"), help="where to write")
+    p.add_argument("--quiet", action="store_true")
+    p = sub.add_parser("agent", help="one UAV: its own tables, kernel and vehicle")
+    p.add_argument("--id", type=int, required=True, help="agent id (0-based, unique)")
+    p.add_argument("scenario", help="name or path")
+    _add_net(p)
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p = sub.add_parser("mission", help="change shape, spacing or destination of a flying swarm")
+    _add_net(p)
+    p.add_argument("--formation", choices=[x.value for x in Shape])
+    p.add_argument("--spacing", type=float, metavar="D", help="spacing in metres")
+    p.add_argument("--destination", metavar="X,Y,Z", help="new destination in metres, ENU")
+
+
+def _destination(text: str | None) -> tuple[float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise ConfigError("--destination", "three numbers X,Y,Z", text) from exc
+    return (x, y, z)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="skyflock",
@@ -63,6 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     sub.add_parser("scenarios", help="list the shipped scenarios")
     _add_paper(sub)
+    _add_processes(sub)
     return parser
 
 
@@ -86,15 +154,24 @@ def run_run(
     out: Path | None,
     plots: bool,
     quiet: bool,
+    clock: str = "lockstep",
+    impairment: dict[str, float] | None = None,
 ) -> int:
+    from dataclasses import replace
+
     from deploy.outputs import fly_and_report
-    from protocol.scenario_file import load_scenario, with_overrides
+    from protocol.scenario_file import load_scenario, validate_scenario, with_overrides
 
     scenario = with_overrides(
         load_scenario(scenario_ref), agents=agents, shape=formation, seed=seed
     )
+    if impairment:
+        comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
+        scenario = validate_scenario(replace(scenario, comms=comms))
     out_dir = out if out is not None else Path("out") / scenario.name
-    metrics = fly_and_report(scenario, out_dir, backend=backend, plots=plots, quiet=quiet)
+    metrics = fly_and_report(
+        scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock
+    )
     summary = {
         k: metrics[k]
         for k in (
@@ -122,6 +199,37 @@ def run_paper(experiment: str, *, out: Path, seeds: int | None, quiet: bool) -> 
     return 0
 
 
+def _run_process(args: argparse.Namespace) -> int:
+    from deploy import nodes
+    from protocol.zenoh_bus import DEFAULT_ENDPOINT
+
+    if args.command == "router":
+        return nodes.run_router(args.listen or [DEFAULT_ENDPOINT])
+    connect = args.connect or [DEFAULT_ENDPOINT]
+    if args.command == "world":
+        return nodes.run_world(
+            args.scenario,
+            connect=connect,
+            swarm=args.swarm,
+            clock=args.clock,
+            out=args.out,
+            quiet=args.quiet,
+        )
+    if args.command == "agent":
+        return nodes.run_agent(
+            args.id, args.scenario, connect=connect, swarm=args.swarm, clock=args.clock
+        )
+    if args.spacing is not None and not args.spacing > 0:
+        raise ConfigError("--spacing", "a number > 0", args.spacing)
+    return nodes.run_mission(
+        connect=connect,
+        swarm=args.swarm,
+        formation=args.formation,
+        spacing_m=args.spacing,
+        destination_m=_destination(args.destination),
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -131,6 +239,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "scenarios":
             return run_scenarios()
         if args.command == "run":
+            imp = {
+                k: v
+                for k, v in (
+                    ("latency_ms", args.latency_ms),
+                    ("jitter_ms", args.jitter_ms),
+                    ("dropout", args.dropout),
+                    ("burst", args.burst),
+                )
+                if v is not None
+            }
             return run_run(
                 args.scenario,
                 backend=args.backend,
@@ -140,7 +258,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 out=args.out,
                 plots=not args.no_plots,
                 quiet=args.quiet,
+                clock=args.clock,
+                impairment=imp,
             )
+        if args.command in ("router", "world", "agent", "mission"):
+            return _run_process(args)
         if args.command == "paper":
             return run_paper(args.experiment, out=args.out, seeds=args.seeds, quiet=args.quiet)
     except ConfigError as exc:

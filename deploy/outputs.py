@@ -23,13 +23,51 @@ from world.metrics import compute_metrics
 __all__ = ["fly", "fly_and_report", "scenario_metrics"]
 
 
-def fly(scenario: Scenario, *, backend: str = "inproc", quiet: bool = True) -> InprocRun:
-    """Fly `scenario` on `backend` and return the run (recording, obstacles, arrival)."""
-    if backend != "inproc":
-        raise ConfigError("--backend", "inproc", backend)
+def fly(
+    scenario: Scenario,
+    *,
+    backend: str = "inproc",
+    quiet: bool = True,
+    out_dir: Path | None = None,
+    clock: str = "lockstep",
+) -> InprocRun:
+    """Fly `scenario` on `backend` and return the run (recording, obstacles, arrival).
+
+    `processes` needs `out_dir` (logs, the resolved scenario, the world's recording)."""
     frames = int(round(scenario.run.max_duration_s * scenario.run.control_rate_hz))
-    with progress_bar(frames, f"{scenario.name} ({scenario.agents.count} agents)", quiet) as bar:
-        return run_inproc(scenario, progress=bar)
+    label = f"{scenario.name} ({scenario.agents.count} agents, {backend})"
+    if backend == "inproc":
+        with progress_bar(frames, label, quiet) as bar:
+            return run_inproc(scenario, progress=bar)
+    if backend != "processes":
+        raise ConfigError("--backend", "processes or inproc", backend)
+    if out_dir is None:
+        raise ConfigError("--out", "an output folder for the processes backend", None)
+    return _fly_processes(scenario, out_dir, label, frames, quiet, clock)
+
+
+def _fly_processes(
+    scenario: Scenario, out_dir: Path, label: str, frames: int, quiet: bool, clock: str
+) -> InprocRun:
+    from deploy.launcher import Launcher
+    from world.obstacles import ObstacleField
+    from world.recording import Recording
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "scenario.json"
+    path.write_text(json.dumps(scenario_to_dict(scenario), indent=2))
+    for stale in ("trajectories.npz", "world_result.json", "progress.json"):
+        (out_dir / stale).unlink(missing_ok=True)
+    timeout = max(300.0, 20.0 * scenario.run.max_duration_s)
+    with (
+        progress_bar(frames, label, quiet) as bar,
+        Launcher(path, scenario.agents.count, out_dir, clock=clock) as launcher,
+    ):
+        launcher.wait_world(timeout, progress=bar)
+    rec = Recording.load(out_dir / "trajectories.npz")
+    result = json.loads((out_dir / "world_result.json").read_text())
+    field = ObstacleField.from_configs(scenario.obstacles)
+    return InprocRun(scenario, rec, field, bool(result["arrived"]))
 
 
 def scenario_metrics(run: InprocRun) -> dict[str, Any]:
@@ -62,11 +100,17 @@ def scenario_metrics(run: InprocRun) -> dict[str, Any]:
 
 
 def fly_and_report(
-    scenario: Scenario, out_dir: Path, *, backend: str, plots: bool, quiet: bool
+    scenario: Scenario,
+    out_dir: Path,
+    *,
+    backend: str,
+    plots: bool,
+    quiet: bool,
+    clock: str = "lockstep",
 ) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(scenario), indent=2))
-    run = fly(scenario, backend=backend, quiet=quiet)
+    run = fly(scenario, backend=backend, quiet=quiet, out_dir=out_dir, clock=clock)
     metrics = scenario_metrics(run)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     run.recording.save(out_dir / "trajectories.npz")

@@ -107,8 +107,8 @@ def _stop(s: Scenario, **flags: bool) -> Scenario:
 
 
 # Experiments ------------------------------------------------------------------------------
-def formation_jobs(seeds: int) -> list[Job]:
-    base = _stop(load_scenario("formation"), stop_on_formation=True)
+def _sweep(base: Scenario, seeds: int) -> list[Job]:
+    """Every shape x N = 3..18 x seed of `base` (Figs 7 and 17)."""
     return [
         Job(
             {"shape": str(shape), "agents": n, "seed": seed},
@@ -118,6 +118,10 @@ def formation_jobs(seeds: int) -> list[Job]:
         for n in COUNTS
         for seed in range(seeds)
     ]
+
+
+def formation_jobs(seeds: int) -> list[Job]:
+    return _sweep(_stop(load_scenario("formation"), stop_on_formation=True), seeds)
 
 
 def formation_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -217,16 +221,7 @@ def obstacles_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def recovery_jobs(seeds: int) -> list[Job]:
-    base = _stop(load_scenario("recovery"), stop_after_recovery=True)
-    jobs = [
-        Job(
-            {"shape": str(shape), "agents": n, "seed": seed},
-            with_overrides(base, agents=n, shape=str(shape), seed=seed),
-        )
-        for shape in SHAPES
-        for n in COUNTS
-        for seed in range(seeds)
-    ]
+    jobs = _sweep(_stop(load_scenario("recovery"), stop_after_recovery=True), seeds)
     gap = replace(load_scenario("recovery"), seed=0)
     gap = replace(gap, run=replace(gap.run, stop_on_arrival=False, max_duration_s=60.0))
     jobs.append(Job({"shape": "line", "agents": 10, "seed": 0, "gap": True}, gap, series=True))

@@ -24,6 +24,14 @@ def _save(fig: Any, path: Path) -> None:
     plt.close(fig)
 
 
+def _label(ax: Any, xlabel: str, ylabel: str, title: str) -> None:
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend()
+    ax.grid(alpha=0.3)
+
+
 def _time(series: dict[str, Any], key: str) -> tuple[np.ndarray, np.ndarray]:
     y = np.asarray(series[key], dtype=float)
     return np.arange(y.shape[0]) * series["dt_s"], y
@@ -50,11 +58,12 @@ def plot_formation(rows: Rows, table: dict[str, Any], out: Path) -> None:
         ax.plot(ns, med_f, "o-", color=COLOURS[shape], label=f"{shape} (median)")
         ax.fill_between(ns, lo, hi, color=COLOURS[shape], alpha=0.15)
     ax.axhline(1000, ls="--", c="grey", lw=1, label="paper's bound (1000 frames)")
-    ax.set_xlabel("number of agents N")
-    ax.set_ylabel("frames to form (1 frame = 1/50 s)")
-    ax.set_title("Formation generation (paper Fig 7)")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    _label(
+        ax,
+        "number of agents N",
+        "frames to form (1 frame = 1/50 s)",
+        "Formation generation (paper Fig 7)",
+    )
     _save(fig, out / "formation_fig7.png")
 
 
@@ -100,11 +109,12 @@ def plot_figure_eight(rows: Rows, table: dict[str, Any], out: Path) -> None:
     for r in srows:
         t, y = _time(r["series"], "min_separation_m")
         ax.plot(t, y, color=COLOURS[r["shape"]], label=r["shape"])
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("shortest inter-agent distance (m)")
-    ax.set_title("Figure-eight: shortest distance between agents (paper Fig 11)")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    _label(
+        ax,
+        "time (s)",
+        "shortest inter-agent distance (m)",
+        "Figure-eight: shortest distance between agents (paper Fig 11)",
+    )
     _save(fig, out / "figure_eight_fig11.png")
 
 
@@ -135,11 +145,12 @@ def plot_obstacles(rows: Rows, table: dict[str, Any], out: Path) -> None:
         ax.plot(t, y, color=COLOURS[r["shape"]], label=r["shape"])
     ax.axhline(0, c="r", lw=1, ls="--", label="contact")
     ax.set_ylim(bottom=min(-0.5, ax.get_ylim()[0]), top=20)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("shortest agent-obstacle distance (m)")
-    ax.set_title("Several obstacles: shortest agent-obstacle distance (paper Fig 15)")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    _label(
+        ax,
+        "time (s)",
+        "shortest agent-obstacle distance (m)",
+        "Several obstacles: shortest agent-obstacle distance (paper Fig 15)",
+    )
     _save(fig, out / "obstacles_fig15.png")
 
 
@@ -152,11 +163,12 @@ def plot_recovery(rows: Rows, table: dict[str, Any], out: Path) -> None:
             ns, [np.nan if v is None else v for v in y], "o-", color=COLOURS[shape], label=shape
         )
     ax.axhline(65, ls="--", c="grey", lw=1, label="paper's bound (65 frames)")
-    ax.set_xlabel("number of agents N")
-    ax.set_ylabel("recovery frames (trimmed mean of 8 of 10)")
-    ax.set_title("Formation recovery after the cross (paper Fig 17)")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    _label(
+        ax,
+        "number of agents N",
+        "recovery frames (trimmed mean of 8 of 10)",
+        "Formation recovery after the cross (paper Fig 17)",
+    )
     _save(fig, out / "recovery_fig17.png")
     gap_rows = [r for r in rows if r.get("gap")]
     if not gap_rows:

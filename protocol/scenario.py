@@ -212,7 +212,19 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class CommsConfig:
-    """Broadcast radius R and message staleness. Impairment fields are for the live transport."""
+    """Broadcast radius R and message staleness, and the impairment of each receive path.
+
+    The impairment (`protocol.impairment`) is decided per message from (seed, sender, receiver,
+    sequence number), so a run is reproducible; all zero means none.
+    `latency_ms`: fixed delay added to every delivered message, milliseconds, >= 0.
+    `jitter_ms`: extra delay, uniform in [0, jitter_ms] per message, milliseconds, >= 0 (never
+    negative, so messages can arrive out of order).
+    `dropout`: long-run fraction of messages lost, in [0, 1).
+    `burst`: mean length of a loss burst, in messages, >= 0. 0 or 1: each message is lost
+    independently with probability `dropout`; above 1: Gilbert-Elliott loss per directed link
+    (every message lost in the bad state, none in the good one; P(bad -> good) = 1 / burst), which
+    requires dropout <= burst / (1 + burst).
+    """
 
     broadcast_radius_m: float = 60.0
     stale_after_s: float = 1.0

@@ -24,6 +24,7 @@ import dataclasses
 import difflib
 import enum
 import functools
+import json
 import math
 import os
 import re
@@ -130,8 +131,8 @@ _RULES: dict[tuple[type, str], _Rule] = {
     (CommsConfig, "table_capacity"): _AT_LEAST_ONE,
     (CommsConfig, "latency_ms"): _NON_NEGATIVE,
     (CommsConfig, "jitter_ms"): _NON_NEGATIVE,
-    (CommsConfig, "dropout"): _PROBABILITY,
-    (CommsConfig, "burst"): _PROBABILITY,
+    (CommsConfig, "dropout"): _UNIT_OPEN_ABOVE,
+    (CommsConfig, "burst"): _NON_NEGATIVE,
     (AlgorithmConfig, "neighbour_radius_m"): _POSITIVE,
     (AlgorithmConfig, "exclusion_radius_m"): _POSITIVE,
     (AlgorithmConfig, "obstacle_radius_m"): _POSITIVE,
@@ -380,7 +381,7 @@ def load_scenario(ref: str | os.PathLike[str]) -> Scenario:
         path = shipped[ref]
     else:
         path = Path(ref)
-        if path.suffix != ".toml" and not path.exists():
+        if path.suffix not in (".toml", ".json") and not path.exists():
             expected = f"a shipped scenario ({', '.join(shipped)}) or a path to a .toml file"
             raise ConfigError(_ROOT, expected, os.fspath(ref))
         if not path.is_file():
@@ -389,6 +390,12 @@ def load_scenario(ref: str | os.PathLike[str]) -> Scenario:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(_ROOT, "a readable UTF-8 scenario file", f"{path}: {exc}") from exc
+    if path.suffix == ".json":  # a resolved scenario as written to OUT/scenario.json
+        try:
+            data = json.loads(text)
+        except ValueError as exc:
+            raise ConfigError(str(path), "valid JSON", str(exc)) from exc
+        return scenario_from_dict(data)
     return parse_scenario(text, source=str(path))
 
 

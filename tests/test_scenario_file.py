@@ -289,7 +289,7 @@ def test_enum_values_decode() -> None:
         ("[route]\nkind = 'waypoints'", "scenario.route.waypoints_m"),
         ("[wind]\nturbulence = 1.5", "scenario.wind.turbulence"),
         ("[comms]\ndropout = -0.1", "scenario.comms.dropout"),
-        ("[comms]\nburst = 2", "scenario.comms.burst"),
+        ("[comms]\nburst = -1", "scenario.comms.burst"),
         ("[comms]\nbroadcast_radius_m = 0", "scenario.comms.broadcast_radius_m"),
         ("[comms]\ntable_capacity = 0", "scenario.comms.table_capacity"),
         ("[sensor]\nrange_m = 0", "scenario.sensor.range_m"),
@@ -501,7 +501,12 @@ scenarios = st.builds(
         intensity_m_s=st.floats(0.0, 10.0),
         turbulence=unit,
     ),
-    comms=st.builds(CommsConfig, dropout=unit, burst=unit, table_capacity=st.integers(1, 512)),
+    comms=st.builds(
+        CommsConfig,
+        dropout=st.floats(0.0, 0.5),
+        burst=st.floats(0.0, 1.0),
+        table_capacity=st.integers(1, 512),
+    ),
     algorithm=st.builds(
         AlgorithmConfig,
         exclusion_radius_m=st.floats(0.1, 10.0),

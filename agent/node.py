@@ -1,0 +1,377 @@
+"""One UAV as one process: the agent node.
+
+The node owns one row of `agent.brain.Brains` (its six tables and its structure estimate) and
+talks only through the bus seam and the vehicle seam. Per tick it drains what arrived since the
+last tick (peer broadcasts through the impairment model, its vehicle's state, missions,
+membership changes), runs the kernel with B = 1, broadcasts its own state on its spatial cell's
+key and sends its velocity command to its vehicle.
+
+Radius-limited delivery: the node subscribes to the 27 spatial cells (size R) around its own
+and, on top of that, drops any broadcast whose sender was farther than R: it never uses a peer
+message from beyond R. A peer's bad message is dropped, counted by reason and logged at a limited
+rate; it never reaches the tables.
+
+Clocks: in `lockstep` the node answers each tick the world announces (its vehicle state carries
+the tick number) and uses simulated time, so runs are reproducible; in `realtime` it ticks on the
+wall clock at the control rate with the latest vehicle state.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from agent.brain import Brains, TickOutput
+from agent.tables import PeerState
+from protocol.bus import Bus, Publisher, Subscription
+from protocol.cells import cell_of, cell_size_for, neighbour_cells
+from protocol.errors import PeerMessageError
+from protocol.impairment import ImpairedInbox, LinkImpairment
+from protocol.keys import Keys
+from protocol.messages import (
+    AgentBroadcast,
+    Mission,
+    RunControl,
+    VehicleState,
+    VelocityCommand,
+    decode,
+    encode,
+)
+from protocol.scenario import RouteConfig, RouteKind, Scenario, Shape
+
+__all__ = ["AgentNode", "NodeStats", "peer_state", "to_broadcast"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class NodeStats:
+    """Counters a monitor shows: drops by reason, deliveries, ticks."""
+
+    ticks: int = 0
+    received: int = 0
+    beyond_radius: int = 0
+    impaired_drops: int = 0
+    drops: Counter[str] = field(default_factory=Counter)
+    last_log_s: float = 0.0
+
+
+def peer_state(msgs: list[AgentBroadcast]) -> PeerState:
+    """The broadcasts as the (M,) arrays the tables merge."""
+    m = len(msgs)
+
+    def vec(name: str) -> np.ndarray:
+        return np.array([getattr(b, name) for b in msgs], dtype=np.float64).reshape(m, 3)
+
+    return PeerState(
+        sender=np.array([b.sender for b in msgs], dtype=np.int64),
+        seq=np.array([b.seq for b in msgs], dtype=np.int64),
+        pos_m=vec("pos_m"),
+        vel_m_s=vec("vel_m_s"),
+        error_m=vec("error_m"),
+        centre_m=vec("centre_m"),
+        heading_rad=np.array([b.heading_rad for b in msgs], dtype=np.float64),
+        mode=np.array([b.mode for b in msgs], dtype=np.int8),
+        structure_ok=np.array([b.structure_ok for b in msgs], dtype=np.bool_),
+        formed=np.array([b.formed for b in msgs], dtype=np.bool_),
+    )
+
+
+def readings(
+    obstacles: tuple[tuple[int, float, float, float], ...], capacity: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Obstacle readings (part id, x, y, z) as (capacity, 3) points and a (capacity,) mask."""
+    pts, mask = np.zeros((capacity, 3)), np.zeros(capacity, dtype=np.bool_)
+    for part, x, y, z in obstacles:
+        if 0 <= part < capacity:
+            pts[part] = (x, y, z)
+            mask[part] = True
+    return pts, mask
+
+
+def to_broadcast(out: TickOutput, tick: int, stamp_s: float, status: str) -> AgentBroadcast:
+    """Row 0 of a tick's output as the agent's broadcast."""
+    b = out.broadcast
+    obs = tuple(
+        (int(p), *map(float, out.obstacle_points_m[0, p]))
+        for p in np.flatnonzero(out.obstacle_mask[0])
+    )
+    return AgentBroadcast(
+        sender=int(b.sender[0]),
+        seq=int(b.seq[0]),
+        tick=tick,
+        stamp_s=stamp_s,
+        pos_m=tuple(map(float, b.pos_m[0])),  # type: ignore[arg-type]
+        vel_m_s=tuple(map(float, b.vel_m_s[0])),  # type: ignore[arg-type]
+        error_m=tuple(map(float, b.error_m[0])),  # type: ignore[arg-type]
+        centre_m=tuple(map(float, b.centre_m[0])),  # type: ignore[arg-type]
+        heading_rad=float(b.heading_rad[0]),
+        mode=int(b.mode[0]),
+        structure_ok=bool(b.structure_ok[0]),
+        formed=bool(b.formed[0]),
+        status=status,
+        obstacles=obs,  # type: ignore[arg-type]
+    )
+
+
+class AgentNode:
+    """The agent `agent_id` of `scenario`, on `bus`. `run()` returns when the world says done."""
+
+    def __init__(
+        self,
+        agent_id: int,
+        scenario: Scenario,
+        bus: Bus,
+        *,
+        swarm: str = "default",
+        obstacle_capacity: int = 64,
+        clock: str = "lockstep",
+        now: Callable[[], float] = time.monotonic,
+    ) -> None:
+        s = scenario
+        self.id = agent_id
+        self.scenario = s
+        self.bus = bus
+        self.keys = Keys(swarm)
+        self.clock = clock
+        self.now = now
+        self.dt_s = s.dt_s
+        self.capacity = obstacle_capacity
+        self.radius_m = s.comms.broadcast_radius_m
+        self.cell_size_m = cell_size_for(self.radius_m)
+        self.brains = Brains(
+            np.array([agent_id]),
+            s.algorithm,
+            s.formation,
+            s.route,
+            s.comms,
+            self.dt_s,
+            obstacle_capacity,
+        )
+        self.brains.set_members(np.array([agent_id]))
+        self.inbox: ImpairedInbox[AgentBroadcast] = ImpairedInbox(
+            LinkImpairment.from_config(s.comms, s.seed), agent_id
+        )
+        self.stats = NodeStats()
+        self.members: set[int] = {agent_id}
+        self.status = "ok"
+        self.done = False
+        self._cell: tuple[int, int, int] | None = None
+        self._peer_subs: dict[tuple[int, int, int], Subscription] = {}
+        self._publisher: Publisher | None = None
+        self._state_sub = bus.subscribe(self.keys.vehicle_state(agent_id), capacity=64)
+        self._mission_sub = bus.subscribe(self.keys.mission(), capacity=16)
+        self._control_sub = bus.subscribe(self.keys.control(), capacity=16)
+        self._watch = bus.watch(self.keys.alive_all())
+        self._cmd_pub = bus.publisher(self.keys.vehicle_cmd(agent_id))
+        self._token = bus.token(self.keys.alive(agent_id))
+        self._last_state: VehicleState | None = None
+        self._cmd_seq = 0
+
+    # Receiving --------------------------------------------------------------------------------
+    def _drop(self, reason: str, detail: str) -> None:
+        self.stats.drops[reason] += 1
+        t = self.now()
+        if t - self.stats.last_log_s > 5.0:
+            self.stats.last_log_s = t
+            log.warning(
+                "agent %d dropped a message (%s: %s); drops so far %s",
+                self.id,
+                reason,
+                detail,
+                dict(self.stats.drops),
+            )
+
+    def _decode(self, data: bytes, kind: type, key: str) -> object | None:
+        try:
+            return decode(data, kind)
+        except PeerMessageError as exc:
+            self._drop(exc.reason, f"{key}: {exc.detail}")
+            return None
+
+    def _follow_cell(self, pos_m: np.ndarray) -> None:
+        """Subscribe to the 27 cells around our own and publish on our own cell's key."""
+        cell = tuple(int(c) for c in cell_of(pos_m, self.cell_size_m))
+        if cell == self._cell:
+            return
+        wanted = set(neighbour_cells(cell))  # type: ignore[arg-type]
+        for c in list(self._peer_subs):
+            if c not in wanted:
+                self._peer_subs.pop(c).close()
+        for c in wanted:
+            if c not in self._peer_subs:
+                self._peer_subs[c] = self.bus.subscribe(self.keys.peer_cell_sub(c))
+        if self._publisher is not None:
+            self._publisher.close()
+        self._publisher = self.bus.publisher(self.keys.peer(cell, self.id))
+        self._cell = cell  # type: ignore[assignment]
+
+    def _receive_peers(self, sim_now_s: float, pos_m: np.ndarray) -> list[AgentBroadcast]:
+        for sub in self._peer_subs.values():
+            for key, data in sub.drain():
+                try:
+                    _, key_id = self.keys.parse_peer(key)
+                except PeerMessageError as exc:
+                    self._drop(exc.reason, key)
+                    continue
+                if key_id == self.id:
+                    continue
+                msg = self._decode(data, AgentBroadcast, key)
+                if not isinstance(msg, AgentBroadcast):
+                    continue
+                if msg.sender != key_id:
+                    self._drop("spoofed", f"{key} carries sender {msg.sender}")
+                    continue
+                self.stats.received += 1
+                self.inbox.offer(msg.sender, msg.seq, msg, sim_now_s)
+        out = []
+        for msg in self.inbox.drain(sim_now_s):
+            if msg.sender not in self.members:
+                continue  # departed (or not yet announced): not a member of the formation
+            if np.linalg.norm(np.asarray(msg.pos_m) - pos_m) > self.radius_m:
+                self.stats.beyond_radius += 1
+                continue
+            out.append(msg)
+        return out
+
+    def _membership(self) -> None:
+        changed = False
+        for key, alive in self._watch.drain():
+            try:
+                i = self.keys.parse_alive(key)
+            except PeerMessageError as exc:
+                self._drop(exc.reason, key)
+                continue
+            if alive and i not in self.members:
+                self.members.add(i)
+                changed = True
+            elif not alive and i in self.members and i != self.id:
+                self.members.discard(i)
+                self.brains.drop_peers(np.array([i]))
+                changed = True
+        if changed:
+            self.brains.set_members(np.array(sorted(self.members)))
+
+    def _missions(self) -> None:
+        for key, data in self._mission_sub.drain():
+            msg = self._decode(data, Mission, key)
+            if isinstance(msg, Mission):
+                self.apply_mission(msg)
+        for key, data in self._control_sub.drain():
+            msg = self._decode(data, RunControl, key)
+            if isinstance(msg, RunControl) and msg.state == "done":
+                self.done = True
+
+    def apply_mission(self, m: Mission) -> None:
+        """Switch shape, spacing or destination live (the operator's `skyflock mission`)."""
+        b = self.brains
+        form = b.formation
+        if m.formation is not None:
+            form = replace(form, shape=Shape(m.formation))
+        if m.spacing_m is not None:
+            form = replace(form, spacing_m=float(m.spacing_m))
+        b.formation = form
+        if m.destination_m is not None:
+            from agent.route import Route
+
+            cfg = RouteConfig(kind=RouteKind.POINT, destination_m=tuple(m.destination_m))  # type: ignore[arg-type]
+            b.route = Route.from_config(cfg, b.route.lookahead_m)
+            b.structure = replace(b.structure, route_s_m=np.zeros(1))
+        b.set_members(b.members)
+        log.info("agent %d: mission %s", self.id, m)
+
+    # One tick -----------------------------------------------------------------------------
+    def step(self, state: VehicleState) -> VelocityCommand:
+        """Run one tick on the vehicle state `state`; publish broadcast and command."""
+        tick = state.tick
+        sim_now = tick * self.dt_s if self.clock == "lockstep" else self.now()
+        pos = np.asarray(state.pos_m, dtype=np.float64)
+        self._membership()
+        self._missions()
+        self._follow_cell(pos)
+        peers = self._receive_peers(sim_now, pos)
+        inbox = peer_state(peers)
+        pts = np.zeros((len(peers), self.capacity, 3))
+        pmask = np.zeros((len(peers), self.capacity), dtype=np.bool_)
+        for k, p in enumerate(peers):
+            pts[k], pmask[k] = readings(p.obstacles, self.capacity)
+        own_pts, own_mask = readings(state.obstacles, self.capacity)
+        out = self.brains.tick(
+            sim_now,
+            pos[None],
+            np.asarray(state.vel_m_s, dtype=np.float64)[None],
+            own_pts[None],
+            own_mask[None],
+            np.zeros(len(peers), dtype=np.int64),
+            inbox,
+            pts,
+            pmask,
+        )
+        assert self._publisher is not None
+        self._publisher.put(encode(to_broadcast(out, tick, sim_now, self.status)))
+        self._cmd_seq += 1
+        st = self.brains.structure
+        route_done = bool(st.formed[0] and st.route_s_m[0] >= self.brains.route.length_m - 1e-6)
+        cmd = VelocityCommand(
+            vehicle=self.id,
+            seq=self._cmd_seq,
+            tick=tick,
+            stamp_s=sim_now,
+            vel_m_s=tuple(map(float, out.command_m_s[0])),  # type: ignore[arg-type]
+            mode=int(out.mode[0]),
+            ideal_m=tuple(map(float, out.ideal_m[0])),  # type: ignore[arg-type]
+            centre_m=tuple(map(float, st.centre_m[0])),  # type: ignore[arg-type]
+            heading_rad=float(st.heading_rad[0]),
+            route_done=route_done,
+        )
+        self._cmd_pub.put(encode(cmd))
+        self.stats.ticks += 1
+        return cmd
+
+    def _latest_state(self) -> VehicleState | None:
+        newest = None
+        for key, data in self._state_sub.drain():
+            msg = self._decode(data, VehicleState, key)
+            if isinstance(msg, VehicleState) and msg.vehicle == self.id:
+                if newest is None or msg.seq > newest.seq:
+                    newest = msg
+        return newest
+
+    def run(self, idle_timeout_s: float = 30.0) -> None:
+        """Tick until the world says done (or nothing arrives for `idle_timeout_s`)."""
+        last = self.now()
+        next_tick = self.now()
+        while not self.done:
+            state = self._latest_state()
+            self._missions()
+            if self.clock == "lockstep":
+                if state is None:
+                    if self.now() - last > idle_timeout_s:
+                        log.warning(
+                            "agent %d: no vehicle state for %.0f s", self.id, idle_timeout_s
+                        )
+                        return
+                    time.sleep(0.0005)
+                    continue
+                last = self.now()
+                self.step(state)
+                continue
+            if state is not None:
+                self._last_state, last = state, self.now()
+            if self._last_state is None or self.now() < next_tick:
+                if self.now() - last > idle_timeout_s:
+                    return
+                time.sleep(min(0.002, max(0.0, next_tick - self.now())))
+                continue
+            next_tick += self.dt_s
+            self.step(self._last_state)
+
+    def close(self) -> None:
+        self._token.close()
+        for sub in self._peer_subs.values():
+            sub.close()

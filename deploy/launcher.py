@@ -1,0 +1,155 @@
+"""The one-host launcher: a Zenoh router, the world and N agents, each its own OS process.
+
+Every process it starts it stops, by its PID: on completion, on Ctrl-C and on failure (SIGTERM,
+then SIGKILL after a grace period). The router listens on a free loopback port; every process
+logs to `OUT/logs/NAME.log`. The run's scenario is the resolved `OUT/scenario.json`, so that the
+world and every agent fly exactly the same settings.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from contextlib import suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from protocol.errors import SkyflockError
+
+__all__ = ["Launcher", "LaunchError", "free_port"]
+
+log = logging.getLogger(__name__)
+
+
+class LaunchError(SkyflockError):
+    """A process of the swarm failed to start or died unexpectedly."""
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "deploy.cli", *args]
+
+
+@dataclass
+class Launcher:
+    """Start and stop a swarm on this host; `run()` waits for the world to finish."""
+
+    scenario_path: Path
+    agents: int
+    out_dir: Path
+    swarm: str = "default"
+    clock: str = "lockstep"
+    port: int = 0
+    grace_s: float = 5.0
+    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
+        logs = self.out_dir / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        with open(logs / f"{name}.log", "wb") as out:
+            env = {
+                **os.environ,
+                "PYTHONUNBUFFERED": "1",
+                "ZENOH_RUNTIME": "(app: (worker_threads: 2))",
+            }
+            p = subprocess.Popen(
+                argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+            )
+        self.procs[name] = p
+        log.debug("started %s pid %d", name, p.pid)
+        return p
+
+    def start(self) -> None:
+        if not self.port:
+            self.port = free_port()
+        self._spawn("router", _cli("router", "--listen", self.endpoint))
+        time.sleep(0.3)
+        common = ["--connect", self.endpoint, "--swarm", self.swarm, "--clock", self.clock]
+        self._spawn(
+            "world",
+            _cli("world", str(self.scenario_path), *common, "--out", str(self.out_dir), "--quiet"),
+        )
+        for i in range(self.agents):
+            self._spawn(
+                f"agent-{i}", _cli("agent", "--id", str(i), str(self.scenario_path), *common)
+            )
+
+    def kill(self, name: str) -> None:
+        """SIGKILL one process (the robustness test's crash)."""
+        p = self.procs[name]
+        with suppress(ProcessLookupError):
+            os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+
+    def wait_world(
+        self, timeout_s: float, progress: Callable[[int, int], None] | None = None
+    ) -> int:
+        world = self.procs["world"]
+        deadline = time.monotonic() + timeout_s
+        status = self.out_dir / "progress.json"
+        while world.poll() is None:
+            if time.monotonic() > deadline:
+                raise LaunchError(f"the world did not finish within {timeout_s:.0f} s")
+            dead = [n for n in ("router",) if self.procs[n].poll() is not None]
+            if dead:
+                raise LaunchError(f"{dead[0]} exited early; see {self.out_dir}/logs/{dead[0]}.log")
+            if progress is not None and status.exists():
+                with suppress(ValueError, OSError):
+                    p = json.loads(status.read_text())
+                    progress(int(p["frame"]), int(p["frames"]))
+            time.sleep(0.2)
+        if world.returncode != 0:
+            raise LaunchError(
+                f"the world exited with {world.returncode}; see {self.out_dir}/logs/world.log"
+            )
+        return world.returncode
+
+    def stop(self) -> None:
+        """Stop every process this launcher started: SIGTERM, then SIGKILL after the grace."""
+        for name, p in self.procs.items():
+            if p.poll() is None and name != "router":
+                with suppress(ProcessLookupError):
+                    p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + self.grace_s
+        for name, p in self.procs.items():
+            if name == "router":
+                continue
+            with suppress(subprocess.TimeoutExpired):
+                p.wait(max(0.0, deadline - time.monotonic()))
+        router = self.procs.get("router")
+        if router is not None and router.poll() is None:
+            router.send_signal(signal.SIGTERM)
+            with suppress(subprocess.TimeoutExpired):
+                router.wait(self.grace_s)
+        for p in self.procs.values():
+            if p.poll() is None:
+                with suppress(ProcessLookupError):
+                    p.kill()
+                p.wait()
+
+    def alive(self) -> list[str]:
+        return [n for n, p in self.procs.items() if p.poll() is None]
+
+    def __enter__(self) -> Launcher:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

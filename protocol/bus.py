@@ -1,0 +1,213 @@
+"""The bus seam: publish bytes on a key, drain what arrived on a key expression, liveliness.
+
+`Bus` is what agent and world nodes use; `protocol.zenoh_bus.ZenohBus` is the real one (the only
+module that imports zenoh) and `MemoryBus` below runs everything in one process for unit tests.
+Subscriptions queue samples until the owner drains them once per tick: no user code runs in a
+transport callback (measured: callbacks that do work collapse past about 60 processes).
+
+Key expressions follow Zenoh's: chunks separated by '/', `*` matches one chunk, `**` any number.
+This module imports the standard library only.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Protocol
+
+__all__ = [
+    "Bus",
+    "LivelinessWatch",
+    "MemoryBus",
+    "MemoryHub",
+    "Publisher",
+    "Subscription",
+    "Token",
+    "key_matches",
+]
+
+
+class Publisher(Protocol):
+    def put(self, payload: bytes) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class Subscription(Protocol):
+    def drain(self) -> list[tuple[str, bytes]]:
+        """Every (key, payload) received since the last drain, oldest first."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class Token(Protocol):
+    def close(self) -> None: ...
+
+
+class LivelinessWatch(Protocol):
+    def drain(self) -> list[tuple[str, bool]]:
+        """(token key, alive) changes since the last drain; alive tokens seen at start too."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class Bus(Protocol):
+    def publisher(self, key: str) -> Publisher: ...
+
+    def put(self, key: str, payload: bytes) -> None: ...
+
+    def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription: ...
+
+    def token(self, key: str) -> Token: ...
+
+    def watch(self, keyexpr: str) -> LivelinessWatch: ...
+
+    def close(self) -> None: ...
+
+
+def key_matches(keyexpr: str, key: str) -> bool:
+    """Whether the concrete `key` is matched by `keyexpr` (`*` one chunk, `**` zero or more)."""
+    pattern, chunks = keyexpr.split("/"), key.split("/")
+
+    def match(i: int, j: int) -> bool:
+        if i == len(pattern):
+            return j == len(chunks)
+        if pattern[i] == "**":
+            return any(match(i + 1, k) for k in range(j, len(chunks) + 1))
+        if j == len(chunks):
+            return False
+        return (pattern[i] == "*" or pattern[i] == chunks[j]) and match(i + 1, j + 1)
+
+    return match(0, 0)
+
+
+# In-memory implementation ---------------------------------------------------------------------
+@dataclass
+class _MemSub:
+    hub: MemoryHub
+    keyexpr: str
+    capacity: int
+    queue: deque[tuple[str, bytes]] = field(default_factory=deque)
+
+    def drain(self) -> list[tuple[str, bytes]]:
+        with self.hub.lock:
+            out = list(self.queue)
+            self.queue.clear()
+        return out
+
+    def close(self) -> None:
+        with self.hub.lock:
+            if self in self.hub.subs:
+                self.hub.subs.remove(self)
+
+
+@dataclass
+class _MemWatch:
+    hub: MemoryHub
+    keyexpr: str
+    queue: deque[tuple[str, bool]] = field(default_factory=deque)
+
+    def drain(self) -> list[tuple[str, bool]]:
+        with self.hub.lock:
+            out = list(self.queue)
+            self.queue.clear()
+        return out
+
+    def close(self) -> None:
+        with self.hub.lock:
+            if self in self.hub.watches:
+                self.hub.watches.remove(self)
+
+
+@dataclass
+class _MemToken:
+    hub: MemoryHub
+    key: str
+    closed: bool = False
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.hub.liveliness(self.key, False)
+
+
+@dataclass
+class _MemPublisher:
+    bus: MemoryBus
+    key: str
+
+    def put(self, payload: bytes) -> None:
+        self.bus.put(self.key, payload)
+
+    def close(self) -> None:
+        pass
+
+
+class MemoryHub:
+    """The shared medium of several `MemoryBus` clients (one per simulated process)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.subs: list[_MemSub] = []
+        self.watches: list[_MemWatch] = []
+        self.alive: set[str] = set()
+        self.deliveries = 0
+
+    def publish(self, key: str, payload: bytes) -> None:
+        with self.lock:
+            for sub in self.subs:
+                if key_matches(sub.keyexpr, key):
+                    if len(sub.queue) >= sub.capacity:
+                        sub.queue.popleft()  # a ring: the oldest sample goes
+                    sub.queue.append((key, bytes(payload)))
+                    self.deliveries += 1
+
+    def liveliness(self, key: str, alive: bool) -> None:
+        with self.lock:
+            (self.alive.add if alive else self.alive.discard)(key)
+            for w in self.watches:
+                if key_matches(w.keyexpr, key):
+                    w.queue.append((key, alive))
+
+    def client(self) -> MemoryBus:
+        return MemoryBus(self)
+
+
+class MemoryBus:
+    """A `Bus` over a `MemoryHub`: the same semantics as the Zenoh bus, without a network."""
+
+    def __init__(self, hub: MemoryHub) -> None:
+        self.hub = hub
+        self._tokens: list[_MemToken] = []
+
+    def publisher(self, key: str) -> Publisher:
+        return _MemPublisher(self, key)
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.hub.publish(key, payload)
+
+    def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription:
+        sub = _MemSub(self.hub, keyexpr, capacity)
+        with self.hub.lock:
+            self.hub.subs.append(sub)
+        return sub
+
+    def token(self, key: str) -> Token:
+        tok = _MemToken(self.hub, key)
+        self._tokens.append(tok)
+        self.hub.liveliness(key, True)
+        return tok
+
+    def watch(self, keyexpr: str) -> LivelinessWatch:
+        w = _MemWatch(self.hub, keyexpr)
+        with self.hub.lock:
+            self.hub.watches.append(w)
+            w.queue.extend((k, True) for k in sorted(self.hub.alive) if key_matches(keyexpr, k))
+        return w
+
+    def close(self) -> None:
+        for tok in self._tokens:
+            tok.close()

@@ -1,0 +1,247 @@
+"""The world node: every simulated vehicle, in one process, on the bus.
+
+Per tick it publishes each vehicle's own state and sensor reading to that vehicle's agent only,
+applies each vehicle's latest velocity command (a vehicle whose command is older than
+`vehicle.command_timeout_s` holds: its setpoint becomes zero velocity, a hover), integrates the
+kinematics, obstacles and wind, and records the frame.
+
+Clocks: `lockstep` publishes tick k and advances when every live agent has answered tick k, or
+after `lockstep_timeout_s`; it runs faster than real time and reproducibly. `realtime` advances
+at the control rate on the wall clock, whatever has arrived. Membership is the agents' liveliness
+tokens: a vehicle whose agent has left keeps hovering and is recorded as not alive.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.bus import Bus
+from protocol.errors import PeerMessageError
+from protocol.keys import Keys
+from protocol.messages import RunControl, VehicleState, VelocityCommand, decode, encode
+from protocol.scenario import Scenario
+from world.kinematics import VehicleLimits, ground_velocity, step_vehicles
+from world.obstacles import ObstacleField
+from world.recording import Recorder, Recording
+from world.sensor import sense
+from world.spawn import spawn
+from world.wind import Wind
+
+__all__ = ["WorldNode", "WorldResult"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class WorldResult:
+    recording: Recording
+    field: ObstacleField
+    arrived: bool
+    drops: dict[str, int]
+
+
+class WorldNode:
+    def __init__(
+        self,
+        scenario: Scenario,
+        bus: Bus,
+        *,
+        swarm: str = "default",
+        clock: str = "lockstep",
+        lockstep_timeout_s: float = 2.0,
+        start_timeout_s: float = 60.0,
+        now: Callable[[], float] = time.monotonic,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> None:
+        s = scenario
+        self.s = s
+        self.bus = bus
+        self.keys = Keys(swarm)
+        self.clock = clock
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self.start_timeout_s = start_timeout_s
+        self.now = now
+        self.progress = progress
+        self.n = s.agents.count
+        rng = np.random.default_rng(s.seed)
+        self.pos, self.vel = spawn(s.agents, rng)
+        self.wind = Wind.from_config(s.wind, np.random.default_rng([s.seed, 1]))
+        self.field = ObstacleField.from_configs(s.obstacles)
+        self.sensed_field = self.field.convex_parts()
+        self.limits = VehicleLimits.from_config(s.vehicle)
+        self.cmd = np.zeros((self.n, 3))
+        self.cmd_tick = np.full(self.n, -(10**9))
+        self.cmd_time = np.full(self.n, -np.inf)
+        self.mode = np.zeros(self.n, dtype=np.int8)
+        self.ideal = self.pos.copy()
+        self.centre = self.pos.copy()
+        self.heading = np.zeros(self.n)
+        self.route_done = np.zeros(self.n, dtype=np.bool_)
+        self.alive = np.zeros(self.n, dtype=np.bool_)
+        self.seen = np.zeros(self.n, dtype=np.bool_)
+        self.drops: dict[str, int] = {}
+        self._cmd_sub = bus.subscribe(self.keys.vehicle_cmd_all(), capacity=65536)
+        self._watch = bus.watch(self.keys.alive_all())
+        self._state_pubs = [bus.publisher(self.keys.vehicle_state(i)) for i in range(self.n)]
+        self._control = bus.publisher(self.keys.control())
+        self._seq = 0
+        self.w = self.wind.velocity_m_s(0.0, self.pos)  # the wind of the last integration
+
+    # Receiving ------------------------------------------------------------------------------
+    def _drop(self, reason: str) -> None:
+        self.drops[reason] = self.drops.get(reason, 0) + 1
+
+    def _membership(self) -> None:
+        for key, alive in self._watch.drain():
+            try:
+                i = self.keys.parse_alive(key)
+            except PeerMessageError as exc:
+                self._drop(exc.reason)
+                continue
+            if 0 <= i < self.n:
+                self.alive[i] = alive
+                self.seen[i] |= alive
+                if not alive:
+                    log.info("world: agent %d left", i)
+
+    def _commands(self) -> None:
+        for key, data in self._cmd_sub.drain():
+            try:
+                i = self.keys.parse_vehicle_cmd(key)
+                msg = decode(data, VelocityCommand)
+            except PeerMessageError as exc:
+                self._drop(exc.reason)
+                continue
+            if msg.vehicle != i or not 0 <= i < self.n:
+                self._drop("spoofed")
+                continue
+            if msg.tick < self.cmd_tick[i]:
+                continue
+            self.cmd_tick[i], self.cmd_time[i] = msg.tick, self.now()
+            self.cmd[i] = msg.vel_m_s
+            self.mode[i] = msg.mode
+            self.ideal[i], self.centre[i] = msg.ideal_m, msg.centre_m
+            self.heading[i] = msg.heading_rad
+            self.route_done[i] = msg.route_done
+
+    # Ticking --------------------------------------------------------------------------------
+    def _publish_states(self, tick: int, stamp_s: float) -> None:
+        points, mask = sense(self.sensed_field, self.pos, self.s.sensor.range_m)
+        ground = ground_velocity(self.vel, self.w)
+        self._seq += 1
+        for i in range(self.n):
+            obs = tuple((int(p), *map(float, points[i, p])) for p in np.flatnonzero(mask[i]))
+            msg = VehicleState(
+                vehicle=i,
+                seq=self._seq,
+                tick=tick,
+                stamp_s=stamp_s,
+                pos_m=tuple(map(float, self.pos[i])),  # type: ignore[arg-type]
+                vel_m_s=tuple(map(float, ground[i])),  # type: ignore[arg-type]
+                obstacles=obs,  # type: ignore[arg-type]
+            )
+            self._state_pubs[i].put(encode(msg))
+
+    def _wait_for_agents(self) -> None:
+        deadline = self.now() + self.start_timeout_s
+        while self.now() < deadline:
+            self._membership()
+            if self.alive.all():
+                return
+            time.sleep(0.01)
+        log.warning("world: only %d of %d agents came up; flying those", self.alive.sum(), self.n)
+
+    def _wait_for_answers(self, tick: int) -> None:
+        deadline = self.now() + self.lockstep_timeout_s
+        while True:
+            self._commands()
+            self._membership()
+            waiting = self.alive & (self.cmd_tick < tick)
+            if not waiting.any():
+                return
+            if self.now() > deadline:
+                log.warning(
+                    "world: tick %d: no answer from agents %s",
+                    tick,
+                    np.flatnonzero(waiting).tolist(),
+                )
+                return
+            time.sleep(0.0002)
+
+    def _arrived(self) -> bool:
+        live = self.alive
+        if not live.any() or not self.route_done[live].all():
+            return False
+        tol = self.s.algorithm.formation_tolerance_m
+        err = np.linalg.norm(self.ideal[live] - self.pos[live], axis=-1)
+        end = np.asarray(self._route_end())
+        near = np.linalg.norm(self.centre[live].mean(axis=0) - end) <= self.s.route.arrive_radius_m
+        return bool(near and err.max() <= tol)
+
+    def _route_end(self) -> tuple[float, float, float]:
+        r = self.s.route
+        if r.kind.value == "waypoints":
+            return r.waypoints_m[-1]
+        if r.kind.value == "figure-eight":
+            return r.centre_m
+        return r.destination_m
+
+    def run(self) -> WorldResult:
+        s, dt = self.s, self.s.dt_s
+        frames = int(round(s.run.max_duration_s / dt))
+        rec = Recorder(
+            dt,
+            {
+                "scenario": s.name,
+                "seed": s.seed,
+                "backend": "processes",
+                "clock": self.clock,
+                "route_end_m": list(self._route_end()),
+            },
+        )
+        self._wait_for_agents()
+        arrived = False
+        t0 = self.now()
+        for k in range(frames + 1):
+            stamp = k * dt
+            self._publish_states(k, stamp)
+            if self.clock == "lockstep":
+                self._wait_for_answers(k)
+            else:
+                target = t0 + (k + 1) * dt
+                while self.now() < target:
+                    self._commands()
+                    time.sleep(min(0.001, max(0.0, target - self.now())))
+                self._commands()
+                self._membership()
+            fresh = (self.now() - self.cmd_time) <= s.vehicle.command_timeout_s
+            if self.clock == "lockstep":
+                fresh = self.cmd_tick >= k
+            cmd = np.where((fresh & self.alive)[:, None], self.cmd, 0.0)
+            rec.append(
+                positions_m=self.pos,
+                velocities_m_s=ground_velocity(self.vel, self.w),
+                commands_m_s=cmd,
+                modes=self.mode,
+                ideal_m=self.ideal,
+                centre_m=self.centre,
+                heading_rad=self.heading,
+                wind_m_s=self.w,
+                alive=self.alive,
+            )
+            if self.progress is not None:
+                self.progress(k, frames)
+            if s.run.stop_on_arrival and self._arrived():
+                arrived = True
+                break
+            if k == frames or (self.seen.any() and not self.alive.any()):
+                break
+            self.w = self.wind.velocity_m_s(stamp, self.pos)
+            self.pos, self.vel = step_vehicles(self.pos, self.vel, cmd, self.w, self.limits, dt)
+        self._control.put(encode(RunControl(seq=1, state="done", tick=k, stamp_s=k * dt)))
+        return WorldResult(rec.finish(), self.field, arrived, dict(self.drops))
