@@ -337,9 +337,9 @@ class AgentNode:
         newest = None
         for key, data in self._state_sub.drain():
             msg = self._decode(data, VehicleState, key)
-            if isinstance(msg, VehicleState) and msg.vehicle == self.id:
-                if newest is None or msg.seq > newest.seq:
-                    newest = msg
+            fresher = newest is None or (isinstance(msg, VehicleState) and msg.seq > newest.seq)
+            if isinstance(msg, VehicleState) and msg.vehicle == self.id and fresher:
+                newest = msg
         return newest
 
     def run(self, idle_timeout_s: float = 30.0) -> None:

@@ -93,13 +93,16 @@ def run_agent(
     try:
         node = AgentNode(agent_id, scenario, bus, swarm=swarm, clock=clock)
         node.run()
-        log.info(
-            "agent %d: %d ticks, %d received, drops %s",
-            agent_id,
-            node.stats.ticks,
-            node.stats.received,
-            dict(node.stats.drops),
-        )
+        st = node.stats
+        summary = {
+            "agent": agent_id,
+            "ticks": st.ticks,
+            "received": st.received,
+            "beyond_radius": st.beyond_radius,
+            "impaired_drops": node.inbox.dropped,
+            "drops": dict(st.drops),
+        }
+        print("agent summary " + json.dumps(summary), flush=True)
         node.close()
     finally:
         bus.close()

@@ -1,0 +1,110 @@
+"""Radius-limited delivery is exact: every agent receives the broadcast of every peer within R and
+of no peer beyond it, through spatial-cell keys and the distance check, on a real Zenoh router
+and on the in-memory bus."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agent.node import AgentNode
+from deploy.launcher import free_port
+from protocol.bus import Bus, MemoryHub
+from protocol.messages import AgentBroadcast, encode
+from protocol.scenario import CommsConfig, Scenario
+from protocol.zenoh_bus import ZenohBus, open_router
+
+RADIUS_M = 30.0
+
+
+def broadcast(i: int, pos: np.ndarray) -> AgentBroadcast:
+    return AgentBroadcast(
+        sender=i,
+        seq=1,
+        tick=0,
+        stamp_s=0.0,
+        pos_m=tuple(map(float, pos)),  # type: ignore[arg-type]
+        vel_m_s=(0.0, 0.0, 0.0),
+        error_m=(0.0, 0.0, 0.0),
+        centre_m=(0.0, 0.0, 0.0),
+        heading_rad=0.0,
+        mode=0,
+        structure_ok=False,
+        formed=False,
+        status="ok",
+    )
+
+
+def deliver(buses: list[Bus], positions: np.ndarray, settle_s: float) -> list[set[int]]:
+    s = replace(Scenario(), comms=CommsConfig(broadcast_radius_m=RADIUS_M))
+    nodes = [AgentNode(i, s, bus) for i, bus in enumerate(buses)]
+    ids = set(range(len(nodes)))
+    for node, pos in zip(nodes, positions, strict=True):
+        node.members = ids
+        node._follow_cell(pos)
+    time.sleep(settle_s)  # let subscriptions reach the router
+    for i, (node, pos) in enumerate(zip(nodes, positions, strict=True)):
+        assert node._publisher is not None
+        node._publisher.put(encode(broadcast(i, pos)))
+    time.sleep(settle_s)
+    got = [
+        {m.sender for m in node._receive_peers(0.0, pos)}
+        for node, pos in zip(nodes, positions, strict=True)
+    ]
+    for node in nodes:
+        node.close()
+    return got
+
+
+def truth(positions: np.ndarray) -> list[set[int]]:
+    d = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+    return [
+        {j for j in range(len(positions)) if j != i and d[i, j] <= RADIUS_M}
+        for i in range(len(positions))
+    ]
+
+
+def positions(seed: int, n: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    # A 4R x 4R x R slab straddling cell borders (negative cells too), plus a pair exactly R apart.
+    pos = rng.uniform(
+        [-2 * RADIUS_M, -2 * RADIUS_M, 0.0], [2 * RADIUS_M, 2 * RADIUS_M, RADIUS_M], size=(n, 3)
+    )
+    pos[0], pos[1] = (0.0, 0.0, 5.0), (RADIUS_M, 0.0, 5.0)
+    return pos
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_memory_bus_delivers_exactly_the_peers_within_r(seed: int) -> None:
+    hub = MemoryHub()
+    pos = positions(seed, 16)
+    got = deliver([hub.client() for _ in pos], pos, settle_s=0.0)
+    assert got == truth(pos)
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_router([endpoint])
+    try:
+        yield endpoint
+    finally:
+        session.close()
+
+
+@pytest.mark.slow
+def test_zenoh_delivers_exactly_the_peers_within_r(router: str) -> None:
+    pos = positions(11, 12)
+    buses: list[Bus] = [ZenohBus([router]) for _ in pos]
+    try:
+        got = deliver(buses, pos, settle_s=0.8)
+    finally:
+        for b in buses:
+            b.close()
+    expected = truth(pos)
+    assert sum(len(s) for s in expected) > 10  # the case is not trivial
+    assert got == expected
