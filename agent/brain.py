@@ -246,6 +246,7 @@ class Brains:
         broadcast = PeerState(
             sender=self.ids.copy(),
             seq=self.seq.copy(),
+            stamp_s=np.full(self.ids.shape, now_s),
             pos_m=np.array(pos_m, dtype=np.float64),
             vel_m_s=np.array(vel_m_s, dtype=np.float64),
             error_m=error,
@@ -298,8 +299,12 @@ class Brains:
 
     def _advance_structure(self, now_s: float, own_error_m: np.ndarray) -> None:
         cfg, st, dt = self.cfg, self.structure, self.dt_s
-        known = self.peers.valid & self.peers.entries.structure_ok
-        peer_centre, n = _masked_mean(self.peers.entries.centre_m, known)
+        e = self.peers.entries
+        known = self.peers.valid & e.structure_ok
+        # A peer's estimate is as old as its broadcast: carry it forward with our own structure
+        # velocity (the structure is shared), or latency drags every estimate back.
+        age = np.clip(now_s - e.stamp_s, 0.0, self.comms.stale_after_s)
+        peer_centre, n = _masked_mean(e.centre_m + st.vel_m_s[:, None, :] * age[..., None], known)
         peer_err, _ = _masked_mean(self.peers.entries.error_m, known)
         mean_err = (peer_err * n[:, None] + own_error_m) / (n + 1)[:, None]
         target = self._target(now_s)
@@ -308,7 +313,7 @@ class Brains:
         has = (n > 0)[:, None]
         centre = st.centre_m + v_c * dt
         centre = centre + np.where(has, cfg.consensus_gain * (peer_centre - st.centre_m), 0.0)
-        heading = self._turn(st, v_dest, known)
+        heading = self._turn(st, v_dest, known, age)
         turn_rate = _wrap(heading - st.heading_rad) / dt
         route_s = np.where(
             st.formed,
@@ -325,7 +330,9 @@ class Brains:
             route_s_m=route_s,
         )
 
-    def _turn(self, st: Structure, v_dest: np.ndarray, known: np.ndarray) -> np.ndarray:
+    def _turn(
+        self, st: Structure, v_dest: np.ndarray, known: np.ndarray, age_s: np.ndarray
+    ) -> np.ndarray:
         heading = st.heading_rad
         if self.formation.orientation == Orientation.TRAVEL:
             speed_xy = np.hypot(v_dest[:, 0], v_dest[:, 1])
@@ -335,7 +342,7 @@ class Brains:
             step = self.max_turn_rate_rad_s * self.dt_s
             heading = heading + np.clip(_wrap(desired - heading), -step, step)
         # Consensus on heading: circular mean of the peers' estimates.
-        h = self.peers.entries.heading_rad
+        h = self.peers.entries.heading_rad + st.turn_rate_rad_s[:, None] * age_s
         c, n = _masked_mean(np.cos(h), known)
         s, _ = _masked_mean(np.sin(h), known)
         delta = np.where(n > 0, _wrap(np.arctan2(s, c) - heading), 0.0)

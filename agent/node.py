@@ -71,6 +71,7 @@ def peer_state(msgs: list[AgentBroadcast]) -> PeerState:
     return PeerState(
         sender=np.array([b.sender for b in msgs], dtype=np.int64),
         seq=np.array([b.seq for b in msgs], dtype=np.int64),
+        stamp_s=np.array([b.stamp_s for b in msgs], dtype=np.float64),
         pos_m=vec("pos_m"),
         vel_m_s=vec("vel_m_s"),
         error_m=vec("error_m"),

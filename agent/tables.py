@@ -37,6 +37,7 @@ class PeerState:
 
     sender: np.ndarray
     seq: np.ndarray
+    stamp_s: np.ndarray  # the sender's clock when it broadcast (for the age of its estimates)
     pos_m: np.ndarray
     vel_m_s: np.ndarray
     error_m: np.ndarray
@@ -49,6 +50,11 @@ class PeerState:
     def __len__(self) -> int:
         return int(self.sender.shape[0])
 
+    @classmethod
+    def none(cls) -> PeerState:
+        """No broadcasts at all (M = 0)."""
+        return cls(**_empty_like_state((0,)))
+
     def take(self, index: np.ndarray) -> PeerState:
         """The broadcasts at `index` (an int array or a boolean mask)."""
         return PeerState(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
@@ -58,6 +64,7 @@ def _empty_like_state(shape: tuple[int, ...]) -> dict[str, np.ndarray]:
     return {
         "sender": np.full(shape, -1, dtype=np.int64),
         "seq": np.full(shape, -1, dtype=np.int64),
+        "stamp_s": np.zeros(shape),
         "pos_m": np.zeros(shape + (3,)),
         "vel_m_s": np.zeros(shape + (3,)),
         "error_m": np.zeros(shape + (3,)),

@@ -95,7 +95,7 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
         points, mask = sense(sensed_field, pos, s.sensor.range_m)
         if outbox is None:
             rows = cols = np.zeros(0, dtype=np.int64)
-            inbox = PeerState(**{f: v[:0] for f, v in _state_dict(brains, pos).items()})
+            inbox = PeerState.none()
             in_pts, in_mask = points[:0], mask[:0]
         else:
             rows, cols = radius_pairs(outbox.broadcast.pos_m, pos, s.comms.broadcast_radius_m)
@@ -135,19 +135,3 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
         pos, vel = step_vehicles(pos, vel, out.command_m_s, w, limits, dt)
         outbox = out
     return InprocRun(s, rec.finish(), field, arrived)
-
-
-def _state_dict(brains: Brains, pos: np.ndarray) -> dict[str, np.ndarray]:
-    b = PeerState(
-        sender=brains.ids,
-        seq=brains.seq,
-        pos_m=pos,
-        vel_m_s=pos,
-        error_m=pos,
-        centre_m=pos,
-        heading_rad=brains.ids.astype(float),
-        mode=brains.ids.astype(np.int8),
-        structure_ok=brains.ids > 0,
-        formed=brains.ids > 0,
-    )
-    return {f: getattr(b, f) for f in b.__dataclass_fields__}

@@ -260,7 +260,7 @@ class AlgorithmConfig:
     w_restore: float = 0.5
     v_min_m_s: float = 0.0
     v_max_m_s: float = 10.0
-    structure_speed_m_s: float = 5.0
+    structure_speed_m_s: float = 4.0
     formation_law: FormationLaw = FormationLaw.STRUCTURE
     obstacle_repulsion: ObstacleRepulsion = ObstacleRepulsion.SUM
     avoidance_law: AvoidanceLaw = AvoidanceLaw.DAMPED

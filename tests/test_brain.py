@@ -36,6 +36,7 @@ def no_messages() -> PeerState:
     return PeerState(
         sender=np.zeros(0, np.int64),
         seq=np.zeros(0, np.int64),
+        stamp_s=np.zeros(0),
         pos_m=np.zeros((0, 3)),
         vel_m_s=np.zeros((0, 3)),
         error_m=np.zeros((0, 3)),
@@ -53,6 +54,7 @@ def peer_messages(senders: list[int], pos_m: list[tuple[float, float, float]]) -
         no_messages(),
         sender=np.array(senders, np.int64),
         seq=np.ones(m, np.int64),
+        stamp_s=np.zeros(m),
         pos_m=np.array(pos_m, dtype=np.float64),
         vel_m_s=np.zeros((m, 3)),
         error_m=np.zeros((m, 3)),

@@ -18,6 +18,7 @@ def msgs(
     return PeerState(
         sender=np.array(sender, dtype=np.int64),
         seq=np.array(seq, dtype=np.int64),
+        stamp_s=np.zeros(m),
         pos_m=pos,
         vel_m_s=pos * 0.5,
         error_m=pos * 0.25,
