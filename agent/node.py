@@ -35,6 +35,7 @@ from protocol.impairment import ImpairedInbox, LinkImpairment
 from protocol.keys import Keys
 from protocol.messages import (
     AgentBroadcast,
+    AgentStatus,
     Mission,
     RunControl,
     VehicleState,
@@ -173,6 +174,8 @@ class AgentNode:
         self._token = bus.token(self.keys.alive(agent_id))
         self._last_state: VehicleState | None = None
         self._cmd_seq = 0
+        self._status_pub = bus.publisher(self.keys.monitor_agent(agent_id))
+        self._status_due_s = 0.0
 
     # Receiving --------------------------------------------------------------------------------
     def _drop(self, reason: str, detail: str) -> None:
@@ -332,7 +335,35 @@ class AgentNode:
         )
         self._cmd_pub.put(encode(cmd))
         self.stats.ticks += 1
+        self._report(tick, sim_now, out)
         return cmd
+
+    def _report(self, tick: int, sim_now: float, out: TickOutput) -> None:
+        """About once a second, tell monitors how this agent is doing."""
+        wall = self.now()
+        if wall < self._status_due_s:
+            return
+        self._status_due_s = wall + 1.0
+        b = self.brains
+        pos = out.broadcast.pos_m[0]
+        d = np.linalg.norm(b.peers.entries.pos_m[0] - pos, axis=-1)
+        near = int((b.peers.valid[0] & (d <= self.scenario.algorithm.neighbour_radius_m)).sum())
+        status = AgentStatus(
+            agent=self.id,
+            seq=self.stats.ticks,
+            tick=tick,
+            stamp_s=sim_now,
+            mode=int(out.mode[0]),
+            error_m=float(np.linalg.norm(out.broadcast.error_m[0])),
+            neighbours=near,
+            peers=int(b.peers.valid[0].sum()),
+            received=self.stats.received,
+            drops=sum(self.stats.drops.values()),
+            beyond_radius=self.stats.beyond_radius,
+            impaired_drops=self.inbox.dropped,
+            status=self.status,
+        )
+        self._status_pub.put(encode(status))
 
     def _latest_state(self) -> VehicleState | None:
         newest = None

@@ -103,6 +103,10 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scenario", help="name or path")
     _add_net(p)
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p = sub.add_parser("monitor", help="a live table of every agent of a flying swarm")
+    _add_net(p)
+    p.add_argument("--interval", type=float, default=1.0, help="seconds between redraws")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
     p = sub.add_parser("mission", help="change shape, spacing or destination of a flying swarm")
     _add_net(p)
     p.add_argument("--formation", choices=[x.value for x in Shape])
@@ -219,6 +223,12 @@ def _run_process(args: argparse.Namespace) -> int:
         return nodes.run_agent(
             args.id, args.scenario, connect=connect, swarm=args.swarm, clock=args.clock
         )
+    if args.command == "monitor":
+        from deploy.monitor import run_monitor
+
+        return run_monitor(
+            connect=connect, swarm=args.swarm, interval_s=args.interval, duration_s=args.duration
+        )
     if args.spacing is not None and not args.spacing > 0:
         raise ConfigError("--spacing", "a number > 0", args.spacing)
     return nodes.run_mission(
@@ -261,7 +271,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 clock=args.clock,
                 impairment=imp,
             )
-        if args.command in ("router", "world", "agent", "mission"):
+        if args.command in ("router", "world", "agent", "mission", "monitor"):
             return _run_process(args)
         if args.command == "paper":
             return run_paper(args.experiment, out=args.out, seeds=args.seeds, quiet=args.quiet)

@@ -134,8 +134,12 @@ class Keys:
         return f"{self.prefix}/control"
 
     def monitor(self) -> str:
-        """Everything a monitoring tool publishes, under `monitor/`."""
+        """Everything agents publish for monitoring tools, under `monitor/`."""
         return f"{self.prefix}/monitor/*"
+
+    def monitor_agent(self, agent_id: SupportsIndex) -> str:
+        """Where agent `agent_id` publishes its `AgentStatus`."""
+        return f"{self.prefix}/monitor/{_uint(agent_id, 'agent_id')}"
 
     # --- membership (liveliness tokens) ---
 

@@ -36,6 +36,7 @@ from protocol.scenario import Shape
 from protocol.types import Mode
 
 __all__ = [
+    "AgentStatus",
     "FORMATIONS",
     "MAX_ARRAY_LEN",
     "MAX_MAP_LEN",
@@ -163,8 +164,27 @@ class RunControl:
     stamp_s: float
 
 
-Message = AgentBroadcast | VehicleState | VelocityCommand | Mission | RunControl
-T = TypeVar("T", AgentBroadcast, VehicleState, VelocityCommand, Mission, RunControl)
+@dataclass(frozen=True)
+class AgentStatus:
+    """What an agent tells a monitor about itself, about once a second."""
+
+    agent: int
+    seq: int
+    tick: int
+    stamp_s: float
+    mode: int
+    error_m: float
+    neighbours: int
+    peers: int
+    received: int
+    drops: int
+    beyond_radius: int
+    impaired_drops: int
+    status: str
+
+
+Message = AgentBroadcast | VehicleState | VelocityCommand | Mission | RunControl | AgentStatus
+T = TypeVar("T", AgentBroadcast, VehicleState, VelocityCommand, Mission, RunControl, AgentStatus)
 
 
 # --- field kinds: how one field is checked on decode and shaped on encode --------------------
@@ -361,6 +381,21 @@ _SPECS: Final[dict[type, tuple[tuple[str, _Kind], ...]]] = {
         ("state", _RUN_STATE),
         ("tick", _COUNT),
         ("stamp_s", _FLOAT),
+    ),
+    AgentStatus: (
+        ("agent", _COUNT),
+        ("seq", _COUNT),
+        ("tick", _COUNT),
+        ("stamp_s", _FLOAT),
+        ("mode", _MODE),
+        ("error_m", _FLOAT),
+        ("neighbours", _COUNT),
+        ("peers", _COUNT),
+        ("received", _COUNT),
+        ("drops", _COUNT),
+        ("beyond_radius", _COUNT),
+        ("impaired_drops", _COUNT),
+        ("status", _STATUS),
     ),
 }
 

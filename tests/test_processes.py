@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -181,3 +183,43 @@ def test_bad_messages_are_dropped_counted_and_change_nothing(tmp_path: Path) -> 
     run = scenario_metrics(InprocRun(s, rec, field, bool(world["arrived"])))
     assert run["collisions"]["total"] == 0 == clean["collisions"]["total"]
     assert run["formation_frames"] == pytest.approx(clean["formation_frames"], abs=3)
+
+
+def test_operator_switches_shape_live_and_monitor_shows_every_agent(tmp_path: Path) -> None:
+    s = small(n=4, duration_s=24.0)
+    with _launch(s, tmp_path) as launcher:
+        _wait_frame(tmp_path, 350, 120.0)
+        ep = launcher.endpoint
+        sent = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "deploy.cli",
+                "mission",
+                "--connect",
+                ep,
+                "--formation",
+                "circle",
+                "--spacing",
+                "8",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert sent.returncode == 0, sent.stderr
+        mon = subprocess.run(
+            [sys.executable, "-m", "deploy.cli", "monitor", "--connect", ep, "--duration", "2.5"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert mon.returncode == 0, mon.stderr
+        launcher.wait_world(240.0)
+    lines = [ln.split() for ln in mon.stdout.splitlines() if ln.strip()[:1].isdigit()]
+    assert {int(ln[0]) for ln in lines} == {0, 1, 2, 3}
+    rec = Recording.load(tmp_path / "trajectories.npz")
+    ideal = rec.ideal_m[-1]
+    radius = np.linalg.norm(ideal - ideal.mean(axis=0), axis=-1)
+    np.testing.assert_allclose(radius, 8.0 / 2 / np.sin(np.pi / 4), atol=0.05)  # Eq 5, N = 4
+    assert rec.formation_error_m[-1].max() < 1.0
