@@ -60,6 +60,9 @@ class NodeStats:
     impaired_drops: int = 0
     drops: Counter[str] = field(default_factory=Counter)
     last_log_s: float = 0.0
+    in_radius_received: int = 0
+    in_radius_gaps: int = 0  # sequence numbers missing from senders within R
+    ages_s: list[float] = field(default_factory=list)  # receive age samples (realtime clock)
 
 
 def peer_state(msgs: list[AgentBroadcast]) -> PeerState:
@@ -175,6 +178,7 @@ class AgentNode:
         self._last_state: VehicleState | None = None
         self._cmd_seq = 0
         self._status_pub = bus.publisher(self.keys.monitor_agent(agent_id))
+        self._last_seq: dict[int, int] = {}
         self._status_due_s = 0.0
 
     # Receiving --------------------------------------------------------------------------------
@@ -234,12 +238,22 @@ class AgentNode:
                 self.stats.received += 1
                 self.inbox.offer(msg.sender, msg.seq, msg, sim_now_s)
         out = []
+        st = self.stats
         for msg in self.inbox.drain(sim_now_s):
             if msg.sender not in self.members:
                 continue  # departed (or not yet announced): not a member of the formation
             if np.linalg.norm(np.asarray(msg.pos_m) - pos_m) > self.radius_m:
-                self.stats.beyond_radius += 1
+                st.beyond_radius += 1
+                self._last_seq.pop(msg.sender, None)
                 continue
+            last = self._last_seq.get(msg.sender)
+            if last is not None and msg.seq > last + 1:
+                st.in_radius_gaps += msg.seq - last - 1
+            if last is None or msg.seq > last:
+                self._last_seq[msg.sender] = msg.seq
+            st.in_radius_received += 1
+            if self.clock == "realtime" and len(st.ages_s) < 50_000:
+                st.ages_s.append(self.now() - msg.stamp_s)
             out.append(msg)
         return out
 

@@ -11,6 +11,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from protocol.keys import Keys
 from protocol.messages import Mission, encode
 from protocol.scenario_file import load_scenario
@@ -73,6 +75,7 @@ def run_world(
                     "arrived": result.arrived,
                     "drops": result.drops,
                     "frames": result.recording.frames,
+                    "wall_s": result.wall_s,
                 }
             )
         )
@@ -101,6 +104,10 @@ def run_agent(
             "beyond_radius": st.beyond_radius,
             "impaired_drops": node.inbox.dropped,
             "drops": dict(st.drops),
+            "in_radius_received": st.in_radius_received,
+            "in_radius_gaps": st.in_radius_gaps,
+            "age_p50_s": float(np.percentile(st.ages_s, 50)) if st.ages_s else None,
+            "age_p99_s": float(np.percentile(st.ages_s, 99)) if st.ages_s else None,
         }
         print("agent summary " + json.dumps(summary), flush=True)
         node.close()

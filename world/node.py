@@ -43,6 +43,7 @@ class WorldResult:
     field: ObstacleField
     arrived: bool
     drops: dict[str, int]
+    wall_s: float  # wall time of the tick loop (real-time factor = frames * dt / wall_s)
 
 
 class WorldNode:
@@ -244,4 +245,4 @@ class WorldNode:
             self.w = self.wind.velocity_m_s(stamp, self.pos)
             self.pos, self.vel = step_vehicles(self.pos, self.vel, cmd, self.w, self.limits, dt)
         self._control.put(encode(RunControl(seq=1, state="done", tick=k, stamp_s=k * dt)))
-        return WorldResult(rec.finish(), self.field, arrived, dict(self.drops))
+        return WorldResult(rec.finish(), self.field, arrived, dict(self.drops), self.now() - t0)

@@ -1,0 +1,72 @@
+"""Processes versus in-process on every shipped scenario (lockstep clock, no impairment).
+
+Run: python bench/equivalence.py [--scenarios demo cross ...]
+Flies each scenario on both backends and prints success, collisions, frames to form, recovery
+frames and minimum separation side by side, with the relative difference of the frame counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from deploy.outputs import fly, scenario_metrics
+from protocol.scenario_file import load_scenario, shipped_scenarios
+
+
+def summary(m: dict) -> dict:
+    rec = [e["recovery_frames"] for e in m["recovery_frames"]]
+    return {
+        "arrived": m["arrived"],
+        "collisions": m["collisions"]["total"],
+        "formation_frames": m["formation_frames"],
+        "recovery_frames": rec,
+        "min_separation_m": m["min_separation_m"],
+        "frames": m["frames"],
+    }
+
+
+def rel(a: float | None, b: float | None) -> str:
+    if a is None or b is None:
+        return "-"
+    return f"{abs(a - b) / max(abs(b), 1):.1%}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--scenarios", nargs="+", default=sorted(shipped_scenarios()))
+    args = ap.parse_args()
+    print(
+        "| scenario | backend | arrived | collisions | formation frames | recovery frames | "
+        "min separation m | frames | wall s |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name in args.scenarios:
+        s = load_scenario(name)
+        rows = {}
+        for backend in ("inproc", "processes"):
+            with tempfile.TemporaryDirectory() as tmp:
+                t = time.monotonic()
+                m = scenario_metrics(fly(s, backend=backend, out_dir=Path(tmp)))
+                rows[backend] = (summary(m), time.monotonic() - t)
+        for backend, (r, wall) in rows.items():
+            print(
+                f"| {name} | {backend} | {r['arrived']} | {r['collisions']} | "
+                f"{r['formation_frames']} | {r['recovery_frames']} | "
+                f"{r['min_separation_m']:.2f} | {r['frames']} | {wall:.0f} |"
+            )
+        a, b = rows["processes"][0], rows["inproc"][0]
+        recs = ", ".join(
+            rel(x, y) for x, y in zip(a["recovery_frames"], b["recovery_frames"], strict=False)
+        )
+        print(
+            f"| {name} | difference | | | {rel(a['formation_frames'], b['formation_frames'])} "
+            f"| {recs or '-'} | | {rel(a['frames'], b['frames'])} | |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,129 @@
+"""Scale of the distributed runtime: N agent processes, a world and a router, real time, 20 Hz.
+
+Run: python bench/processes_scale.py [--agents 10 30 60 100] [--seconds 20] [--rate 20]
+For each N it flies the `formation` scenario (spread start, the structure holding still) on the
+realtime clock and prints: real-time factor (agent ticks achieved / ticks due), message age at
+receipt p50/p99 (sender's stamp to receiver's clock, both CLOCK_MONOTONIC on this host),
+in-radius loss (sequence numbers missing from peers within R), and per agent process the CPU
+share and resident memory, sampled near the end of the flight. Nothing here is a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from deploy.launcher import Launcher
+from protocol.scenario import AgentsConfig, RouteConfig, RunConfig
+from protocol.scenario_file import load_scenario, scenario_to_dict
+
+TICK_S = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICK_S
+
+
+def memory_mb(pid: int) -> dict[str, float]:
+    """RSS, PSS (shared pages split among the processes sharing them) and private memory."""
+    out = {}
+    for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()[1:]:
+        key, value = line.split(":", 1)
+        out[key] = int(value.split()[0]) / 1024
+    return {
+        "rss": out["Rss"],
+        "pss": out["Pss"],
+        "private": out["Private_Clean"] + out["Private_Dirty"],
+    }
+
+
+def fly(n: int, seconds: float, rate_hz: float, out: Path) -> dict[str, float]:
+    s = load_scenario("formation")
+    side = max(40.0, (n * 1600.0 / 10.0) ** 0.5)
+    s = replace(
+        s,
+        agents=AgentsConfig(count=n, start_extent_m=(side, side, 10.0)),
+        route=RouteConfig(destination_m=s.agents.start_centre_m),
+        run=RunConfig(control_rate_hz=rate_hz, max_duration_s=seconds, stop_on_arrival=False),
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "scenario.json"
+    path.write_text(json.dumps(scenario_to_dict(s)))
+    with Launcher(path, n, out, clock="realtime") as launcher:
+        t_start = time.monotonic()
+        while not (out / "progress.json").exists():
+            time.sleep(0.1)
+        agents = {k: p.pid for k, p in launcher.procs.items() if k.startswith("agent-")}
+        c0 = {k: cpu_s(pid) for k, pid in agents.items()}
+        t0 = time.monotonic()
+        time.sleep(seconds * 0.8)
+        c1 = {k: cpu_s(pid) for k, pid in agents.items() if Path(f"/proc/{pid}").exists()}
+        mem = [memory_mb(pid) for pid in agents.values() if Path(f"/proc/{pid}").exists()]
+        t1 = time.monotonic()
+        world_cpu = cpu_s(launcher.procs["world"].pid)
+        launcher.wait_world(seconds * 10 + 120)
+    rows = []
+    for log in (out / "logs").glob("agent-*.log"):
+        for line in log.read_text().splitlines():
+            if line.startswith("agent summary "):
+                rows.append(json.loads(line.removeprefix("agent summary ")))
+    world = json.loads((out / "world_result.json").read_text())
+    rtf = world["frames"] * (1.0 / rate_hz) / world["wall_s"]
+    got = sum(r["in_radius_received"] for r in rows)
+    gaps = sum(r["in_radius_gaps"] for r in rows)
+    p50 = [r["age_p50_s"] for r in rows if r["age_p50_s"] is not None]
+    p99 = [r["age_p99_s"] for r in rows if r["age_p99_s"] is not None]
+    share = [(c1[k] - c0[k]) / (t1 - t0) for k in c1]
+    return {
+        "agents": n,
+        "agents_reporting": len(rows),
+        "rtf": rtf,
+        "age_p50_ms": 1e3 * float(np.median(p50)) if p50 else float("nan"),
+        "age_p99_ms": 1e3 * float(np.max(p99)) if p99 else float("nan"),
+        "in_radius_loss": gaps / max(got + gaps, 1),
+        "deliveries_per_s": got / seconds,
+        "cpu_per_agent": float(np.mean(share)) if share else float("nan"),
+        "rss_mb": float(np.median([m["rss"] for m in mem])) if mem else float("nan"),
+        "pss_mb": float(np.median([m["pss"] for m in mem])) if mem else float("nan"),
+        "private_mb": float(np.median([m["private"] for m in mem])) if mem else float("nan"),
+        "world_cpu_s": world_cpu,
+        "startup_s": t0 - t_start,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--agents", type=int, nargs="+", default=[10, 30, 60, 100])
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--rate", type=float, default=20.0)
+    args = ap.parse_args()
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
+        f"{platform.python_version()}; realtime clock, {args.rate:.0f} Hz, {args.seconds:.0f} s"
+    )
+    print(
+        f"{'agents':>6} {'RTF':>6} {'age p50 ms':>10} {'age p99 ms':>10} {'in-R loss':>9} "
+        f"{'deliv/s':>8} {'CPU/agent':>9} {'RSS MB':>7} {'start s':>7}"
+    )
+    for n in args.agents:
+        with tempfile.TemporaryDirectory() as tmp:
+            r = fly(n, args.seconds, args.rate, Path(tmp))
+        print(
+            f"{n:>6} {r['rtf']:>6.3f} {r['age_p50_ms']:>10.1f} {r['age_p99_ms']:>10.1f} "
+            f"{r['in_radius_loss']:>9.4f} {r['deliveries_per_s']:>8.0f} "
+            f"{r['cpu_per_agent']:>9.1%} {r['rss_mb_median']:>7.1f} {r['startup_s']:>7.1f}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
