@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
 
 __all__ = ["PLOTTERS"]
 
@@ -79,9 +80,21 @@ def _trajectory_panels(
     axes: tuple[int, int],
     labels: tuple[str, str],
     every: int = 6,
+    obstacles: Any = None,
+    equal: bool = True,
 ) -> None:
+    """One panel per row; `obstacles` (an ObstacleField) drawn as the bounds of their parts."""
     fig, axs = plt.subplots(1, len(rows), figsize=(5 * len(rows), 4.5), squeeze=False)
     for ax, r in zip(axs[0], rows, strict=True):
+        if obstacles is not None:
+            for part in obstacles.convex_parts().obstacles:
+                lo, hi = part.bounds()
+                a, b = axes
+                ax.add_patch(
+                    Rectangle(
+                        (lo[a], lo[b]), hi[a] - lo[a], hi[b] - lo[b], color="0.6", alpha=0.6, lw=0
+                    )
+                )
         pos = np.asarray(r["series"]["positions_m"])  # every 10th frame
         for i in range(pos.shape[1]):
             ax.plot(pos[:, i, axes[0]], pos[:, i, axes[1]], lw=0.6)
@@ -90,7 +103,8 @@ def _trajectory_panels(
         ax.set_title(r.get("shape", ""))
         ax.set_xlabel(labels[0])
         ax.set_ylabel(labels[1])
-        ax.set_aspect("equal", adjustable="datalim")
+        if equal:
+            ax.set_aspect("equal", adjustable="datalim")
     fig.suptitle(title)
     _save(fig, out / name)
 
@@ -119,8 +133,12 @@ def plot_figure_eight(rows: Rows, table: dict[str, Any], out: Path) -> None:
 
 
 def plot_obstacles(rows: Rows, table: dict[str, Any], out: Path) -> None:
+    from protocol.scenario_file import load_scenario
+    from world.obstacles import ObstacleField
+
     for name, fig_no in (("cross", "13"), ("obstacles", "14")):
         srows = _series_rows(rows, scenario=name)
+        field = ObstacleField.from_configs(load_scenario(name).obstacles)
         _trajectory_panels(
             srows,
             out,
@@ -129,6 +147,8 @@ def plot_obstacles(rows: Rows, table: dict[str, Any], out: Path) -> None:
             (0, 2),
             ("x east (m)", "z up (m)"),
             every=10**9,
+            obstacles=field,
+            equal=False,
         )
         _trajectory_panels(
             srows,
@@ -138,6 +158,7 @@ def plot_obstacles(rows: Rows, table: dict[str, Any], out: Path) -> None:
             (0, 1),
             ("x east (m)", "y north (m)"),
             every=10**9,
+            obstacles=field,
         )
     fig, ax = plt.subplots(figsize=(8, 4))
     for r in _series_rows(rows, scenario="obstacles"):

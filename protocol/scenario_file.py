@@ -182,6 +182,15 @@ def _check_route(r: RouteConfig, path: str) -> None:
         raise ConfigError(f"{path}.waypoints_m", "at least 1 waypoint when kind = 'waypoints'", [])
 
 
+def _check_comms(c: CommsConfig, path: str) -> None:
+    # Gilbert-Elliott: P(good -> bad) = dropout / (burst (1 - dropout)) must be a probability.
+    if c.burst > 1.0 and c.dropout > 0.0 and c.dropout / (c.burst * (1.0 - c.dropout)) > 1.0:
+        limit = c.burst / (1.0 + c.burst)
+        raise ConfigError(
+            f"{path}.dropout", f"number <= {limit:.3f} with burst = {c.burst:g}", c.dropout
+        )
+
+
 _UNION_PART = re.compile(r"\.parts\[\d+\]$")
 
 
@@ -201,6 +210,7 @@ _CHECKS: dict[type, Callable[[Any, str], None]] = {
     AlgorithmConfig: _check_algorithm,
     RouteConfig: _check_route,
     ObstacleConfig: _check_obstacle,
+    CommsConfig: _check_comms,
 }
 
 

@@ -223,3 +223,16 @@ def test_operator_switches_shape_live_and_monitor_shows_every_agent(tmp_path: Pa
     radius = np.linalg.norm(ideal - ideal.mean(axis=0), axis=-1)
     np.testing.assert_allclose(radius, 8.0 / 2 / np.sin(np.pi / 4), atol=0.05)  # Eq 5, N = 4
     assert rec.formation_error_m[-1].max() < 1.0
+
+
+def test_latency_and_loss_still_form_up_without_collision(tmp_path: Path) -> None:
+    s = small(n=4, duration_s=20.0)
+    s = replace(s, comms=replace(s.comms, latency_ms=100.0, jitter_ms=20.0, dropout=0.2))
+    m = scenario_metrics(fly(s, backend="processes", out_dir=tmp_path))
+    assert m["collisions"]["total"] == 0
+    assert m["formation_frames"] is not None
+    assert m["final_formation_error_m"] < 1.0
+    rows = _summaries(tmp_path)
+    dropped = sum(r["impaired_drops"] for r in rows)
+    offered = sum(r["in_radius_received"] for r in rows) + dropped
+    assert 0.15 < dropped / offered < 0.25  # the 20 % loss was applied in the receive path

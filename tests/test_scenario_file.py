@@ -546,3 +546,11 @@ def _toml_value(v: object) -> str:
 def test_round_trip_through_toml_text(s: Scenario) -> None:
     text = "\n".join(f"{k} = {_toml_value(v)}" for k, v in scenario_to_dict(s).items())
     assert parse_scenario(text) == s
+
+
+def test_bursty_loss_beyond_what_the_burst_length_allows_is_rejected() -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_scenario("[comms]\ndropout = 0.7\nburst = 2")
+    assert (
+        str(err.value) == "scenario.comms.dropout: expected number <= 0.667 with burst = 2, got 0.7"
+    )
