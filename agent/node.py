@@ -179,6 +179,11 @@ class AgentNode:
         self._cmd_seq = 0
         self._status_pub = bus.publisher(self.keys.monitor_agent(agent_id))
         self._last_seq: dict[int, int] = {}
+        self._held: list[AgentBroadcast] = []
+        self._tick = -1
+        self._last_answered = -1
+        # Nothing in a flight is farther from the origin than this (a bound for plausibility).
+        self._extent_m = 1e6
         self._status_due_s = 0.0
 
     # Receiving --------------------------------------------------------------------------------
@@ -235,13 +240,21 @@ class AgentNode:
                 if msg.sender != key_id:
                     self._drop("spoofed", f"{key} carries sender {msg.sender}")
                     continue
+                if not self._plausible(msg):
+                    self._drop("implausible", f"{key}: values beyond any flight")
+                    continue
                 self.stats.received += 1
                 self.inbox.offer(msg.sender, msg.seq, msg, sim_now_s)
         out = []
         st = self.stats
-        for msg in self.inbox.drain(sim_now_s):
+        ready = self._held + self.inbox.drain(sim_now_s)
+        self._held = []
+        for msg in ready:
             if msg.sender not in self.members:
                 continue  # departed (or not yet announced): not a member of the formation
+            if self.clock == "lockstep" and msg.tick >= self._tick:
+                self._held.append(msg)  # sent for this tick by a faster peer: next tick's news
+                continue
             if np.linalg.norm(np.asarray(msg.pos_m) - pos_m) > self.radius_m:
                 st.beyond_radius += 1
                 self._last_seq.pop(msg.sender, None)
@@ -257,6 +270,17 @@ class AgentNode:
             out.append(msg)
         return out
 
+    def _plausible(self, msg: AgentBroadcast) -> bool:
+        """Finite is not enough: a peer's values must be ones a flight can have."""
+        limit = self._extent_m
+        return (
+            0 <= msg.sender < self.scenario.agents.count
+            and max(map(abs, msg.pos_m)) < limit
+            and max(map(abs, msg.centre_m)) < limit
+            and float(np.linalg.norm(msg.error_m)) < limit
+            and float(np.linalg.norm(msg.vel_m_s)) < 10.0 * self.scenario.vehicle.max_speed_m_s
+        )
+
     def _membership(self) -> None:
         changed = False
         for key, alive in self._watch.drain():
@@ -264,6 +288,9 @@ class AgentNode:
                 i = self.keys.parse_alive(key)
             except PeerMessageError as exc:
                 self._drop(exc.reason, key)
+                continue
+            if not 0 <= i < self.scenario.agents.count:
+                self._drop("unknown_member", key)
                 continue
             if alive and i not in self.members:
                 self.members.add(i)
@@ -307,6 +334,7 @@ class AgentNode:
     def step(self, state: VehicleState) -> VelocityCommand:
         """Run one tick on the vehicle state `state`; publish broadcast and command."""
         tick = state.tick
+        self._tick = tick
         sim_now = tick * self.dt_s if self.clock == "lockstep" else self.now()
         pos = np.asarray(state.pos_m, dtype=np.float64)
         self._membership()
@@ -330,8 +358,17 @@ class AgentNode:
             pts,
             pmask,
         )
+        if not (np.isfinite(out.command_m_s).all() and np.isfinite(out.broadcast.error_m).all()):
+            # Never fly or say a non-finite value: hover, count it, keep going.
+            self._drop("internal_non_finite", f"tick {tick}")
+            out = replace(out, command_m_s=np.zeros((1, 3)))
+            self.brains.vel_state_m_s = np.zeros((1, 3))
+            self.status = "degraded"
         assert self._publisher is not None
-        self._publisher.put(encode(to_broadcast(out, tick, sim_now, self.status)))
+        try:
+            self._publisher.put(encode(to_broadcast(out, tick, sim_now, self.status)))
+        except ValueError as exc:  # a value the codec refuses: do not send it, do not crash
+            self._drop("unsendable", str(exc))
         self._cmd_seq += 1
         st = self.brains.structure
         route_done = bool(st.formed[0] and st.route_s_m[0] >= self.brains.route.length_m - 1e-6)
@@ -383,14 +420,21 @@ class AgentNode:
         newest = None
         for key, data in self._state_sub.drain():
             msg = self._decode(data, VehicleState, key)
+            if isinstance(msg, VehicleState) and (
+                max(map(abs, msg.pos_m)) >= self._extent_m
+                or (self.clock == "lockstep" and msg.tick <= self._last_answered)
+            ):
+                self._drop("out_of_range", f"{key}: tick {msg.tick}, position {msg.pos_m}")
+                continue
             fresher = newest is None or (isinstance(msg, VehicleState) and msg.seq > newest.seq)
             if isinstance(msg, VehicleState) and msg.vehicle == self.id and fresher:
                 newest = msg
         return newest
 
-    def run(self, idle_timeout_s: float = 30.0) -> None:
-        """Tick until the world says done (or nothing arrives for `idle_timeout_s`)."""
-        last = self.now()
+    def run(self, idle_timeout_s: float = 30.0, start_timeout_s: float = 120.0) -> None:
+        """Tick until the world says done (or nothing arrives for `idle_timeout_s`, or for
+        `start_timeout_s` before the first vehicle state: the world waits for every agent)."""
+        last = self.now() + start_timeout_s - idle_timeout_s
         next_tick = self.now()
         while not self.done:
             state = self._latest_state()
@@ -406,6 +450,7 @@ class AgentNode:
                     continue
                 last = self.now()
                 self.step(state)
+                self._last_answered = state.tick
                 continue
             if state is not None:
                 self._last_state, last = state, self.now()
@@ -414,7 +459,7 @@ class AgentNode:
                     return
                 time.sleep(min(0.002, max(0.0, next_tick - self.now())))
                 continue
-            next_tick += self.dt_s
+            next_tick = max(next_tick + self.dt_s, self.now())  # late: skip, no burst of ticks
             self.step(self._last_state)
 
     def close(self) -> None:

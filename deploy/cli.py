@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -121,6 +122,8 @@ def _destination(text: str | None) -> tuple[float, float, float] | None:
         x, y, z = (float(v) for v in text.split(","))
     except ValueError as exc:
         raise ConfigError("--destination", "three numbers X,Y,Z", text) from exc
+    if not all(math.isfinite(v) for v in (x, y, z)):
+        raise ConfigError("--destination", "three finite numbers X,Y,Z", text)
     return (x, y, z)
 
 
@@ -226,10 +229,12 @@ def _run_process(args: argparse.Namespace) -> int:
     if args.command == "monitor":
         from deploy.monitor import run_monitor
 
+        if not (math.isfinite(args.interval) and args.interval > 0):
+            raise ConfigError("--interval", "a number of seconds > 0", args.interval)
         return run_monitor(
             connect=connect, swarm=args.swarm, interval_s=args.interval, duration_s=args.duration
         )
-    if args.spacing is not None and not args.spacing > 0:
+    if args.spacing is not None and not (math.isfinite(args.spacing) and args.spacing > 0):
         raise ConfigError("--spacing", "a number > 0", args.spacing)
     return nodes.run_mission(
         connect=connect,

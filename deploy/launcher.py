@@ -50,11 +50,12 @@ class Launcher:
     scenario_path: Path
     agents: int
     out_dir: Path
-    swarm: str = "default"
+    swarm: str = field(default_factory=lambda: f"run{os.getpid()}x{os.urandom(3).hex()}")
     clock: str = "lockstep"
     port: int = 0
     grace_s: float = 5.0
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    killed: set[str] = field(default_factory=set)
 
     @property
     def endpoint(self) -> str:
@@ -77,10 +78,29 @@ class Launcher:
         return p
 
     def start(self) -> None:
+        """Start router, world and agents; if any start fails, stop what was started."""
+        try:
+            self._start()
+        except BaseException:
+            self.stop()
+            raise
+
+    def _wait_router(self, timeout_s: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.procs["router"].poll() is not None:
+                raise LaunchError(f"the router exited; see {self.out_dir}/logs/router.log")
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return
+            time.sleep(0.05)
+        raise LaunchError(f"the router did not listen on {self.endpoint} within {timeout_s} s")
+
+    def _start(self) -> None:
         if not self.port:
             self.port = free_port()
         self._spawn("router", _cli("router", "--listen", self.endpoint))
-        time.sleep(0.3)
+        self._wait_router()
         common = ["--connect", self.endpoint, "--swarm", self.swarm, "--clock", self.clock]
         self._spawn(
             "world",
@@ -94,6 +114,7 @@ class Launcher:
     def kill(self, name: str) -> None:
         """SIGKILL one process (the robustness test's crash)."""
         p = self.procs[name]
+        self.killed.add(name)
         with suppress(ProcessLookupError):
             os.kill(p.pid, signal.SIGKILL)
         p.wait()
@@ -107,7 +128,14 @@ class Launcher:
         while world.poll() is None:
             if time.monotonic() > deadline:
                 raise LaunchError(f"the world did not finish within {timeout_s:.0f} s")
-            dead = [n for n in ("router",) if self.procs[n].poll() is not None]
+            dead = [
+                n
+                for n, p in self.procs.items()
+                if n != "world"
+                and p.poll() is not None
+                and (n == "router" or p.returncode != 0)
+                and n not in self.killed
+            ]
             if dead:
                 raise LaunchError(f"{dead[0]} exited early; see {self.out_dir}/logs/{dead[0]}.log")
             if progress is not None and status.exists():
@@ -122,7 +150,13 @@ class Launcher:
         return world.returncode
 
     def stop(self) -> None:
-        """Stop every process this launcher started: SIGTERM, then SIGKILL after the grace."""
+        """Stop every process this launcher started: agents first get the grace period to leave
+        on their own (the world's "done"), then SIGTERM, then SIGKILL; the router last."""
+        deadline = time.monotonic() + self.grace_s
+        for name, p in self.procs.items():
+            if name not in ("router", "world"):
+                with suppress(subprocess.TimeoutExpired):
+                    p.wait(max(0.0, deadline - time.monotonic()))
         for name, p in self.procs.items():
             if p.poll() is None and name != "router":
                 with suppress(ProcessLookupError):

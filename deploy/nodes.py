@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.errors import ConfigError
 from protocol.keys import Keys
 from protocol.messages import Mission, encode
 from protocol.scenario_file import load_scenario
@@ -92,9 +93,24 @@ def run_agent(
     from agent.node import AgentNode
 
     scenario = load_scenario(scenario_ref)
+    if not 0 <= agent_id < scenario.agents.count:
+        raise ConfigError("--id", f"an agent id in 0..{scenario.agents.count - 1}", agent_id)
     bus = ZenohBus(connect)
     try:
-        node = AgentNode(agent_id, scenario, bus, swarm=swarm, clock=clock)
+        node = AgentNode(
+            agent_id,
+            scenario,
+            bus,
+            swarm=swarm,
+            clock=clock,
+            obstacle_capacity=max(1, scenario.obstacle_parts),
+        )
+
+        def leave(*_: object) -> None:
+            node.done = True  # SIGTERM: finish the tick, report, close the token
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, leave)
         node.run()
         st = node.stats
         summary = {

@@ -319,3 +319,8 @@ class Scenario:
     @property
     def dt_s(self) -> float:
         return 1.0 / self.run.control_rate_hz
+
+    @property
+    def obstacle_parts(self) -> int:
+        """Convex parts the sensor reads (a union counts its parts): the obstacle table's size."""
+        return sum(len(o.parts) if o.kind == ObstacleKind.UNION else 1 for o in self.obstacles)

@@ -206,7 +206,19 @@ def _check_obstacle(o: ObstacleConfig, path: str) -> None:
         raise ConfigError(f"{path}.parts", "at least 1 part for kind 'union'", [])
 
 
+def _check_scenario(s: Scenario, path: str) -> None:
+    if s.obstacle_parts > MAX_OBSTACLE_PARTS:
+        raise ConfigError(
+            f"{path}.obstacles",
+            f"at most {MAX_OBSTACLE_PARTS} convex parts (a union counts its parts)",
+            s.obstacle_parts,
+        )
+
+
+MAX_OBSTACLE_PARTS = 64  # one wire message carries at most this many obstacle readings
+
 _CHECKS: dict[type, Callable[[Any, str], None]] = {
+    Scenario: _check_scenario,
     AlgorithmConfig: _check_algorithm,
     RouteConfig: _check_route,
     ObstacleConfig: _check_obstacle,

@@ -46,6 +46,9 @@ def zenoh_config(
             conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        elif mode != "client":
+            # Zenoh's default would listen on every interface: loopback unless asked otherwise.
+            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         if mode == "client":
             # Keep trying the router instead of failing when it starts a moment later.
             conf.insert_json5("connect/timeout_ms", "10000")

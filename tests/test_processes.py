@@ -102,7 +102,8 @@ def test_a_killed_agent_is_dropped_and_the_rest_reform(tmp_path: Path) -> None:
     np.testing.assert_allclose(gaps[:3], s.formation.spacing_m, atol=0.2)
     d = np.linalg.norm(rec.positions_m[:, :, None] - rec.positions_m[:, None], axis=-1)
     d[:, np.arange(5), np.arange(5)] = np.inf
-    assert d.min() > s.metrics.collision_distance_m
+    both_alive = rec.alive[:, :, None] & rec.alive[:, None, :]  # a dead vehicle is not flown
+    assert d[both_alive].min() > s.metrics.collision_distance_m
     survivors = _summaries(tmp_path)
     assert sorted(r["agent"] for r in survivors) == [0, 1, 3, 4]
 
@@ -147,8 +148,8 @@ def _junk(keys: Keys, centre: np.ndarray, radius_m: float) -> list[tuple[str, by
 def test_bad_messages_are_dropped_counted_and_change_nothing(tmp_path: Path) -> None:
     s = small(n=4, duration_s=16.0)
     clean = scenario_metrics(fly(s, backend="inproc"))
-    keys = Keys("default")
     with _launch(s, tmp_path) as launcher:
+        keys = Keys(launcher.swarm)
         _wait_frame(tmp_path, 20, 120.0)
         bus = ZenohBus([launcher.endpoint])
         try:
@@ -186,37 +187,41 @@ def test_bad_messages_are_dropped_counted_and_change_nothing(tmp_path: Path) -> 
 
 
 def test_operator_switches_shape_live_and_monitor_shows_every_agent(tmp_path: Path) -> None:
-    s = small(n=4, duration_s=24.0)
+    s = small(n=4, duration_s=60.0)  # long enough for the mission and monitor to take effect
     with _launch(s, tmp_path) as launcher:
-        _wait_frame(tmp_path, 350, 120.0)
-        ep = launcher.endpoint
-        sent = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "deploy.cli",
-                "mission",
-                "--connect",
-                ep,
-                "--formation",
-                "circle",
-                "--spacing",
-                "8",
-            ],
-            capture_output=True,
+        net = ["--connect", launcher.endpoint, "--swarm", launcher.swarm]
+        monitor = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", "monitor", *net, "--duration", "6"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
             text=True,
-            timeout=60,
         )
-        assert sent.returncode == 0, sent.stderr
-        mon = subprocess.run(
-            [sys.executable, "-m", "deploy.cli", "monitor", "--connect", ep, "--duration", "2.5"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-        assert mon.returncode == 0, mon.stderr
+        try:
+            _wait_frame(tmp_path, 350, 120.0)
+            sent = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "deploy.cli",
+                    "mission",
+                    *net,
+                    "--formation",
+                    "circle",
+                    "--spacing",
+                    "8",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            assert sent.returncode == 0, sent.stderr
+            out, err = monitor.communicate(timeout=60)
+        finally:
+            monitor.kill()
+            monitor.wait()
+        assert monitor.returncode == 0, err
         launcher.wait_world(240.0)
-    lines = [ln.split() for ln in mon.stdout.splitlines() if ln.strip()[:1].isdigit()]
+    lines = [ln.split() for ln in out.splitlines() if ln.strip()[:1].isdigit()]
     assert {int(ln[0]) for ln in lines} == {0, 1, 2, 3}
     rec = Recording.load(tmp_path / "trajectories.npz")
     ideal = rec.ideal_m[-1]

@@ -15,7 +15,7 @@ from agent.node import AgentNode
 from deploy.launcher import free_port
 from protocol.bus import Bus, MemoryHub
 from protocol.messages import AgentBroadcast, encode
-from protocol.scenario import CommsConfig, Scenario
+from protocol.scenario import AgentsConfig, CommsConfig, Scenario
 from protocol.zenoh_bus import ZenohBus, open_router
 
 RADIUS_M = 30.0
@@ -40,8 +40,12 @@ def broadcast(i: int, pos: np.ndarray) -> AgentBroadcast:
 
 
 def deliver(buses: list[Bus], positions: np.ndarray, settle_s: float) -> list[set[int]]:
-    s = replace(Scenario(), comms=CommsConfig(broadcast_radius_m=RADIUS_M))
-    nodes = [AgentNode(i, s, bus) for i, bus in enumerate(buses)]
+    s = replace(
+        Scenario(),
+        agents=AgentsConfig(count=len(buses)),
+        comms=CommsConfig(broadcast_radius_m=RADIUS_M),
+    )
+    nodes = [AgentNode(i, s, bus, clock="realtime") for i, bus in enumerate(buses)]
     ids = set(range(len(nodes)))
     for node, pos in zip(nodes, positions, strict=True):
         node.members = ids
@@ -84,6 +88,8 @@ def test_memory_bus_delivers_exactly_the_peers_within_r(seed: int) -> None:
     pos = positions(seed, 16)
     got = deliver([hub.client() for _ in pos], pos, settle_s=0.0)
     assert got == truth(pos)
+    # The cells limit delivery in the transport already: fewer than all-to-all.
+    assert hub.deliveries < len(pos) * (len(pos) - 1)
 
 
 @pytest.fixture

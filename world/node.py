@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.bus import Bus
-from protocol.errors import PeerMessageError
+from protocol.errors import PeerMessageError, SkyflockError
 from protocol.keys import Keys
 from protocol.messages import RunControl, VehicleState, VelocityCommand, decode, encode
 from protocol.scenario import Scenario
@@ -32,9 +32,13 @@ from world.sensor import sense
 from world.spawn import spawn
 from world.wind import Wind
 
-__all__ = ["WorldNode", "WorldResult"]
+__all__ = ["WorldError", "WorldNode", "WorldResult"]
 
 log = logging.getLogger(__name__)
+
+
+class WorldError(SkyflockError):
+    """The world cannot fly (no agent came up)."""
 
 
 @dataclass
@@ -91,11 +95,14 @@ class WorldNode:
         self._state_pubs = [bus.publisher(self.keys.vehicle_state(i)) for i in range(self.n)]
         self._control = bus.publisher(self.keys.control())
         self._seq = 0
+        self._tick = 0
         self.w = self.wind.velocity_m_s(0.0, self.pos)  # the wind of the last integration
 
     # Receiving ------------------------------------------------------------------------------
     def _drop(self, reason: str) -> None:
         self.drops[reason] = self.drops.get(reason, 0) + 1
+        if self.drops[reason] in (1, 10, 100, 1000, 10000):
+            log.warning("world: dropped %d messages (%s) so far", self.drops[reason], reason)
 
     def _membership(self) -> None:
         for key, alive in self._watch.drain():
@@ -120,6 +127,9 @@ class WorldNode:
                 continue
             if msg.vehicle != i or not 0 <= i < self.n:
                 self._drop("spoofed")
+                continue
+            if msg.tick > self._tick:
+                self._drop("out_of_range")  # an answer to a tick not yet announced
                 continue
             if msg.tick < self.cmd_tick[i]:
                 continue
@@ -208,8 +218,11 @@ class WorldNode:
         self._wait_for_agents()
         arrived = False
         t0 = self.now()
+        if not self.alive.any():
+            raise WorldError(f"no agent came up within {self.start_timeout_s:.0f} s")
         for k in range(frames + 1):
             stamp = k * dt
+            self._tick = k
             self._publish_states(k, stamp)
             if self.clock == "lockstep":
                 self._wait_for_answers(k)
