@@ -311,8 +311,9 @@ class Brains:
         v_dest = _clamp_norm(cfg.w_destination * (target - st.centre_m), cfg.structure_speed_m_s)
         v_c = _clamp_norm(v_dest - cfg.w_restore * mean_err, cfg.structure_speed_m_s)  # Eq 18
         has = (n > 0)[:, None]
+        # Predict our own centre to now, then nudge it toward the peers' (also carried to now).
         centre = st.centre_m + v_c * dt
-        centre = centre + np.where(has, cfg.consensus_gain * (peer_centre - st.centre_m), 0.0)
+        centre = centre + np.where(has, cfg.consensus_gain * (peer_centre - centre), 0.0)
         heading = self._turn(st, v_dest, known, age)
         turn_rate = _wrap(heading - st.heading_rad) / dt
         route_s = np.where(
