@@ -112,7 +112,8 @@ def main() -> None:
     )
     print(
         f"{'agents':>6} {'RTF':>6} {'age p50 ms':>10} {'age p99 ms':>10} {'in-R loss':>9} "
-        f"{'deliv/s':>8} {'CPU/agent':>9} {'RSS MB':>7} {'start s':>7}"
+        f"{'deliv/s':>8} {'CPU/agent':>9} {'RSS MB':>7} {'PSS MB':>7} {'priv MB':>7} "
+        f"{'start s':>7}"
     )
     for n in args.agents:
         with tempfile.TemporaryDirectory() as tmp:
@@ -120,7 +121,8 @@ def main() -> None:
         print(
             f"{n:>6} {r['rtf']:>6.3f} {r['age_p50_ms']:>10.1f} {r['age_p99_ms']:>10.1f} "
             f"{r['in_radius_loss']:>9.4f} {r['deliveries_per_s']:>8.0f} "
-            f"{r['cpu_per_agent']:>9.1%} {r['rss_mb_median']:>7.1f} {r['startup_s']:>7.1f}",
+            f"{r['cpu_per_agent']:>9.1%} {r['rss_mb']:>7.1f} {r['pss_mb']:>7.1f} "
+            f"{r['private_mb']:>7.1f} {r['startup_s']:>7.1f}",
             flush=True,
         )
 
