@@ -133,22 +133,37 @@ class ZenohBus:
             raise BusError(f"cannot open a Zenoh session to {list(connect)}: {exc}") from exc
 
     def publisher(self, key: str) -> Publisher:
-        return _Pub(self.session.declare_publisher(key))
+        try:
+            return _Pub(self.session.declare_publisher(key))
+        except Exception as exc:
+            raise BusError(f"cannot declare a publisher on {key!r}: {exc}") from exc
 
     def put(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload)
+        try:
+            self.session.put(key, payload)
+        except Exception as exc:
+            raise BusError(f"cannot put on {key!r}: {exc}") from exc
 
     def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription:
-        handler: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(capacity)
-        return _Sub(self.session.declare_subscriber(keyexpr, handler))
+        try:
+            handler: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(capacity)
+            return _Sub(self.session.declare_subscriber(keyexpr, handler))
+        except Exception as exc:
+            raise BusError(f"cannot subscribe to {keyexpr!r}: {exc}") from exc
 
     def token(self, key: str) -> Token:
-        return _Tok(self.session.liveliness().declare_token(key))
+        try:
+            return _Tok(self.session.liveliness().declare_token(key))
+        except Exception as exc:
+            raise BusError(f"cannot declare the liveliness token {key!r}: {exc}") from exc
 
     def watch(self, keyexpr: str) -> LivelinessWatch:
-        handler: zenoh.handlers.FifoChannel[zenoh.Sample] = zenoh.handlers.FifoChannel(4096)
-        sub = self.session.liveliness().declare_subscriber(keyexpr, history=True, handler=handler)
-        return _Watch(sub)
+        try:
+            handler: zenoh.handlers.FifoChannel[zenoh.Sample] = zenoh.handlers.FifoChannel(4096)
+            live = self.session.liveliness()
+            return _Watch(live.declare_subscriber(keyexpr, history=True, handler=handler))
+        except Exception as exc:
+            raise BusError(f"cannot watch liveliness on {keyexpr!r}: {exc}") from exc
 
     def close(self) -> None:
         try:
