@@ -37,6 +37,9 @@ __all__ = ["WorldError", "WorldNode", "WorldResult"]
 log = logging.getLogger(__name__)
 
 
+MAX_MISSES = 3  # lockstep: consecutive unanswered ticks before the world stops waiting
+
+
 class WorldError(SkyflockError):
     """The world cannot fly (no agent came up)."""
 
@@ -88,6 +91,7 @@ class WorldNode:
         self.heading = np.zeros(self.n)
         self.route_done = np.zeros(self.n, dtype=np.bool_)
         self.alive = np.zeros(self.n, dtype=np.bool_)
+        self.misses = np.zeros(self.n, dtype=np.int64)  # lockstep ticks an agent did not answer
         self.seen = np.zeros(self.n, dtype=np.bool_)
         self.drops: dict[str, int] = {}
         self._cmd_sub = bus.subscribe(self.keys.vehicle_cmd_all(), capacity=65536)
@@ -134,6 +138,7 @@ class WorldNode:
             if msg.tick < self.cmd_tick[i]:
                 continue
             self.cmd_tick[i], self.cmd_time[i] = msg.tick, self.now()
+            self.misses[i] = 0
             self.cmd[i] = msg.vel_m_s
             self.mode[i] = msg.mode
             self.ideal[i], self.centre[i] = msg.ideal_m, msg.centre_m
@@ -172,10 +177,12 @@ class WorldNode:
         while True:
             self._commands()
             self._membership()
-            waiting = self.alive & (self.cmd_tick < tick)
+            # An agent that missed several ticks in a row is not waited for until it answers.
+            waiting = self.alive & (self.cmd_tick < tick) & (self.misses < MAX_MISSES)
             if not waiting.any():
                 return
             if self.now() > deadline:
+                self.misses[waiting] += 1
                 log.warning(
                     "world: tick %d: no answer from agents %s",
                     tick,
