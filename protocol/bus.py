@@ -14,7 +14,9 @@ from __future__ import annotations
 import threading
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Generic, Protocol, TypeVar
+
+T = TypeVar("T")
 
 __all__ = [
     "Bus",
@@ -85,14 +87,17 @@ def key_matches(keyexpr: str, key: str) -> bool:
 
 
 # In-memory implementation ---------------------------------------------------------------------
-@dataclass
-class _MemSub:
+@dataclass(eq=False)  # identity: two empty queues on one key are still two subscriptions
+class _MemQueue(Generic[T]):
+    """What one subscription or liveliness watch has received; `registry` is the hub's list."""
+
     hub: MemoryHub
     keyexpr: str
-    capacity: int
-    queue: deque[tuple[str, bytes]] = field(default_factory=deque)
+    registry: list[Any]
+    capacity: int = 1 << 30
+    queue: deque[T] = field(default_factory=deque)
 
-    def drain(self) -> list[tuple[str, bytes]]:
+    def drain(self) -> list[T]:
         with self.hub.lock:
             out = list(self.queue)
             self.queue.clear()
@@ -100,26 +105,8 @@ class _MemSub:
 
     def close(self) -> None:
         with self.hub.lock:
-            if self in self.hub.subs:
-                self.hub.subs.remove(self)
-
-
-@dataclass
-class _MemWatch:
-    hub: MemoryHub
-    keyexpr: str
-    queue: deque[tuple[str, bool]] = field(default_factory=deque)
-
-    def drain(self) -> list[tuple[str, bool]]:
-        with self.hub.lock:
-            out = list(self.queue)
-            self.queue.clear()
-        return out
-
-    def close(self) -> None:
-        with self.hub.lock:
-            if self in self.hub.watches:
-                self.hub.watches.remove(self)
+            if self in self.registry:
+                self.registry.remove(self)
 
 
 @dataclass
@@ -151,8 +138,8 @@ class MemoryHub:
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.subs: list[_MemSub] = []
-        self.watches: list[_MemWatch] = []
+        self.subs: list[_MemQueue[tuple[str, bytes]]] = []
+        self.watches: list[_MemQueue[tuple[str, bool]]] = []
         self.alive: set[str] = set()
         self.deliveries = 0
 
@@ -190,7 +177,7 @@ class MemoryBus:
         self.hub.publish(key, payload)
 
     def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription:
-        sub = _MemSub(self.hub, keyexpr, capacity)
+        sub: _MemQueue[tuple[str, bytes]] = _MemQueue(self.hub, keyexpr, self.hub.subs, capacity)
         with self.hub.lock:
             self.hub.subs.append(sub)
         return sub
@@ -202,7 +189,7 @@ class MemoryBus:
         return tok
 
     def watch(self, keyexpr: str) -> LivelinessWatch:
-        w = _MemWatch(self.hub, keyexpr)
+        w: _MemQueue[tuple[str, bool]] = _MemQueue(self.hub, keyexpr, self.hub.watches)
         with self.hub.lock:
             self.hub.watches.append(w)
             w.queue.extend((k, True) for k in sorted(self.hub.alive) if key_matches(keyexpr, k))
