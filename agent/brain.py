@@ -314,8 +314,7 @@ class Brains:
         # Predict our own centre to now, then nudge it toward the peers' (also carried to now).
         centre = st.centre_m + v_c * dt
         centre = centre + np.where(has, cfg.consensus_gain * (peer_centre - centre), 0.0)
-        heading = self._turn(st, v_dest, known, age)
-        turn_rate = _wrap(heading - st.heading_rad) / dt
+        heading, turn_rate = self._turn(st, v_dest, known)
         route_s = np.where(
             st.formed,
             self.route.advance(st.route_s_m, centre, cfg.structure_speed_m_s * dt),
@@ -332,8 +331,12 @@ class Brains:
         )
 
     def _turn(
-        self, st: Structure, v_dest: np.ndarray, known: np.ndarray, age_s: np.ndarray
-    ) -> np.ndarray:
+        self, st: Structure, v_dest: np.ndarray, known: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(new heading, the turn rate the structure itself commands, consensus excluded).
+
+        Peers' headings are not carried forward by their age: a rate that includes the
+        consensus correction, multiplied by a latency of several ticks, feeds back on itself."""
         heading = st.heading_rad
         if self.formation.orientation == Orientation.TRAVEL:
             speed_xy = np.hypot(v_dest[:, 0], v_dest[:, 1])
@@ -342,12 +345,13 @@ class Brains:
             )
             step = self.max_turn_rate_rad_s * self.dt_s
             heading = heading + np.clip(_wrap(desired - heading), -step, step)
+        turn_rate = _wrap(heading - st.heading_rad) / self.dt_s
         # Consensus on heading: circular mean of the peers' estimates.
-        h = self.peers.entries.heading_rad + st.turn_rate_rad_s[:, None] * age_s
+        h = self.peers.entries.heading_rad
         c, n = _masked_mean(np.cos(h), known)
         s, _ = _masked_mean(np.sin(h), known)
         delta = np.where(n > 0, _wrap(np.arctan2(s, c) - heading), 0.0)
-        return _wrap(heading + self.cfg.consensus_gain * delta)
+        return _wrap(heading + self.cfg.consensus_gain * delta), turn_rate
 
     def _update_formed(self, own_error_m: np.ndarray) -> None:
         st = self.structure
