@@ -24,7 +24,7 @@ from deploy.outputs import fly, scenario_metrics
 from protocol.cells import cell_of, cell_size_for, neighbour_cells
 from protocol.keys import Keys
 from protocol.messages import AgentBroadcast, encode
-from protocol.scenario import AgentsConfig, RouteConfig, RunConfig, Scenario
+from protocol.scenario import AgentsConfig, Orientation, RouteConfig, RunConfig, Scenario
 from protocol.scenario_file import load_scenario, scenario_to_dict
 from protocol.zenoh_bus import ZenohBus
 from world.obstacles import ObstacleField
@@ -231,9 +231,15 @@ def test_operator_switches_shape_live_and_monitor_shows_every_agent(tmp_path: Pa
 
 
 def test_latency_and_loss_still_form_up_without_collision(tmp_path: Path) -> None:
-    s = small(n=4, duration_s=20.0)
-    s = replace(s, comms=replace(s.comms, latency_ms=100.0, jitter_ms=20.0, dropout=0.2))
+    s = small(n=4, duration_s=24.0)
+    s = replace(
+        s,
+        comms=replace(s.comms, latency_ms=100.0, jitter_ms=20.0, dropout=0.2),
+        formation=replace(s.formation, orientation=Orientation.TRAVEL),  # headings must agree
+    )
     m = scenario_metrics(fly(s, backend="processes", out_dir=tmp_path))
+    heading = Recording.load(tmp_path / "trajectories.npz").heading_rad[-1]
+    assert np.ptp(np.unwrap(heading)) < 0.05
     assert m["collisions"]["total"] == 0
     assert m["formation_frames"] is not None
     assert m["final_formation_error_m"] < 1.0
