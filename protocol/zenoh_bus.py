@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Generic, TypeVar
 
 import zenoh
 
@@ -22,6 +23,8 @@ from protocol.errors import SkyflockError
 __all__ = ["DEFAULT_ENDPOINT", "BusError", "ZenohBus", "open_router", "zenoh_config"]
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -65,36 +68,31 @@ def open_router(listen: Sequence[str] = (DEFAULT_ENDPOINT,)) -> zenoh.Session:
         raise BusError(f"cannot start a Zenoh router on {list(listen)}: {exc}") from exc
 
 
-class _Sub:
-    def __init__(self, sub: zenoh.Subscriber) -> None:
-        self._sub = sub
+class _Drain(Generic[T]):
+    """A subscriber's queued samples, each turned into what the bus seam promises."""
 
-    def drain(self) -> list[tuple[str, bytes]]:
-        out: list[tuple[str, bytes]] = []
+    def __init__(self, sub: zenoh.Subscriber, convert: Callable[[zenoh.Sample], T]) -> None:
+        self._sub = sub
+        self._convert = convert
+
+    def drain(self) -> list[T]:
+        out: list[T] = []
         while True:
             s = self._sub.try_recv()
             if s is None:
                 return out
-            out.append((str(s.key_expr), s.payload.to_bytes()))
+            out.append(self._convert(s))
 
     def close(self) -> None:
         self._sub.undeclare()
 
 
-class _Watch:
-    def __init__(self, sub: zenoh.Subscriber) -> None:
-        self._sub = sub
+def _data(s: zenoh.Sample) -> tuple[str, bytes]:
+    return str(s.key_expr), s.payload.to_bytes()
 
-    def drain(self) -> list[tuple[str, bool]]:
-        out: list[tuple[str, bool]] = []
-        while True:
-            s = self._sub.try_recv()
-            if s is None:
-                return out
-            out.append((str(s.key_expr), s.kind == zenoh.SampleKind.PUT))
 
-    def close(self) -> None:
-        self._sub.undeclare()
+def _alive(s: zenoh.Sample) -> tuple[str, bool]:
+    return str(s.key_expr), s.kind == zenoh.SampleKind.PUT
 
 
 class _Pub:
@@ -147,7 +145,7 @@ class ZenohBus:
     def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription:
         try:
             handler: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(capacity)
-            return _Sub(self.session.declare_subscriber(keyexpr, handler))
+            return _Drain(self.session.declare_subscriber(keyexpr, handler), _data)
         except Exception as exc:
             raise BusError(f"cannot subscribe to {keyexpr!r}: {exc}") from exc
 
@@ -161,7 +159,7 @@ class ZenohBus:
         try:
             handler: zenoh.handlers.FifoChannel[zenoh.Sample] = zenoh.handlers.FifoChannel(4096)
             live = self.session.liveliness()
-            return _Watch(live.declare_subscriber(keyexpr, history=True, handler=handler))
+            return _Drain(live.declare_subscriber(keyexpr, history=True, handler=handler), _alive)
         except Exception as exc:
             raise BusError(f"cannot watch liveliness on {keyexpr!r}: {exc}") from exc
 
