@@ -119,8 +119,7 @@ class PeerTable:
 
         Per (row, sender) the highest sequence number wins (an equal one refreshes the entry).
         When a row holds more senders than its capacity, the most recently received are kept.
-        Known senders are updated in place and new ones take free columns; only a row that
-        overflows its capacity takes the full sort.
+        Known senders are updated in place and new ones take free columns.
         """
         rows = np.asarray(rows, dtype=np.int64)
         b, c = self.valid.shape
@@ -190,45 +189,6 @@ class PeerTable:
         received = self.received_s.copy()
         received.reshape(-1)[flat] = now_s
         return PeerTable(entries=PeerState(**entries), valid=valid, received_s=received)
-
-    def _merge_sorted(
-        self, rows: np.ndarray, msgs: PeerState, now_s: float, stale_after_s: float
-    ) -> PeerTable:
-        """`merge` by one sort of every entry and message: the rule, spelled out."""
-        b, c = self.valid.shape
-        old_rows, old_cols = np.nonzero(self.valid)
-        old = self.entries
-        cand = {
-            f.name: np.concatenate(
-                [getattr(old, f.name)[old_rows, old_cols], getattr(msgs, f.name)]
-            )
-            for f in fields(PeerState)
-        }
-        cand_rows = np.concatenate([old_rows, np.asarray(rows, dtype=np.int64)])
-        cand_recv = np.concatenate([self.received_s[old_rows, old_cols], np.full(len(msgs), now_s)])
-        # Newest sequence first within each (row, sender); ties keep the later-received copy.
-        order = np.lexsort((-cand_recv, -cand["seq"], cand["sender"], cand_rows))
-        r, s = cand_rows[order], cand["sender"][order]
-        first = np.ones(order.shape, dtype=np.bool_)
-        first[1:] = (r[1:] != r[:-1]) | (s[1:] != s[:-1])
-        keep = order[first]
-        keep = keep[now_s - cand_recv[keep] <= stale_after_s]
-        # Rank within row by receive time (newest first) and cut at capacity.
-        order2 = np.lexsort((-cand_recv[keep], cand_rows[keep]))
-        keep = keep[order2]
-        kr = cand_rows[keep]
-        starts = np.searchsorted(kr, np.arange(b))
-        col = np.arange(kr.shape[0]) - starts[kr]
-        fit = col < c
-        keep, kr, col = keep[fit], kr[fit], col[fit]
-        new = _empty_like_state((b, c))
-        for name, arr in new.items():
-            arr[kr, col] = cand[name][keep]
-        valid = np.zeros((b, c), dtype=np.bool_)
-        valid[kr, col] = True
-        received = np.full((b, c), -np.inf)
-        received[kr, col] = cand_recv[keep]
-        return PeerTable(entries=PeerState(**new), valid=valid, received_s=received)
 
     def drop_senders(self, senders: np.ndarray) -> PeerTable:
         """Forget every entry from `senders` (departed agents), in every row."""

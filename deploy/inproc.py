@@ -81,7 +81,7 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
         "scenario": s.name,
         "seed": s.seed,
         "backend": "inproc",
-        "route_end_m": brains.route.end_m.tolist(),
+        "route_end_m": list(s.route.end_m),
     }
     rec = Recorder(dt, meta)
     outbox: TickOutput | None = None

@@ -73,7 +73,7 @@ def _fly_processes(
 def scenario_metrics(run: InprocRun) -> dict[str, Any]:
     """world.metrics for a finished run, with the scenario's own settings beside them."""
     s = run.scenario
-    end = np.asarray(run.recording.meta.get("route_end_m", s.route.destination_m))
+    end = np.asarray(s.route.end_m)
     m = compute_metrics(
         run.recording,
         run.field,

@@ -163,6 +163,16 @@ class RouteConfig:
     arrive_radius_m: float = 2.0
     waypoint_radius_m: float = 8.0
 
+    @property
+    def end_m(self) -> Vec3:
+        """Where the route ends: the destination, the last waypoint, or (a closed figure-eight)
+        its centre."""
+        if self.kind == RouteKind.WAYPOINTS and self.waypoints_m:
+            return self.waypoints_m[-1]
+        if self.kind == RouteKind.FIGURE_EIGHT:
+            return self.centre_m
+        return self.destination_m
+
 
 @dataclass(frozen=True)
 class ObstacleConfig:

@@ -197,17 +197,9 @@ class WorldNode:
             return False
         tol = self.s.algorithm.formation_tolerance_m
         err = np.linalg.norm(self.ideal[live] - self.pos[live], axis=-1)
-        end = np.asarray(self._route_end())
+        end = np.asarray(self.s.route.end_m)
         near = np.linalg.norm(self.centre[live].mean(axis=0) - end) <= self.s.route.arrive_radius_m
         return bool(near and err.max() <= tol)
-
-    def _route_end(self) -> tuple[float, float, float]:
-        r = self.s.route
-        if r.kind.value == "waypoints":
-            return r.waypoints_m[-1]
-        if r.kind.value == "figure-eight":
-            return r.centre_m
-        return r.destination_m
 
     def run(self) -> WorldResult:
         s, dt = self.s, self.s.dt_s
@@ -219,7 +211,7 @@ class WorldNode:
                 "seed": s.seed,
                 "backend": "processes",
                 "clock": self.clock,
-                "route_end_m": list(self._route_end()),
+                "route_end_m": list(self.s.route.end_m),
             },
         )
         self._wait_for_agents()
