@@ -28,6 +28,7 @@ import numpy as np
 
 from agent.brain import Brains, TickOutput
 from agent.tables import PeerState
+from agent.vehicle import BusVehicle, Vehicle, VehicleError
 from protocol.bus import Bus, Publisher, Subscription
 from protocol.cells import cell_of, cell_size_for, neighbour_cells
 from protocol.errors import PeerMessageError
@@ -137,6 +138,7 @@ class AgentNode:
         obstacle_capacity: int = 64,
         clock: str = "lockstep",
         now: Callable[[], float] = time.monotonic,
+        vehicle: Vehicle | None = None,
     ) -> None:
         s = scenario
         self.id = agent_id
@@ -169,11 +171,9 @@ class AgentNode:
         self._cell: tuple[int, int, int] | None = None
         self._peer_subs: dict[tuple[int, int, int], Subscription] = {}
         self._publisher: Publisher | None = None
-        self._state_sub = bus.subscribe(self.keys.vehicle_state(agent_id), capacity=64)
         self._mission_sub = bus.subscribe(self.keys.mission(), capacity=16)
         self._control_sub = bus.subscribe(self.keys.control(), capacity=16)
         self._watch = bus.watch(self.keys.alive_all())
-        self._cmd_pub = bus.publisher(self.keys.vehicle_cmd(agent_id))
         self._token = bus.token(self.keys.alive(agent_id))
         self._last_state: VehicleState | None = None
         self._cmd_seq = 0
@@ -185,6 +185,11 @@ class AgentNode:
         # Nothing in a flight is farther from the origin than this (a bound for plausibility).
         self._extent_m = 1e6
         self._status_due_s = 0.0
+        self.vehicle: Vehicle = vehicle or BusVehicle(
+            agent_id, bus, self.keys, extent_m=self._extent_m, drop=self._drop
+        )
+        self.started = False
+        self.holding = False
 
     # Receiving --------------------------------------------------------------------------------
     def _drop(self, reason: str, detail: str) -> None:
@@ -309,8 +314,25 @@ class AgentNode:
                 self.apply_mission(msg)
         for key, data in self._control_sub.drain():
             msg = self._decode(data, RunControl, key)
-            if isinstance(msg, RunControl) and msg.state == "done":
-                self.done = True
+            if isinstance(msg, RunControl):
+                self.apply_control(msg)
+
+    def apply_control(self, msg: RunControl) -> None:
+        """The run state from the world or an operator (see `RunControl`)."""
+        if msg.state == "running":
+            if not self.started:
+                self.vehicle.start(msg.stamp_s)
+                self.started = True
+            elif self.holding:
+                self.holding = False
+                self.vehicle.resume()
+                log.info("agent %d: resuming", self.id)
+        elif msg.state == "hold" and not self.holding:
+            self.holding = True
+            self.vehicle.hold()
+            log.info("agent %d: holding", self.id)
+        elif msg.state in ("land", "done"):
+            self.done = True
 
     def apply_mission(self, m: Mission) -> None:
         """Switch shape, spacing or destination live (the operator's `skyflock mission`)."""
@@ -366,7 +388,7 @@ class AgentNode:
             self.status = "degraded"
         assert self._publisher is not None
         try:
-            self._publisher.put(encode(to_broadcast(out, tick, sim_now, self.status)))
+            self._publisher.put(encode(to_broadcast(out, tick, sim_now, self._status())))
         except ValueError as exc:  # a value the codec refuses: do not send it, do not crash
             self._drop("unsendable", str(exc))
         self._cmd_seq += 1
@@ -384,7 +406,7 @@ class AgentNode:
             heading_rad=float(st.heading_rad[0]),
             route_done=route_done,
         )
-        self._cmd_pub.put(encode(cmd))
+        self.vehicle.command(cmd)
         self.stats.ticks += 1
         self._report(tick, sim_now, out)
         return cmd
@@ -412,33 +434,45 @@ class AgentNode:
             drops=sum(self.stats.drops.values()),
             beyond_radius=self.stats.beyond_radius,
             impaired_drops=self.inbox.dropped,
-            status=self.status,
+            status=self._status(),
         )
         self._status_pub.put(encode(status))
 
+    def _status(self) -> str:
+        """The worse of the node's and its vehicle's state: what the peers are told."""
+        order = ("ok", "degraded", "lost")
+        return max(self.status, self.vehicle.status, key=order.index)
+
     def _latest_state(self) -> VehicleState | None:
-        newest = None
-        for key, data in self._state_sub.drain():
-            msg = self._decode(data, VehicleState, key)
-            if isinstance(msg, VehicleState) and (
-                max(map(abs, msg.pos_m)) >= self._extent_m
-                or (self.clock == "lockstep" and msg.tick <= self._last_answered)
-            ):
-                self._drop("out_of_range", f"{key}: tick {msg.tick}, position {msg.pos_m}")
-                continue
-            fresher = newest is None or (isinstance(msg, VehicleState) and msg.seq > newest.seq)
-            if isinstance(msg, VehicleState) and msg.vehicle == self.id and fresher:
-                newest = msg
-        return newest
+        state = self.vehicle.poll()
+        if state is not None and self.clock == "lockstep" and state.tick <= self._last_answered:
+            self._drop("out_of_range", f"vehicle state for tick {state.tick}, answered already")
+            return None
+        return state
 
     def run(self, idle_timeout_s: float = 30.0, start_timeout_s: float = 120.0) -> None:
-        """Tick until the world says done (or nothing arrives for `idle_timeout_s`, or for
-        `start_timeout_s` before the first vehicle state: the world waits for every agent)."""
+        """Prepare the vehicle, then tick until the world or an operator says done (or nothing
+        arrives for `idle_timeout_s`, or for `start_timeout_s` before the first vehicle state:
+        the world waits for every agent); then land the vehicle if it is a MAVLink one."""
+        try:
+            self.vehicle.prepare(self._service, lambda: self.started or self.done)
+        except VehicleError as exc:
+            self.vehicle.degrade(str(exc))
+        try:
+            self._loop(idle_timeout_s, start_timeout_s)
+        finally:
+            self.vehicle.finish(land=True)
+
+    def _loop(self, idle_timeout_s: float, start_timeout_s: float) -> None:
         last = self.now() + start_timeout_s - idle_timeout_s
         next_tick = self.now()
         while not self.done:
             state = self._latest_state()
             self._missions()
+            if self.holding:  # the autopilots hold; the algorithm (and its route) waits
+                last = self.now()
+                time.sleep(0.002)
+                continue
             if self.clock == "lockstep":
                 if state is None:
                     if self.now() - last > idle_timeout_s:
@@ -461,6 +495,11 @@ class AgentNode:
                 continue
             next_tick = max(next_tick + self.dt_s, self.now())  # late: skip, no burst of ticks
             self.step(self._last_state)
+
+    def _service(self) -> None:
+        """The bus side while the vehicle prepares: control and missions, membership."""
+        self._missions()
+        self._membership()
 
     def close(self) -> None:
         self._token.close()

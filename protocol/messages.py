@@ -70,7 +70,7 @@ MAX_ARRAY_LEN: Final = 4096
 MAX_MAP_LEN: Final = 256
 
 STATUSES: Final = frozenset({"ok", "degraded", "lost"})
-RUN_STATES: Final = frozenset({"running", "done"})
+RUN_STATES: Final = frozenset({"running", "done", "hold", "land"})
 FORMATIONS: Final = frozenset(s.value for s in Shape)
 REASONS: Final = frozenset(
     {
@@ -156,7 +156,10 @@ class Mission:
 
 @dataclass(frozen=True)
 class RunControl:
-    """The world's run state: `"running"` at tick `tick`, or `"done"`."""
+    """The run state, from the world or an operator: `"running"` (fly; tick `tick` starts at
+    vehicle time `stamp_s`, which MAVLink vehicles in lockstep count their ticks from), `"hold"`
+    (stop the algorithm, the autopilots hold position), `"land"` (land and leave) or `"done"`
+    (the flight is over: bus vehicles leave, MAVLink vehicles land first)."""
 
     seq: int
     state: str

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 __all__ = [
     "AgentsConfig",
     "AlgorithmConfig",
+    "AutopilotKind",
+    "MavlinkConfig",
     "AvoidanceLaw",
     "CommsConfig",
     "FormationConfig",
@@ -302,6 +304,31 @@ class RunConfig:
     stop_after_recovery: bool = False
 
 
+class AutopilotKind(enum.StrEnum):
+    """The autopilot a MAVLink vehicle runs (and the world poses as)."""
+
+    ARDUPILOT = "ardupilot"
+    PX4 = "px4"
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    """MAVLink vehicles (`skyflock run --vehicles mavlink`, `skyflock world --mavlink`).
+
+    Vehicle i runs `autopilots[i % len(autopilots)]` (the default mixes both flavours). All
+    vehicles share the geodetic origin of the world frame (default: PX4 SITL's home in Zurich).
+    Each takes off from the ground below its start position to the start centre's altitude;
+    the flight (frame 0) starts when every vehicle is airborne under its agent, or after
+    `preflight_timeout_s` with those that are.
+    """
+
+    autopilots: tuple[AutopilotKind, ...] = (AutopilotKind.ARDUPILOT, AutopilotKind.PX4)
+    origin_lat_deg: float = 47.397742
+    origin_lon_deg: float = 8.545594
+    origin_alt_m: float = 488.0
+    preflight_timeout_s: float = 60.0
+
+
 @dataclass(frozen=True)
 class MetricsConfig:
     """Agents closer than `collision_distance_m` (centre to centre) count as a collision."""
@@ -325,6 +352,7 @@ class Scenario:
     algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
     run: RunConfig = field(default_factory=RunConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
 
     @property
     def dt_s(self) -> float:

@@ -39,6 +39,7 @@ from protocol.scenario import (
     AlgorithmConfig,
     CommsConfig,
     FormationConfig,
+    MavlinkConfig,
     MetricsConfig,
     ObstacleConfig,
     ObstacleKind,
@@ -133,6 +134,15 @@ _RULES: dict[tuple[type, str], _Rule] = {
     (CommsConfig, "jitter_ms"): _NON_NEGATIVE,
     (CommsConfig, "dropout"): _UNIT_OPEN_ABOVE,
     (CommsConfig, "burst"): _NON_NEGATIVE,
+    (MavlinkConfig, "autopilots"): _Rule("a non-empty array", lambda v: len(v) > 0),
+    (MavlinkConfig, "origin_lat_deg"): _Rule("a latitude in [-89, 89]", lambda v: -89 <= v <= 89),
+    (MavlinkConfig, "origin_lon_deg"): _Rule(
+        "a longitude in [-180, 180]", lambda v: -180 <= v <= 180
+    ),
+    (MavlinkConfig, "origin_alt_m"): _Rule(
+        "an altitude in [-500, 10000]", lambda v: -500 <= v <= 10000
+    ),
+    (MavlinkConfig, "preflight_timeout_s"): _POSITIVE,
     (AlgorithmConfig, "neighbour_radius_m"): _POSITIVE,
     (AlgorithmConfig, "exclusion_radius_m"): _POSITIVE,
     (AlgorithmConfig, "obstacle_radius_m"): _POSITIVE,

@@ -15,20 +15,22 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from protocol.bus import Bus
 from protocol.errors import PeerMessageError, SkyflockError
+from protocol.frames import GeodeticOrigin
 from protocol.keys import Keys
 from protocol.messages import RunControl, VehicleState, VelocityCommand, decode, encode
 from protocol.scenario import Scenario
+from world.autopilot import Fleet
 from world.kinematics import VehicleLimits, ground_velocity, step_vehicles
 from world.obstacles import ObstacleField
 from world.recording import Recorder, Recording
-from world.sensor import sense
+from world.sensor import horizontal_scan, sense
 from world.spawn import spawn
 from world.wind import Wind
 
@@ -65,6 +67,8 @@ class WorldNode:
         start_timeout_s: float = 60.0,
         now: Callable[[], float] = time.monotonic,
         progress: Callable[[int, int], None] | None = None,
+        mavlink_ports: Sequence[int] | None = None,
+        mavlink_reject: dict[int, frozenset[int]] | None = None,
     ) -> None:
         s = scenario
         self.s = s
@@ -77,7 +81,33 @@ class WorldNode:
         self.progress = progress
         self.n = s.agents.count
         rng = np.random.default_rng(s.seed)
-        self.pos, self.vel = spawn(s.agents, rng)
+        self.fleet: Fleet | None = None
+        if mavlink_ports is None:
+            self.pos, self.vel = spawn(s.agents, rng)
+        else:
+            # MAVLink vehicles start on the ground below the start box (the same horizontal
+            # draw as the bus flight's) and take off to the start centre's altitude.
+            a = s.agents
+            ground = replace(
+                a,
+                start_centre_m=(a.start_centre_m[0], a.start_centre_m[1], 0.0),
+                start_extent_m=(a.start_extent_m[0], a.start_extent_m[1], 0.0),
+            )
+            self.pos, _ = spawn(ground, rng)
+            self.vel = np.zeros_like(self.pos)
+            m = s.mavlink
+            if len(mavlink_ports) != self.n:
+                raise WorldError(f"{self.n} vehicles need {self.n} MAVLink ports")
+            self.fleet = Fleet(
+                [m.autopilots[i % len(m.autopilots)].value for i in range(self.n)],
+                mavlink_ports,
+                GeodeticOrigin(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m),
+                self.pos.copy(),
+                sensor_range_m=s.sensor.range_m,
+                reject=mavlink_reject,
+            )
+        self.flying = np.ones(self.n, dtype=np.bool_)  # vehicles in the flight (MAVLink: ready)
+        self.boot0_s = 0.0  # vehicle time at frame 0 (MAVLink: the preflight's length)
         self.wind = Wind.from_config(s.wind, np.random.default_rng([s.seed, 1]))
         self.field = ObstacleField.from_configs(s.obstacles)
         self.sensed_field = self.field.convex_parts()
@@ -149,6 +179,9 @@ class WorldNode:
     def _publish_states(self, tick: int, stamp_s: float) -> None:
         points, mask = sense(self.sensed_field, self.pos, self.s.sensor.range_m)
         ground = ground_velocity(self.vel, self.w)
+        if self.fleet is not None:
+            self._telemetry(self.boot0_s + stamp_s, points, mask, ground)
+            return
         self._seq += 1
         for i in range(self.n):
             obs = tuple((int(p), *map(float, points[i, p])) for p in np.flatnonzero(mask[i]))
@@ -163,6 +196,97 @@ class WorldNode:
             )
             self._state_pubs[i].put(encode(msg))
 
+    # MAVLink ------------------------------------------------------------------------------
+    def _telemetry(
+        self, boot_s: float, points: np.ndarray, mask: np.ndarray, ground: np.ndarray
+    ) -> None:
+        assert self.fleet is not None
+        rng = self.s.sensor.range_m
+        self.fleet.telemetry(
+            boot_s,
+            self.pos,
+            ground,
+            points,
+            mask,
+            lambda i: horizontal_scan(self.sensed_field, self.pos[i], rng),
+        )
+
+    def _mavlink_step(self, boot_s: float, dt: float) -> np.ndarray:
+        """Pump, let each autopilot decide, integrate one tick; returns the commands flown."""
+        assert self.fleet is not None
+        self.fleet.pump(boot_s, self.pos)
+        cmd, grounded = self.fleet.control(boot_s, self.pos)
+        self.w = self.wind.velocity_m_s(max(0.0, boot_s - self.boot0_s), self.pos)
+        self._integrate(cmd, grounded, dt)
+        return cmd
+
+    def _integrate(self, cmd: np.ndarray, grounded: np.ndarray, dt: float) -> None:
+        if self.fleet is None:
+            self.pos, self.vel = step_vehicles(self.pos, self.vel, cmd, self.w, self.limits, dt)
+        else:
+            self.pos, self.vel = self.fleet.integrate(
+                self.pos, self.vel, cmd, grounded, self.w, self.limits, dt
+            )
+
+    def _preflight(self) -> None:
+        """Real time until every live vehicle is airborne under its agent (or the timeout)."""
+        assert self.fleet is not None
+        dt = self.s.dt_s
+        t0 = self.now()
+        timeout = self.s.mavlink.preflight_timeout_s
+        j = 0
+        while True:
+            boot = j * dt
+            self._mavlink_step(boot, dt)
+            points, mask = sense(self.sensed_field, self.pos, self.s.sensor.range_m)
+            self._telemetry(boot, points, mask, ground_velocity(self.vel, self.w))
+            self._membership()
+            self._commands()
+            ready = np.array([ap.ready(boot) for ap in self.fleet.autopilots])
+            if (ready | ~self.alive).all() and self.alive.any():
+                break
+            if self.now() - t0 > timeout:
+                for ap in self.fleet.autopilots:
+                    if not ap.ready(boot):
+                        log.warning("world: not ready after %.0f s: %s", timeout, ap.describe())
+                break
+            j += 1
+            while self.now() < t0 + j * dt:
+                time.sleep(0.0005)
+        self.flying = ready & self.alive
+        self.boot0_s = (j + 1) * dt
+        log.info(
+            "world: preflight took %.1f s; %d of %d vehicles flying",
+            self.now() - t0,
+            self.flying.sum(),
+            self.n,
+        )
+        if not self.flying.any():
+            raise WorldError(
+                "no MAVLink vehicle got airborne: "
+                + "; ".join(ap.describe() for ap in self.fleet.autopilots)
+            )
+
+    def _announce_start(self) -> None:
+        msg = RunControl(seq=1, state="running", tick=0, stamp_s=self.boot0_s)
+        self._control.put(encode(msg))
+
+    def _landing(self) -> int:
+        """After the flight: keep simulating (faster than real time) while agents land."""
+        assert self.fleet is not None
+        dt = self.s.dt_s
+        boot = self.boot0_s + self._tick * dt
+        for _ in range(int(90.0 / dt)):
+            boot += dt
+            self._mavlink_step(boot, dt)
+            points, mask = sense(self.sensed_field, self.pos, self.s.sensor.range_m)
+            self._telemetry(boot, points, mask, ground_velocity(self.vel, self.w))
+            self._membership()
+            if all(ap.landed for ap in self.fleet.autopilots) or not self.alive.any():
+                break
+            time.sleep(0.001)
+        return sum(ap.landed and not ap.armed for ap in self.fleet.autopilots)
+
     def _wait_for_agents(self) -> None:
         deadline = self.now() + self.start_timeout_s
         while self.now() < deadline:
@@ -174,11 +298,17 @@ class WorldNode:
 
     def _wait_for_answers(self, tick: int) -> None:
         deadline = self.now() + self.lockstep_timeout_s
+        boot_ms = int(round((self.boot0_s + tick * self.s.dt_s) * 1000))
         while True:
             self._commands()
             self._membership()
+            answered = self.cmd_tick >= tick
+            if self.fleet is not None:
+                self.fleet.pump(self.boot0_s + tick * self.s.dt_s, self.pos)
+                sp = np.array([ap.setpoint_boot_ms for ap in self.fleet.autopilots])
+                answered = answered & (sp >= boot_ms)
             # An agent that missed several ticks in a row is not waited for until it answers.
-            waiting = self.alive & (self.cmd_tick < tick) & (self.misses < MAX_MISSES)
+            waiting = self.alive & self.flying & ~answered & (self.misses < MAX_MISSES)
             if not waiting.any():
                 return
             if self.now() > deadline:
@@ -216,9 +346,14 @@ class WorldNode:
         )
         self._wait_for_agents()
         arrived = False
-        t0 = self.now()
         if not self.alive.any():
             raise WorldError(f"no agent came up within {self.start_timeout_s:.0f} s")
+        if self.fleet is not None:
+            self._preflight()
+            self._announce_start()
+        t0 = self.now()
+        announce_s = t0 + 1.0
+        grounded = np.zeros(self.n, dtype=np.bool_)
         for k in range(frames + 1):
             stamp = k * dt
             self._tick = k
@@ -232,10 +367,17 @@ class WorldNode:
                     time.sleep(min(0.001, max(0.0, target - self.now())))
                 self._commands()
                 self._membership()
-            fresh = (self.now() - self.cmd_time) <= s.vehicle.command_timeout_s
-            if self.clock == "lockstep":
-                fresh = self.cmd_tick >= k
-            cmd = np.where((fresh & self.alive)[:, None], self.cmd, 0.0)
+            if self.fleet is not None:
+                self.fleet.pump(self.boot0_s + stamp, self.pos)
+                cmd, grounded = self.fleet.control(self.boot0_s + stamp, self.pos)
+                if self.now() > announce_s:  # for an agent that missed the first one
+                    announce_s = self.now() + 1.0
+                    self._announce_start()
+            else:
+                fresh = (self.now() - self.cmd_time) <= s.vehicle.command_timeout_s
+                if self.clock == "lockstep":
+                    fresh = self.cmd_tick >= k
+                cmd = np.where((fresh & self.alive)[:, None], self.cmd, 0.0)
             rec.append(
                 positions_m=self.pos,
                 velocities_m_s=ground_velocity(self.vel, self.w),
@@ -245,7 +387,7 @@ class WorldNode:
                 centre_m=self.centre,
                 heading_rad=self.heading,
                 wind_m_s=self.w,
-                alive=self.alive,
+                alive=self.alive & self.flying,
             )
             if self.progress is not None:
                 self.progress(k, frames)
@@ -255,6 +397,14 @@ class WorldNode:
             if k == frames or (self.seen.any() and not self.alive.any()):
                 break
             self.w = self.wind.velocity_m_s(stamp, self.pos)
-            self.pos, self.vel = step_vehicles(self.pos, self.vel, cmd, self.w, self.limits, dt)
-        self._control.put(encode(RunControl(seq=1, state="done", tick=k, stamp_s=k * dt)))
-        return WorldResult(rec.finish(), self.field, arrived, dict(self.drops), self.now() - t0)
+            self._integrate(cmd, grounded, dt)
+        wall_s = self.now() - t0
+        self._control.put(encode(RunControl(seq=2, state="done", tick=k, stamp_s=k * dt)))
+        if self.fleet is not None:
+            landed = self._landing()
+            log.info("world: %d of %d vehicles landed and disarmed", landed, self.n)
+        return WorldResult(rec.finish(), self.field, arrived, dict(self.drops), wall_s)
+
+    def close(self) -> None:
+        if self.fleet is not None:
+            self.fleet.close()

@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from world.obstacles import ObstacleField
 
-__all__ = ["sense"]
+__all__ = ["horizontal_scan", "sense"]
 
 
 def sense(
@@ -35,3 +35,31 @@ def sense(
     points_m = field.closest_points(pos_m)
     mask = field.signed_distance(pos_m) <= range_m
     return np.where(mask[..., None], points_m, 0.0), mask
+
+
+def horizontal_scan(
+    field: ObstacleField, pos_m: npt.ArrayLike, range_m: float, sectors: int = 72
+) -> npt.NDArray[np.float64]:
+    """A horizontal ranging scan from one vehicle: (sectors,) distances in metres to the first
+    surface along each bearing (sector j points `j * 360 / sectors` degrees clockwise from north),
+    `inf` where nothing is within `range_m`. Sphere tracing on the signed distance, so it is
+    exact to 1 cm for the convex parts the sensor reads. What MAVLink's OBSTACLE_DISTANCE carries.
+    """
+    if not math.isfinite(range_m) or range_m <= 0.0:
+        raise ValueError(f"range_m must be finite and > 0, got {range_m!r}")
+    origin = np.asarray(pos_m, dtype=np.float64).reshape(3)
+    bearing = np.radians(np.arange(sectors) * 360.0 / sectors)
+    direction = np.stack([np.sin(bearing), np.cos(bearing), np.zeros(sectors)], axis=1)
+    travelled = np.zeros(sectors)
+    hit = np.zeros(sectors, dtype=np.bool_)
+    if len(field) == 0:
+        return np.full(sectors, np.inf)
+    for _ in range(64):
+        live = ~hit & (travelled <= range_m)
+        if not live.any():
+            break
+        d = field.min_clearance(origin + direction[live] * travelled[live, None])
+        idx = np.flatnonzero(live)
+        hit[idx[d <= 0.01]] = True
+        travelled[idx] += np.maximum(d, 0.0)
+    return np.where(hit & (travelled <= range_m), travelled, np.inf)
