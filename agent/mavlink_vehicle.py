@@ -76,7 +76,8 @@ class VehicleCommandError(VehicleError):
 
 
 class MavlinkVehicle:
-    """The autopilot of agent `agent_id` on `url`; its system id is `system` (default id + 1)."""
+    """The autopilot of agent `agent_id` on `url`; its system id is `system` (default id + 1).
+    It climbs to world altitude `takeoff_z_m` (default: the scenario's start centre)."""
 
     def __init__(
         self,
@@ -88,6 +89,7 @@ class MavlinkVehicle:
         report: Publisher | None = None,
         system: int | None = None,
         now: Callable[[], float] = time.monotonic,
+        takeoff_z_m: float | None = None,
         heartbeat_timeout_s: float = 30.0,
         climb_timeout_s: float = 60.0,
     ) -> None:
@@ -100,7 +102,8 @@ class MavlinkVehicle:
         self.dt_s = scenario.dt_s
         m = scenario.mavlink
         self.origin = GeodeticOrigin(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m)
-        self.takeoff_z_m = float(scenario.agents.start_centre_m[2])
+        default_z = float(scenario.agents.start_centre_m[2])
+        self.takeoff_z_m = default_z if takeoff_z_m is None else float(takeoff_z_m)
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.climb_timeout_s = climb_timeout_s
         self.status = "ok"
@@ -369,6 +372,11 @@ class MavlinkVehicle:
             time.sleep(0.002)
         self._stream_vel = None
 
+    def _landed(self) -> bool:
+        hb = self.heartbeat
+        disarmed = hb is not None and not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+        return self.landed_state == M.MAV_LANDED_STATE_ON_GROUND or disarmed
+
     def _at_altitude(self) -> bool:
         pos = self.position_enu_m()
         return pos is not None and float(pos[2]) >= self.takeoff_z_m - ALTITUDE_TOLERANCE_M
@@ -450,18 +458,12 @@ class MavlinkVehicle:
         try:
             self.command_ack(M.MAV_CMD_NAV_LAND)
             self._wait(
-                "no landing",
-                lambda: (
-                    self.landed_state == M.MAV_LANDED_STATE_ON_GROUND
-                    or (
-                        self.heartbeat is not None
-                        and not self.heartbeat.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-                    )
-                ),
-                60.0,
-                lambda: None,
+                "no landing", lambda: self._landed() or self.status == "lost", 60.0, lambda: None
             )
-            log.info("agent %d: landed", self.id)
+            if self.status == "lost":
+                log.warning("agent %d: link lost while landing; the autopilot lands alone", self.id)
+            else:
+                log.info("agent %d: landed", self.id)
         except VehicleError as exc:
             log.error("agent %d: land: %s", self.id, exc)
         self.flying = False

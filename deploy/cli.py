@@ -44,6 +44,14 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         help="processes backend: lockstep (reproducible, faster than real time) or "
         "realtime (wall clock at the control rate)",
     )
+    p.add_argument(
+        "--vehicles",
+        choices=["bus", "mavlink"],
+        default="bus",
+        help="processes backend: bus (the world's vehicles over Zenoh, default) or mavlink "
+        "(the world poses as ArduPilot/PX4 autopilots on UDP and each agent flies its own "
+        "over MAVLink, as on a companion computer)",
+    )
     p.add_argument("--latency-ms", type=float, help="added one-way latency per message")
     p.add_argument("--jitter-ms", type=float, help="uniform extra delay in [0, J] ms")
     p.add_argument("--dropout", type=float, help="long-run message loss fraction in [0, 1)")
@@ -99,11 +107,34 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--out", type=Path, default=Path("out/world"), help="where to write")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument(
+        "--mavlink",
+        type=int,
+        metavar="BASE_PORT",
+        help="also answer as MAVLink autopilots: vehicle i (system id i + 1) sends to a "
+        "companion listening on 127.0.0.1:BASE_PORT+i (PX4 SITL's convention)",
+    )
     p = sub.add_parser("agent", help="one UAV: its own tables, kernel and vehicle")
     p.add_argument("--id", type=int, required=True, help="agent id (0-based, unique)")
     p.add_argument("scenario", help="name or path")
     _add_net(p)
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument(
+        "--vehicle",
+        default="bus",
+        metavar="bus|mavlink:URL",
+        help="bus: the world's simulated vehicle (default); mavlink:URL: an autopilot over "
+        "MAVLink, URL as pymavlink takes it (udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+        "/dev/ttyACM0,57600)",
+    )
+    p.add_argument("--system", type=int, help="the autopilot's MAVLink system id (default: id + 1)")
+    p.add_argument(
+        "--takeoff-alt",
+        type=float,
+        metavar="METRES",
+        help="MAVLink: world altitude (z, m) to climb to before the flight (default: the "
+        "scenario's start centre; stagger it across a swarm)",
+    )
     p = sub.add_parser("monitor", help="a live table of every agent of a flying swarm")
     _add_net(p)
     p.add_argument("--interval", type=float, default=1.0, help="seconds between redraws")
@@ -113,6 +144,13 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--formation", choices=[x.value for x in Shape])
     p.add_argument("--spacing", type=float, metavar="D", help="spacing in metres")
     p.add_argument("--destination", metavar="X,Y,Z", help="new destination in metres, ENU")
+    state = p.add_mutually_exclusive_group()
+    state.add_argument(
+        "--start", action="store_true", help="start the flight (MAVLink agents wait airborne)"
+    )
+    state.add_argument("--hold", action="store_true", help="stop; the autopilots hold position")
+    state.add_argument("--resume", action="store_true", help="fly on after --hold")
+    state.add_argument("--land", action="store_true", help="land every vehicle and end")
 
 
 def _destination(text: str | None) -> tuple[float, float, float] | None:
@@ -163,6 +201,7 @@ def run_run(
     quiet: bool,
     clock: str = "lockstep",
     impairment: dict[str, float] | None = None,
+    vehicles: str = "bus",
 ) -> int:
     from dataclasses import replace
 
@@ -176,8 +215,12 @@ def run_run(
         comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
         scenario = validate_scenario(replace(scenario, comms=comms))
     out_dir = out if out is not None else Path("out") / scenario.name
+    if vehicles == "mavlink" and backend != "processes":
+        raise ConfigError(
+            "--vehicles", "bus with --backend inproc (mavlink needs processes)", vehicles
+        )
     metrics = fly_and_report(
-        scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock
+        scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles
     )
     summary = {
         k: metrics[k]
@@ -221,10 +264,18 @@ def _run_process(args: argparse.Namespace) -> int:
             clock=args.clock,
             out=args.out,
             quiet=args.quiet,
+            mavlink_base_port=args.mavlink,
         )
     if args.command == "agent":
         return nodes.run_agent(
-            args.id, args.scenario, connect=connect, swarm=args.swarm, clock=args.clock
+            args.id,
+            args.scenario,
+            connect=connect,
+            swarm=args.swarm,
+            clock=args.clock,
+            vehicle=args.vehicle,
+            system=args.system,
+            takeoff_alt_m=args.takeoff_alt,
         )
     if args.command == "monitor":
         from deploy.monitor import run_monitor
@@ -236,12 +287,14 @@ def _run_process(args: argparse.Namespace) -> int:
         )
     if args.spacing is not None and not (math.isfinite(args.spacing) and args.spacing > 0):
         raise ConfigError("--spacing", "a number > 0", args.spacing)
+    run_state = next((s for s in ("start", "hold", "resume", "land") if getattr(args, s)), None)
     return nodes.run_mission(
         connect=connect,
         swarm=args.swarm,
         formation=args.formation,
         spacing_m=args.spacing,
         destination_m=_destination(args.destination),
+        run_state={"start": "running", "resume": "running"}.get(run_state or "", run_state),
     )
 
 
@@ -275,6 +328,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 quiet=args.quiet,
                 clock=args.clock,
                 impairment=imp,
+                vehicles=args.vehicles,
             )
         if args.command in ("router", "world", "agent", "mission", "monitor"):
             return _run_process(args)

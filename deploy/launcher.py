@@ -23,7 +23,7 @@ from pathlib import Path
 
 from protocol.errors import SkyflockError
 
-__all__ = ["Launcher", "LaunchError", "free_port"]
+__all__ = ["Launcher", "LaunchError", "free_port", "free_udp_ports"]
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +39,31 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def free_udp_ports(count: int, tries: int = 50) -> int:
+    """A base port B such that UDP ports B .. B + count - 1 on 127.0.0.1 are free now."""
+    for _ in range(tries):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = int(s.getsockname()[1])
+        if base + count >= 65536:
+            continue
+        socks = []
+        try:
+            for p in range(base, base + count):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise LaunchError(f"no {count} consecutive free UDP ports on 127.0.0.1")
+
+
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "deploy.cli", *args]
+    return [sys.executable, "-m", "deploy.cli", "-v", *args]  # -v: INFO in the logs
 
 
 @dataclass
@@ -52,6 +75,8 @@ class Launcher:
     out_dir: Path
     swarm: str = field(default_factory=lambda: f"run{os.getpid()}x{os.urandom(3).hex()}")
     clock: str = "lockstep"
+    vehicles: str = "bus"  # or "mavlink": the world poses as autopilots, agents fly MAVLink
+    mavlink_base_port: int = 0
     port: int = 0
     grace_s: float = 5.0
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
@@ -102,13 +127,30 @@ class Launcher:
         self._spawn("router", _cli("router", "--listen", self.endpoint))
         self._wait_router()
         common = ["--connect", self.endpoint, "--swarm", self.swarm, "--clock", self.clock]
-        self._spawn(
-            "world",
-            _cli("world", str(self.scenario_path), *common, "--out", str(self.out_dir), "--quiet"),
-        )
+        world = ["--out", str(self.out_dir), "--quiet"]
+        if self.vehicles == "mavlink":
+            if not self.mavlink_base_port:
+                self.mavlink_base_port = free_udp_ports(self.agents)
+            world += ["--mavlink", str(self.mavlink_base_port)]
+        self._spawn("world", _cli("world", str(self.scenario_path), *common, *world))
+        takeoff = None
+        if self.vehicles == "mavlink":
+            from protocol.scenario_file import load_scenario
+            from world.node import takeoff_altitudes
+
+            takeoff = takeoff_altitudes(load_scenario(str(self.scenario_path)))
         for i in range(self.agents):
+            vehicle = []
+            if takeoff is not None:
+                vehicle = [
+                    "--vehicle",
+                    f"mavlink:udpin:127.0.0.1:{self.mavlink_base_port + i}",
+                    "--takeoff-alt",
+                    f"{takeoff[i]:.6f}",
+                ]
             self._spawn(
-                f"agent-{i}", _cli("agent", "--id", str(i), str(self.scenario_path), *common)
+                f"agent-{i}",
+                _cli("agent", "--id", str(i), str(self.scenario_path), *common, *vehicle),
             )
 
     def kill(self, name: str) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import signal
 import threading
 import time
@@ -15,7 +16,7 @@ import numpy as np
 
 from protocol.errors import ConfigError
 from protocol.keys import Keys
-from protocol.messages import Mission, encode
+from protocol.messages import Mission, RunControl, encode
 from protocol.scenario_file import load_scenario
 from protocol.zenoh_bus import ZenohBus, open_router
 
@@ -45,12 +46,26 @@ def run_router(listen: Sequence[str]) -> int:
 
 
 def run_world(
-    scenario_ref: str, *, connect: Sequence[str], swarm: str, clock: str, out: Path, quiet: bool
+    scenario_ref: str,
+    *,
+    connect: Sequence[str],
+    swarm: str,
+    clock: str,
+    out: Path,
+    quiet: bool,
+    mavlink_base_port: int | None = None,
 ) -> int:
-    """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json."""
+    """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
+    `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i)."""
     from world.node import WorldNode
 
     scenario = load_scenario(scenario_ref)
+    ports = None
+    if mavlink_base_port is not None:
+        n = scenario.agents.count
+        if not 1024 <= mavlink_base_port <= 65535 - n:
+            raise ConfigError("--mavlink", f"a base port in 1024..{65535 - n}", mavlink_base_port)
+        ports = [mavlink_base_port + i for i in range(n)]
     out.mkdir(parents=True, exist_ok=True)
     bus = ZenohBus(connect)
     progress_file = out / "progress.json"
@@ -66,8 +81,11 @@ def run_world(
             if not quiet:
                 print(f"world: frame {frame}/{frames}", flush=True)
 
+    node = None
     try:
-        node = WorldNode(scenario, bus, swarm=swarm, clock=clock, progress=progress)
+        node = WorldNode(
+            scenario, bus, swarm=swarm, clock=clock, progress=progress, mavlink_ports=ports
+        )
         result = node.run()
         result.recording.save(out / "trajectories.npz")
         (out / "world_result.json").write_text(
@@ -82,21 +100,51 @@ def run_world(
         )
         time.sleep(0.2)  # let the "done" reach the agents before the session closes
     finally:
+        if node is not None:
+            node.close()
         bus.close()
     return 0
 
 
 def run_agent(
-    agent_id: int, scenario_ref: str, *, connect: Sequence[str], swarm: str, clock: str
+    agent_id: int,
+    scenario_ref: str,
+    *,
+    connect: Sequence[str],
+    swarm: str,
+    clock: str,
+    vehicle: str = "bus",
+    system: int | None = None,
+    takeoff_alt_m: float | None = None,
 ) -> int:
-    """One UAV: its own tables, fed only by what it receives; until the world says done."""
+    """One UAV: its own tables, fed only by what it receives; until the world says done.
+    `vehicle` is "bus" (the world's simulated vehicle) or "mavlink:URL" (an autopilot)."""
     from agent.node import AgentNode
 
     scenario = load_scenario(scenario_ref)
     if not 0 <= agent_id < scenario.agents.count:
         raise ConfigError("--id", f"an agent id in 0..{scenario.agents.count - 1}", agent_id)
+    if vehicle != "bus" and not vehicle.startswith("mavlink:"):
+        raise ConfigError("--vehicle", "bus or mavlink:URL", vehicle)
+    if takeoff_alt_m is not None and not (math.isfinite(takeoff_alt_m) and takeoff_alt_m > 0):
+        raise ConfigError("--takeoff-alt", "a world altitude in metres > 0", takeoff_alt_m)
+    if system is not None and not 1 <= system <= 255:
+        raise ConfigError("--system", "a MAVLink system id in 1..255", system)
     bus = ZenohBus(connect)
+    mav = None
     try:
+        if vehicle.startswith("mavlink:"):
+            from agent.mavlink_vehicle import MavlinkVehicle
+
+            mav = MavlinkVehicle(
+                vehicle.removeprefix("mavlink:"),
+                agent_id,
+                scenario,
+                clock=clock,
+                report=bus.publisher(Keys(swarm).vehicle_cmd(agent_id)),
+                system=system,
+                takeoff_z_m=takeoff_alt_m,
+            )
         node = AgentNode(
             agent_id,
             scenario,
@@ -104,6 +152,7 @@ def run_agent(
             swarm=swarm,
             clock=clock,
             obstacle_capacity=max(1, scenario.obstacle_parts),
+            vehicle=mav,
         )
 
         def leave(*_: object) -> None:
@@ -125,9 +174,14 @@ def run_agent(
             "age_p50_s": float(np.percentile(st.ages_s, 50)) if st.ages_s else None,
             "age_p99_s": float(np.percentile(st.ages_s, 99)) if st.ages_s else None,
         }
+        if mav is not None:
+            summary["vehicle_status"] = mav.status
+            summary["other_systems"] = mav.other_systems
         print("agent summary " + json.dumps(summary), flush=True)
         node.close()
     finally:
+        if mav is not None:
+            mav.close()
         bus.close()
     return 0
 
@@ -139,20 +193,41 @@ def run_mission(
     formation: str | None,
     spacing_m: float | None,
     destination_m: tuple[float, float, float] | None,
+    run_state: str | None = None,
 ) -> int:
-    """Publish one mission message to a flying swarm."""
+    """Publish one mission message (and, with `run_state`, a run control) to a swarm."""
+    if (formation, spacing_m, destination_m, run_state) == (None, None, None, None):
+        raise ConfigError(
+            "skyflock mission",
+            "at least one of --formation, --spacing, --destination, --start, --hold, "
+            "--resume, --land",
+            "none",
+        )
     bus = ZenohBus(connect)
+    seq = int(time.time() * 1000)
+    sent: list[object] = []
     try:
         time.sleep(0.3)  # let the session's declarations reach the router
-        msg = Mission(
-            seq=int(time.time() * 1000),
-            formation=formation,
-            spacing_m=spacing_m,
-            destination_m=destination_m,
-        )
-        bus.put(Keys(swarm).mission(), encode(msg))
+        if formation is not None or spacing_m is not None or destination_m is not None:
+            msg = Mission(
+                seq=seq, formation=formation, spacing_m=spacing_m, destination_m=destination_m
+            )
+            bus.put(Keys(swarm).mission(), encode(msg))
+            sent.append(msg)
+        if run_state is not None:
+            ctl = RunControl(seq=seq, state=run_state, tick=0, stamp_s=0.0)
+            bus.put(Keys(swarm).control(), encode(ctl))
+            sent.append(ctl)
         time.sleep(0.3)
     finally:
         bus.close()
-    print(f"mission sent to swarm {swarm!r}: {msg}")
+    if not sent:
+        raise ConfigError(
+            "skyflock mission",
+            "at least one of --formation, --spacing, --destination, "
+            "--start, --hold, --resume, --land",
+            "none",
+        )
+    for m in sent:
+        print(f"sent to swarm {swarm!r}: {m}")
     return 0

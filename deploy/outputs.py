@@ -30,6 +30,7 @@ def fly(
     quiet: bool = True,
     out_dir: Path | None = None,
     clock: str = "lockstep",
+    vehicles: str = "bus",
 ) -> InprocRun:
     """Fly `scenario` on `backend` and return the run (recording, obstacles, arrival).
 
@@ -43,11 +44,17 @@ def fly(
         raise ConfigError("--backend", "processes or inproc", backend)
     if out_dir is None:
         raise ConfigError("--out", "an output folder for the processes backend", None)
-    return _fly_processes(scenario, out_dir, label, frames, quiet, clock)
+    return _fly_processes(scenario, out_dir, label, frames, quiet, clock, vehicles)
 
 
 def _fly_processes(
-    scenario: Scenario, out_dir: Path, label: str, frames: int, quiet: bool, clock: str
+    scenario: Scenario,
+    out_dir: Path,
+    label: str,
+    frames: int,
+    quiet: bool,
+    clock: str,
+    vehicles: str = "bus",
 ) -> InprocRun:
     from deploy.launcher import Launcher
     from world.obstacles import ObstacleField
@@ -61,7 +68,7 @@ def _fly_processes(
     timeout = max(300.0, 20.0 * scenario.run.max_duration_s)
     with (
         progress_bar(frames, label, quiet) as bar,
-        Launcher(path, scenario.agents.count, out_dir, clock=clock) as launcher,
+        Launcher(path, scenario.agents.count, out_dir, clock=clock, vehicles=vehicles) as launcher,
     ):
         launcher.wait_world(timeout, progress=bar)
     rec = Recording.load(out_dir / "trajectories.npz")
@@ -107,10 +114,13 @@ def fly_and_report(
     plots: bool,
     quiet: bool,
     clock: str = "lockstep",
+    vehicles: str = "bus",
 ) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(scenario), indent=2))
-    run = fly(scenario, backend=backend, quiet=quiet, out_dir=out_dir, clock=clock)
+    run = fly(
+        scenario, backend=backend, quiet=quiet, out_dir=out_dir, clock=clock, vehicles=vehicles
+    )
     metrics = scenario_metrics(run)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     run.recording.save(out_dir / "trajectories.npz")

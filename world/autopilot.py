@@ -682,7 +682,7 @@ def serve(
                 vel,
                 points,
                 mask,
-                lambda i: horizontal_scan(parts, pos[i], sensor_range_m),
+                lambda i, p=pos: horizontal_scan(parts, p[i], sensor_range_m),  # type: ignore[misc]
             )
         if on_step is not None:
             on_step(boot, pos)

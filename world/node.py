@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -34,12 +34,21 @@ from world.sensor import horizontal_scan, sense
 from world.spawn import spawn
 from world.wind import Wind
 
-__all__ = ["WorldError", "WorldNode", "WorldResult"]
+__all__ = ["WorldError", "WorldNode", "WorldResult", "takeoff_altitudes"]
 
 log = logging.getLogger(__name__)
 
 
-MAX_MISSES = 3  # lockstep: consecutive unanswered ticks before the world stops waiting
+MAX_MISSES = 3
+
+
+def takeoff_altitudes(scenario: Scenario) -> np.ndarray:
+    """(N,) world z, m, each MAVLink vehicle climbs to: its bus-flight start altitude
+    (staggered altitudes, as swarm takeoffs use). The launcher gives them to the agents."""
+    start, _ = spawn(scenario.agents, np.random.default_rng(scenario.seed))
+    return start[
+        :, 2
+    ].copy()  # lockstep: consecutive unanswered ticks before the world stops waiting
 
 
 class WorldError(SkyflockError):
@@ -85,15 +94,12 @@ class WorldNode:
         if mavlink_ports is None:
             self.pos, self.vel = spawn(s.agents, rng)
         else:
-            # MAVLink vehicles start on the ground below the start box (the same horizontal
-            # draw as the bus flight's) and take off to the start centre's altitude.
-            a = s.agents
-            ground = replace(
-                a,
-                start_centre_m=(a.start_centre_m[0], a.start_centre_m[1], 0.0),
-                start_extent_m=(a.start_extent_m[0], a.start_extent_m[1], 0.0),
-            )
-            self.pos, _ = spawn(ground, rng)
+            # MAVLink vehicles start on the ground below the bus flight's start positions and
+            # take off to those positions' altitudes (`takeoff_altitudes`): the flight starts
+            # where the bus flight starts, hovering.
+            start, _ = spawn(s.agents, rng)
+            self.takeoff_z_m = start[:, 2].copy()
+            self.pos = start * np.array([1.0, 1.0, 0.0])
             self.vel = np.zeros_like(self.pos)
             m = s.mavlink
             if len(mavlink_ports) != self.n:
@@ -234,6 +240,7 @@ class WorldNode:
         dt = self.s.dt_s
         t0 = self.now()
         timeout = self.s.mavlink.preflight_timeout_s
+        takeoff_z = self.takeoff_z_m
         j = 0
         while True:
             boot = j * dt
@@ -242,7 +249,9 @@ class WorldNode:
             self._telemetry(boot, points, mask, ground_velocity(self.vel, self.w))
             self._membership()
             self._commands()
-            ready = np.array([ap.ready(boot) for ap in self.fleet.autopilots])
+            # Airborne under its agent and settled at the takeoff altitude the agents climb to.
+            settled = (np.abs(self.pos[:, 2] - takeoff_z) < 0.5) & (np.abs(self.vel[:, 2]) < 0.3)
+            ready = settled & np.array([ap.ready(boot) for ap in self.fleet.autopilots])
             if (ready | ~self.alive).all() and self.alive.any():
                 break
             if self.now() - t0 > timeout:
@@ -276,6 +285,7 @@ class WorldNode:
         assert self.fleet is not None
         dt = self.s.dt_s
         boot = self.boot0_s + self._tick * dt
+        settle = int(2.0 / dt)
         for _ in range(int(90.0 / dt)):
             boot += dt
             self._mavlink_step(boot, dt)
@@ -283,7 +293,9 @@ class WorldNode:
             self._telemetry(boot, points, mask, ground_velocity(self.vel, self.w))
             self._membership()
             if all(ap.landed for ap in self.fleet.autopilots) or not self.alive.any():
-                break
+                settle -= 1  # a few seconds more, so that the agents hear they are down
+                if settle == 0:
+                    break
             time.sleep(0.001)
         return sum(ap.landed and not ap.armed for ap in self.fleet.autopilots)
 
