@@ -1,8 +1,12 @@
-"""Processes versus in-process on every shipped scenario (lockstep clock, no impairment).
+"""Two ways of flying the same scenario, side by side (lockstep clock, no impairment).
 
-Run: python bench/equivalence.py [--scenarios demo cross ...]
-Flies each scenario on both backends and prints success, collisions, frames to form, recovery
-frames and minimum separation side by side, with the relative difference of the frame counts.
+Run: python bench/equivalence.py [--scenarios demo cross ...] [--pair inproc processes]
+     python bench/equivalence.py --scenarios demo --pair processes mavlink
+Variants: `inproc` (the whole swarm in one process), `processes` (router, world and one process
+per agent, bus vehicles), `mavlink` (processes, the world posing as ArduPilot and PX4 autopilots
+and each agent flying its own over MAVLink on UDP). Flies each scenario both ways and prints
+success, collisions, frames to form, recovery frames and minimum separation side by side, with
+the relative difference of the frame counts.
 """
 
 from __future__ import annotations
@@ -14,6 +18,13 @@ from pathlib import Path
 
 from deploy.outputs import fly, scenario_metrics
 from protocol.scenario_file import load_scenario, shipped_scenarios
+
+
+VARIANTS: dict[str, dict[str, str]] = {
+    "inproc": {"backend": "inproc"},
+    "processes": {"backend": "processes"},
+    "mavlink": {"backend": "processes", "vehicles": "mavlink"},
+}
 
 
 def summary(m: dict) -> dict:
@@ -37,7 +48,15 @@ def rel(a: float | None, b: float | None) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scenarios", nargs="+", default=sorted(shipped_scenarios()))
+    ap.add_argument(
+        "--pair",
+        nargs=2,
+        choices=sorted(VARIANTS),
+        default=["inproc", "processes"],
+        help="the two variants to compare (default: inproc processes)",
+    )
     args = ap.parse_args()
+    first, second = args.pair
     print(
         "| scenario | backend | arrived | collisions | formation frames | recovery frames | "
         "min separation m | frames | wall s |"
@@ -46,18 +65,18 @@ def main() -> None:
     for name in args.scenarios:
         s = load_scenario(name)
         rows = {}
-        for backend in ("inproc", "processes"):
+        for variant in (first, second):
             with tempfile.TemporaryDirectory() as tmp:
                 t = time.monotonic()
-                m = scenario_metrics(fly(s, backend=backend, out_dir=Path(tmp)))
-                rows[backend] = (summary(m), time.monotonic() - t)
+                m = scenario_metrics(fly(s, out_dir=Path(tmp), **VARIANTS[variant]))
+                rows[variant] = (summary(m), time.monotonic() - t)
         for backend, (r, wall) in rows.items():
             print(
                 f"| {name} | {backend} | {r['arrived']} | {r['collisions']} | "
                 f"{r['formation_frames']} | {r['recovery_frames']} | "
                 f"{r['min_separation_m']:.2f} | {r['frames']} | {wall:.0f} |"
             )
-        a, b = rows["processes"][0], rows["inproc"][0]
+        a, b = rows[second][0], rows[first][0]
         recs = ", ".join(
             rel(x, y) for x, y in zip(a["recovery_frames"], b["recovery_frames"], strict=False)
         )

@@ -21,6 +21,7 @@ PURE_KERNELS = (
     "world/obstacles.py",
     "world/sensor.py",
     "world/wind.py",
+    "protocol/frames.py",
 )
 IMPURE = frozenset({"logging", "time", "socket", "random"})
 
@@ -92,10 +93,13 @@ def test_pure_kernels_have_no_io_clock_logging_or_global_random(path: Path) -> N
     assert imported(path) & IMPURE == set()
 
 
-@pytest.mark.parametrize("library", ["zenoh", "pymavlink"])
-def test_at_most_one_module_imports_each_adapter_library(library: str) -> None:
+@pytest.mark.parametrize(
+    ("library", "adapter"),
+    [("zenoh", "protocol/zenoh_bus.py"), ("pymavlink", "protocol/mavlink.py")],
+)
+def test_exactly_one_module_imports_each_adapter_library(library: str, adapter: str) -> None:
     users = [rel(p) for pkg in PACKAGES for p in modules(pkg) if library in imported(p)]
-    assert len(users) <= 1, users
+    assert users == [adapter]
 
 
 def test_checker_sees_every_kind_of_import(tmp_path: Path) -> None:

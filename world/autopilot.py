@@ -99,6 +99,13 @@ DEFAULT_INTERVALS_US: Final = {
     _OBSTACLE_3D: -1,
     _VERSION: -1,
 }
+# Parameters a command reads as integers (NaN there is a malformed command: DENIED).
+_INT_PARAMS: Final = {
+    M.MAV_CMD_COMPONENT_ARM_DISARM: (0,),
+    M.MAV_CMD_DO_SET_MODE: (0, 1, 2),
+    M.MAV_CMD_SET_MESSAGE_INTERVAL: (0, 1),
+    M.MAV_CMD_REQUEST_MESSAGE: (0,),
+}
 _ARMABLE_COPTER: Final = frozenset(
     COPTER_MODES[m] for m in ("GUIDED", "LOITER", "ALT_HOLD", "STABILIZE", "BRAKE")
 )
@@ -253,8 +260,11 @@ class Autopilot:
     def _command(self, command: int, p: Sequence[float], now_s: float, pos_m: np.ndarray) -> int:
         if command in self.reject:
             return _FAILED if self.flavour == ARDUPILOT else _DENIED
+        if command in _INT_PARAMS and not all(math.isfinite(p[k]) for k in _INT_PARAMS[command]):
+            return _DENIED
+            return _FAILED if self.flavour == ARDUPILOT else _DENIED
         if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            return self._arm(p[0] >= 0.5, int(p[1]) == 21196, now_s)
+            return self._arm(p[0] >= 0.5, p[1] == 21196, now_s)
         if command == M.MAV_CMD_NAV_TAKEOFF:
             return self._takeoff(p[6], pos_m)
         if command == M.MAV_CMD_NAV_LAND:
@@ -590,9 +600,15 @@ class Fleet:
         return len(self.autopilots)
 
     def pump(self, now_s: float, pos_m: np.ndarray) -> None:
+        """Hand every received message to its autopilot. A message that breaks a handler is
+        dropped, counted (`bad_message`) and logged: a client's bytes never stop the world."""
         for i, (ap, link) in enumerate(zip(self.autopilots, self.links, strict=True)):
             for msg in link.drain():
-                ap.handle(msg, now_s, pos_m[i])
+                try:
+                    ap.handle(msg, now_s, pos_m[i])
+                except (ValueError, TypeError, OverflowError, AttributeError) as exc:
+                    ap._count("bad_message")
+                    log.warning("vehicle %d: dropped a bad %s: %s", i, msg.get_type(), exc)
 
     def control(self, now_s: float, pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(velocity setpoints (N, 3) ENU m/s, on the ground (N,) bool)."""

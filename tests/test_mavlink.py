@@ -1,0 +1,452 @@
+"""MAVLink at the byte level, over UDP on 127.0.0.1: the world's simulated autopilots
+(world.autopilot) against a plain pymavlink client, and the agent's MAVLink vehicle
+(agent.mavlink_vehicle) against the simulated autopilots.
+
+The autopilots fly in real time in a thread (`world.autopilot.serve`), so the flavours' timing
+rules (ArduPilot's 3 s setpoint timeout, PX4's 1 s offboard loss and its 1 s stream before
+OFFBOARD) are checked on the wall clock. Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402  (the test's own, independent client)
+
+from agent.mavlink_vehicle import MavlinkVehicle, VehicleCommandError  # noqa: E402
+from protocol.frames import GeodeticOrigin  # noqa: E402
+from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, PX4_OFFBOARD, M  # noqa: E402
+from protocol.messages import VelocityCommand  # noqa: E402
+from protocol.scenario import ObstacleConfig, ObstacleKind, Scenario, VehicleConfig  # noqa: E402
+from world.autopilot import Fleet, serve  # noqa: E402
+from world.kinematics import VehicleLimits  # noqa: E402
+from world.obstacles import ObstacleField  # noqa: E402
+
+ORIGIN = GeodeticOrigin(47.397742, 8.545594, 488.0)
+GUIDED, LAND, LOITER = COPTER_MODES["GUIDED"], COPTER_MODES["LAND"], COPTER_MODES["LOITER"]
+
+
+def free_udp_base(count: int) -> int:
+    from deploy.launcher import free_udp_ports
+
+    return free_udp_ports(count)
+
+
+@dataclass
+class Sim:
+    fleet: Fleet
+    ports: list[int]
+    link_down: threading.Event
+    pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    def ap(self, i: int = 0) -> Any:
+        return self.fleet.autopilots[i]
+
+
+@contextmanager
+def autopilots(
+    flavours: list[str],
+    homes: list[list[float]] | None = None,
+    *,
+    one_port: bool = False,
+    reject: dict[int, frozenset[int]] | None = None,
+    obstacles: ObstacleField | None = None,
+) -> Iterator[Sim]:
+    n = len(flavours)
+    base = free_udp_base(n)
+    ports = [base] * n if one_port else [base + i for i in range(n)]
+    h = np.array(homes if homes is not None else [[10.0 * i, 0.0, 0.0] for i in range(n)])
+    fleet = Fleet(flavours, ports, ORIGIN, h, sensor_range_m=15.0, reject=reject)
+    stop, down = threading.Event(), threading.Event()
+    sim = Sim(fleet, ports, down, h.copy())
+
+    def on_step(_: float, pos: np.ndarray) -> None:
+        sim.pos = pos.copy()
+
+    limits = VehicleLimits.from_config(VehicleConfig())
+    th = threading.Thread(
+        target=serve,
+        args=(fleet, limits, 0.02, stop),
+        kwargs={"link_down": down, "on_step": on_step, "field": obstacles},
+        daemon=True,
+    )
+    th.start()
+    try:
+        yield sim
+    finally:
+        stop.set()
+        th.join(5.0)
+        fleet.close()
+
+
+class Client:
+    """A bare pymavlink ground station on a UDP port, for checking the autopilot byte by byte."""
+
+    def __init__(self, port: int, target: int = 1) -> None:
+        self.conn = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=250, source_component=190
+        )
+        self.target = target
+        self.seen: dict[str, Any] = {}
+        self.counts: dict[str, int] = {}
+
+    def pump(self) -> None:
+        while (m := self.conn.recv_msg()) is not None:
+            if m.get_type() == "BAD_DATA" or m.get_srcSystem() != self.target:
+                continue
+            self.seen[m.get_type()] = m
+            self.counts[m.get_type()] = self.counts.get(m.get_type(), 0) + 1
+
+    def wait(
+        self, kind: str, ok: Callable[[Any], bool] = lambda m: True, timeout: float = 5.0
+    ) -> Any:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.pump()
+            m = self.seen.get(kind)
+            if m is not None and ok(m):
+                return m
+            time.sleep(0.005)
+        raise AssertionError(
+            f"no {kind} matching the condition within {timeout} s; last {self.seen.get(kind)}"
+        )
+
+    def command(self, command: int, *params: float) -> int:
+        """COMMAND_LONG; returns the COMMAND_ACK's result."""
+        self.seen.pop("COMMAND_ACK", None)
+        p = (*params, *([0.0] * (7 - len(params))))
+        self.conn.mav.command_long_send(self.target, 1, command, 0, *p)
+        return int(self.wait("COMMAND_ACK", lambda m: m.command == command).result)
+
+    def velocity(self, vn: float, ve: float, vd: float) -> None:
+        self.conn.mav.set_position_target_local_ned_send(
+            0, self.target, 1, M.MAV_FRAME_LOCAL_NED, 3527, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0
+        )
+
+    def stream(self, seconds: float, v: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.velocity(*v)
+            self.pump()
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+@pytest.fixture
+def client_for() -> Iterator[Callable[..., Client]]:
+    made: list[Client] = []
+
+    def make(port: int, target: int = 1) -> Client:
+        c = Client(port, target)
+        made.append(c)
+        return c
+
+    yield make
+    for c in made:
+        c.close()
+
+
+# The simulated autopilots, byte by byte ---------------------------------------------------
+
+
+def test_heartbeat_names_the_flavour_and_state(client_for: Callable[..., Client]) -> None:
+    with autopilots(["ardupilot", "px4"]) as sim:
+        a, p = client_for(sim.ports[0], 1), client_for(sim.ports[1], 2)
+        hb = a.wait("HEARTBEAT")
+        assert hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.type == M.MAV_TYPE_QUADROTOR
+        assert hb.custom_mode == COPTER_MODES["STABILIZE"]
+        assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+        assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        hb = p.wait("HEARTBEAT")
+        assert hb.autopilot == M.MAV_AUTOPILOT_PX4 and hb.custom_mode == PX4_AUTO_LOITER
+        assert a.wait("EXTENDED_SYS_STATE").landed_state == M.MAV_LANDED_STATE_ON_GROUND
+
+
+def test_ardupilot_guided_arm_takeoff_velocity_and_the_3_s_stop(
+    client_for: Callable[..., Client],
+) -> None:
+    with autopilots(["ardupilot"]) as sim:
+        c = client_for(sim.ports[0])
+        c.wait("HEARTBEAT")
+        # Takeoff before arming, and arming in LAND, are refused.
+        assert c.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10) == M.MAV_RESULT_FAILED
+        assert c.command(M.MAV_CMD_DO_SET_MODE, 1, LAND) == M.MAV_RESULT_ACCEPTED
+        assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED
+        assert c.command(M.MAV_CMD_DO_SET_MODE, 1, GUIDED) == M.MAV_RESULT_ACCEPTED
+        assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+        hb = c.wait("HEARTBEAT", lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        assert hb.custom_mode == GUIDED
+        # A velocity setpoint on the ground does nothing in GUIDED; NAV_TAKEOFF climbs.
+        c.stream(0.3, (2.0, 0.0, 0.0))
+        assert abs(sim.pos[0, 0]) < 1e-9
+        assert c.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 8.0) == M.MAV_RESULT_ACCEPTED
+        c.wait("LOCAL_POSITION_NED", lambda m: m.z < -7.9, timeout=10.0)
+        c.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_IN_AIR)
+        c.stream(1.0, (2.0, 0.0, 0.0))  # 2 m/s north
+        moving = c.wait("LOCAL_POSITION_NED")
+        assert moving.vx == pytest.approx(2.0, abs=0.2) and moving.x > 1.0
+        # Silence: it keeps flying for 3 s, then stops and holds.
+        t_last = time.monotonic()
+        time.sleep(2.0)
+        c.pump()
+        assert c.seen["LOCAL_POSITION_NED"].vx > 1.5
+        c.wait("LOCAL_POSITION_NED", lambda m: abs(m.vx) < 0.2, timeout=3.0)
+        assert time.monotonic() - t_last > 3.0
+        assert c.wait("HEARTBEAT").custom_mode == GUIDED  # it stops; it does not change mode
+
+
+def test_px4_refuses_offboard_without_a_stream_then_flies_it(
+    client_for: Callable[..., Client],
+) -> None:
+    with autopilots(["px4"]) as sim:
+        c = client_for(sim.ports[0])
+        c.wait("HEARTBEAT")
+        refused = c.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+        assert refused == M.MAV_RESULT_TEMPORARILY_REJECTED
+        c.stream(0.5)  # too short: still refused
+        assert c.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == M.MAV_RESULT_TEMPORARILY_REJECTED
+        c.stream(0.8)
+        assert c.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == M.MAV_RESULT_ACCEPTED
+        assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+        hb = c.wait("HEARTBEAT", lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        assert hb.custom_mode == PX4_OFFBOARD
+        c.stream(2.0, (0.0, 0.0, -2.0))  # climb at 2 m/s in OFFBOARD
+        assert c.wait("LOCAL_POSITION_NED").z < -2.5
+        # The stream stops: after 1 s PX4 falls back to AUTO.LOITER and holds.
+        c.stream(0.5, (0.0, 0.0, 0.0))
+        t_last = time.monotonic()
+        hb = c.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_AUTO_LOITER, timeout=4.0)
+        assert time.monotonic() - t_last > 1.0
+        assert sim.ap().counts.get("offboard_loss") == 1
+        assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_px4_takeoff_to_an_amsl_altitude_then_holds(client_for: Callable[..., Client]) -> None:
+    with autopilots(["px4"]) as sim:
+        c = client_for(sim.ports[0])
+        c.wait("HEARTBEAT")
+        assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+        assert c.command(M.MAV_CMD_NAV_TAKEOFF, *[float("nan")] * 6, 488.0 + 5.0) == 0
+        c.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_TAKEOFF)
+        g = c.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 4900, timeout=10.0)
+        assert g.alt == pytest.approx(493_000, abs=150)
+        c.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_AUTO_LOITER, timeout=3.0)
+        assert c.command(M.MAV_CMD_NAV_LAND) == M.MAV_RESULT_ACCEPTED
+        c.wait("HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, timeout=10.0)
+        assert sim.ap().landed
+
+
+def test_every_command_is_acknowledged_and_intervals_are_kept(
+    client_for: Callable[..., Client],
+) -> None:
+    with autopilots(["ardupilot"]) as sim:
+        c = client_for(sim.ports[0])
+        c.wait("HEARTBEAT")
+        assert c.command(M.MAV_CMD_DO_FLIGHTTERMINATION, 1) == M.MAV_RESULT_UNSUPPORTED
+        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 999, 1e5) == M.MAV_RESULT_DENIED
+        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 50_000) == M.MAV_RESULT_ACCEPTED
+        c.pump()
+        before = c.counts.get("LOCAL_POSITION_NED", 0)
+        time.sleep(1.0)
+        c.pump()
+        rate = c.counts["LOCAL_POSITION_NED"] - before
+        assert 15 <= rate <= 25  # 20 Hz asked
+        assert c.command(M.MAV_CMD_REQUEST_MESSAGE, 242) == M.MAV_RESULT_ACCEPTED
+        home = c.wait("HOME_POSITION")
+        assert home.latitude == pytest.approx(473977420, abs=2)
+        # SET_MODE (the message, not the command) is acknowledged too.
+        c.seen.pop("COMMAND_ACK", None)
+        c.conn.mav.set_mode_send(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+        ack = c.wait("COMMAND_ACK", lambda m: m.command == M.MAVLINK_MSG_ID_SET_MODE)
+        assert ack.result == M.MAV_RESULT_ACCEPTED and sim.ap().custom_mode == GUIDED
+
+
+def test_obstacle_messages_from_the_simulated_sensor(client_for: Callable[..., Client]) -> None:
+    box = ObstacleConfig(kind=ObstacleKind.BOX, centre_m=(0.0, 8.0, 0.0), size_m=(4.0, 2.0, 10.0))
+    field_ = ObstacleField.from_configs([box])
+    with autopilots(["ardupilot"], [[0.0, 0.0, 0.0]], obstacles=field_) as _:
+        c = client_for(_.ports[0])
+        c.wait("HEARTBEAT")
+        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 11037, 100_000) == 0
+        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 330, 100_000) == 0
+        o3 = c.wait("OBSTACLE_DISTANCE_3D")
+        # The closest point of the box is 7 m north: NED (7, 0, 0) from home.
+        assert (o3.frame, o3.obstacle_id) == (M.MAV_FRAME_LOCAL_NED, 0)
+        assert (o3.x, o3.y, o3.z) == pytest.approx((7.0, 0.0, 0.0), abs=1e-4)
+        scan = c.wait("OBSTACLE_DISTANCE")
+        assert scan.increment == 5 and scan.max_distance == 1500
+        assert scan.distances[0] == pytest.approx(700, abs=2)  # sector 0: north
+        assert scan.distances[18] == 1501  # east: nothing in range
+
+
+# The agent's MAVLink vehicle against them -------------------------------------------------
+
+
+def scenario(**kw: Any) -> Scenario:
+    from dataclasses import replace
+
+    s = Scenario()
+    return replace(s, agents=replace(s.agents, start_centre_m=(0.0, 0.0, 6.0)), **kw)
+
+
+def prepare(v: MavlinkVehicle, started: threading.Event | None = None) -> None:
+    v.prepare(lambda: None, (started or _set()).is_set)
+
+
+def _set() -> threading.Event:
+    e = threading.Event()
+    e.set()
+    return e
+
+
+def cmd(i: int, v: tuple[float, float, float]) -> VelocityCommand:
+    return VelocityCommand(i, 1, 0, 0.0, v, 0, (0.0,) * 3, (0.0,) * 3, 0.0)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -> None:
+    homes = [[-30.0, 12.0, 0.0], [45.0, -20.0, 0.0]]
+    with autopilots([flavour, flavour], homes) as sim:
+        vs = [
+            MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[i]}", i, scenario(), clock="realtime")
+            for i in range(2)
+        ]
+        try:
+            threads = [threading.Thread(target=prepare, args=(v,)) for v in vs]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(30.0)
+            for i, v in enumerate(vs):
+                assert v.flying and v.flavour == flavour and v.status == "ok"
+                ap = sim.ap(i)
+                assert ap.armed and ap._flight_mode() and not ap.landed
+                state = None
+                deadline = time.monotonic() + 2.0
+                while state is None and time.monotonic() < deadline:
+                    state = v.poll()
+                assert state is not None
+                # World frame, from different homes: centimetres (the home's 1e-7 degrees).
+                assert np.allclose(state.pos_m, sim.pos[i], atol=0.03)
+                assert state.pos_m[2] == pytest.approx(6.0, abs=0.35)
+        finally:
+            for v in vs:
+                v.close()
+
+
+def test_a_refused_command_is_a_clear_error_and_the_agent_is_degraded() -> None:
+    with autopilots(["ardupilot"], reject={0: frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM})}) as sim:
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        try:
+            with pytest.raises(VehicleCommandError) as err:
+                prepare(v)
+            assert str(err.value) == "MAV_CMD_COMPONENT_ARM_DISARM to system 1: MAV_RESULT_FAILED"
+            v.degrade(str(err.value))
+            assert v.status == "degraded"
+            before = sim.ap().counts.get("setpoints", 0)
+            v.command(cmd(0, (1.0, 0.0, 0.0)))
+            time.sleep(0.2)
+            assert sim.ap().counts.get("setpoints", 0) == before  # never flies blind
+        finally:
+            v.close()
+
+
+def test_an_unanswered_command_times_out_with_its_name() -> None:
+    with autopilots(["px4"]) as sim:
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        try:
+            v._wait("heartbeat", lambda: v.heartbeat is not None, 5.0, lambda: None)
+            sim.link_down.set()
+            with pytest.raises(
+                VehicleCommandError,
+                match="MAV_CMD_COMPONENT_ARM_DISARM to system 1: no COMMAND_ACK after 3 tries",
+            ):
+                v.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        finally:
+            v.close()
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
+    with autopilots([flavour]) as sim:
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        try:
+            prepare(v)
+
+            def fly(seconds: float) -> None:
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    v.poll()
+                    v.command(cmd(0, (1.0, 0.0, 0.0)))
+                    time.sleep(0.02)
+
+            fly(0.5)
+            assert sim.ap().setpoint_enu is not None and sim.ap().setpoint_enu[0] == 1.0
+            sim.link_down.set()
+            fly(3.0)
+            assert v.status == "lost"
+            sent = v.link.conn.mav.seq
+            fly(0.5)
+            assert (v.link.conn.mav.seq - sent) % 256 <= 2  # heartbeats only: no setpoints
+            # The autopilot's own failsafe has acted meanwhile.
+            want = GUIDED if flavour == "ardupilot" else PX4_AUTO_LOITER
+            assert sim.ap().custom_mode == want
+            speed = float(np.linalg.norm(sim.ap().control(1e9, sim.pos[0])[0]))
+            assert speed < 1.0
+            sim.link_down.clear()
+            deadline = time.monotonic() + 8.0
+            while time.monotonic() < deadline and not (
+                v.status == "ok" and sim.ap()._flight_mode() and v._recover_from_s is None
+            ):
+                fly(0.1)
+            assert v.status == "ok" and sim.ap()._flight_mode()
+            x0 = sim.pos[0, 0]
+            fly(1.0)
+            assert sim.pos[0, 0] - x0 > 0.5  # flying the agent's commands again
+        finally:
+            v.close()
+
+
+def test_several_vehicles_on_one_port_are_told_apart_by_system_id() -> None:
+    with autopilots(["ardupilot", "px4", "ardupilot"], one_port=True) as sim:
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 1, scenario(), clock="realtime")
+        try:
+            assert v.target == 2
+            prepare(v)
+            assert v.flavour == "px4"  # system 2's, not its neighbours'
+            assert v.other_systems > 0  # it heard systems 1 and 3, and ignored them
+            assert [ap.armed for ap in sim.fleet.autopilots] == [False, True, False]
+            state = None
+            while state is None:
+                state = v.poll()
+            assert np.allclose(state.pos_m, sim.pos[1], atol=0.03)
+        finally:
+            v.close()
+
+
+def test_a_bad_url_is_a_config_error_naming_the_flag() -> None:
+    from protocol.errors import ConfigError
+
+    for url in ("udp:1.2.3.4", "udpin:127.0.0.1:notaport", "http://x", "/dev/ttyUSB0,fast"):
+        with pytest.raises(ConfigError, match="--vehicle"):
+            MavlinkVehicle(url, 0, scenario(), clock="realtime")
+
+
+def test_free_udp_base_is_free() -> None:
+    base = free_udp_base(3)
+    for p in range(base, base + 3):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", p))
