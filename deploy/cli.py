@@ -114,6 +114,19 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
         help="also answer as MAVLink autopilots: vehicle i (system id i + 1) sends to a "
         "companion listening on 127.0.0.1:BASE_PORT+i (PX4 SITL's convention)",
     )
+    p = sub.add_parser(
+        "autopilots",
+        help="the scenario's vehicles as MAVLink autopilots only, for any MAVLink client",
+        description="Pose as ArduPilot/PX4 autopilots (the scenario's flavours) in real time, "
+        "with no bus and no agents: vehicle i (system id i + 1) sends to 127.0.0.1:BASE_PORT+i, "
+        "where a client (MAVSDK, QGroundControl, pymavlink) listens. Ctrl-C stops.",
+    )
+    p.add_argument("scenario", nargs="?", default="demo", help="name or path (default: demo)")
+    p.add_argument("--mavlink", type=int, default=14540, metavar="BASE_PORT", help="default 14540")
+    p.add_argument(
+        "--host", default="127.0.0.1", help="where the clients listen (default loopback)"
+    )
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
     p = sub.add_parser("agent", help="one UAV: its own tables, kernel and vehicle")
     p.add_argument("--id", type=int, required=True, help="agent id (0-based, unique)")
     p.add_argument("scenario", help="name or path")
@@ -255,6 +268,10 @@ def _run_process(args: argparse.Namespace) -> int:
 
     if args.command == "router":
         return nodes.run_router(args.listen or [DEFAULT_ENDPOINT])
+    if args.command == "autopilots":
+        return nodes.run_autopilots(
+            args.scenario, base_port=args.mavlink, host=args.host, duration_s=args.duration
+        )
     connect = args.connect or [DEFAULT_ENDPOINT]
     if args.command == "world":
         return nodes.run_world(
@@ -330,7 +347,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 impairment=imp,
                 vehicles=args.vehicles,
             )
-        if args.command in ("router", "world", "agent", "mission", "monitor"):
+        if args.command in ("router", "world", "agent", "mission", "monitor", "autopilots"):
             return _run_process(args)
         if args.command == "paper":
             return run_paper(args.experiment, out=args.out, seeds=args.seeds, quiet=args.quiet)

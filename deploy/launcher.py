@@ -136,7 +136,7 @@ class Launcher:
         takeoff = None
         if self.vehicles == "mavlink":
             from protocol.scenario_file import load_scenario
-            from world.node import takeoff_altitudes
+            from world.autopilot import takeoff_altitudes
 
             takeoff = takeoff_altitudes(load_scenario(str(self.scenario_path)))
         for i in range(self.agents):

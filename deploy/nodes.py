@@ -20,7 +20,7 @@ from protocol.messages import Mission, RunControl, encode
 from protocol.scenario_file import load_scenario
 from protocol.zenoh_bus import ZenohBus, open_router
 
-__all__ = ["run_agent", "run_mission", "run_router", "run_world"]
+__all__ = ["run_agent", "run_autopilots", "run_mission", "run_router", "run_world"]
 
 log = logging.getLogger(__name__)
 
@@ -230,4 +230,42 @@ def run_mission(
         )
     for m in sent:
         print(f"sent to swarm {swarm!r}: {m}")
+    return 0
+
+
+def run_autopilots(
+    scenario_ref: str, *, base_port: int, host: str, duration_s: float | None
+) -> int:
+    """The scenario's vehicles as MAVLink autopilots only (no bus, no agents), in real time
+    until Ctrl-C: for any MAVLink client (MAVSDK, QGroundControl, a companion under test)."""
+    from protocol.scenario import VehicleConfig
+    from world.autopilot import fleet_for, serve
+    from world.kinematics import VehicleLimits
+    from world.obstacles import ObstacleField
+
+    scenario = load_scenario(scenario_ref)
+    n = scenario.agents.count
+    if not 1024 <= base_port <= 65535 - n:
+        raise ConfigError("--mavlink", f"a base port in 1024..{65535 - n}", base_port)
+    stop = _stop_event()
+    fleet, _ = fleet_for(scenario, [base_port + i for i in range(n)], host=host)
+    for i, ap in enumerate(fleet.autopilots):
+        print(
+            f"vehicle {i}: {ap.flavour}, system id {ap.system}, sending to "
+            f"{host}:{base_port + i} (connect with udpin://{host}:{base_port + i})",
+            flush=True,
+        )
+    if duration_s is not None:
+        threading.Timer(duration_s, stop.set).start()
+    try:
+        serve(
+            fleet,
+            VehicleLimits.from_config(scenario.vehicle or VehicleConfig()),
+            scenario.dt_s,
+            stop,
+            field=ObstacleField.from_configs(scenario.obstacles),
+            sensor_range_m=scenario.sensor.range_m,
+        )
+    finally:
+        fleet.close()
     return 0

@@ -57,11 +57,21 @@ from protocol.mavlink import (
     mode_name,
     px4_mode,
 )
+from protocol.scenario import Scenario
 from world.kinematics import VehicleLimits, step_vehicles
 from world.obstacles import ObstacleField
 from world.sensor import horizontal_scan, sense
+from world.spawn import spawn
 
-__all__ = ["ARDUPILOT_SETPOINT_TIMEOUT_S", "PX4_OFFBOARD_LOSS_S", "Autopilot", "Fleet", "serve"]
+__all__ = [
+    "ARDUPILOT_SETPOINT_TIMEOUT_S",
+    "PX4_OFFBOARD_LOSS_S",
+    "Autopilot",
+    "Fleet",
+    "fleet_for",
+    "serve",
+    "takeoff_altitudes",
+]
 
 log = logging.getLogger(__name__)
 
@@ -660,6 +670,40 @@ class Fleet:
     def close(self) -> None:
         for link in self.links:
             link.close()
+
+
+def takeoff_altitudes(scenario: Scenario) -> np.ndarray:
+    """(N,) world z, m, each MAVLink vehicle climbs to: its bus-flight start altitude
+    (staggered altitudes, as swarm takeoffs use). The launcher gives them to the agents."""
+    start, _ = spawn(scenario.agents, np.random.default_rng(scenario.seed))
+    return start[:, 2].copy()
+
+
+def fleet_for(
+    scenario: Scenario,
+    ports: Sequence[int],
+    *,
+    host: str = "127.0.0.1",
+    reject: dict[int, frozenset[int]] | None = None,
+) -> tuple[Fleet, np.ndarray]:
+    """The scenario's vehicles as autopilots, each on the ground below its bus-flight start
+    position (home), flavour i from `scenario.mavlink.autopilots`; and their takeoff altitudes.
+    A MAVLink flight thus starts where the bus flight starts, hovering."""
+    m = scenario.mavlink
+    start, _ = spawn(scenario.agents, np.random.default_rng(scenario.seed))
+    z = start[:, 2].copy()
+    homes = start * np.array([1.0, 1.0, 0.0])
+    n = scenario.agents.count
+    fleet = Fleet(
+        [m.autopilots[i % len(m.autopilots)].value for i in range(n)],
+        ports,
+        GeodeticOrigin(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m),
+        homes,
+        sensor_range_m=scenario.sensor.range_m,
+        host=host,
+        reject=reject,
+    )
+    return fleet, z
 
 
 def serve(

@@ -22,11 +22,10 @@ import numpy as np
 
 from protocol.bus import Bus
 from protocol.errors import PeerMessageError, SkyflockError
-from protocol.frames import GeodeticOrigin
 from protocol.keys import Keys
 from protocol.messages import RunControl, VehicleState, VelocityCommand, decode, encode
 from protocol.scenario import Scenario
-from world.autopilot import Fleet
+from world.autopilot import Fleet, fleet_for
 from world.kinematics import VehicleLimits, ground_velocity, step_vehicles
 from world.obstacles import ObstacleField
 from world.recording import Recorder, Recording
@@ -34,21 +33,12 @@ from world.sensor import horizontal_scan, sense
 from world.spawn import spawn
 from world.wind import Wind
 
-__all__ = ["WorldError", "WorldNode", "WorldResult", "takeoff_altitudes"]
+__all__ = ["WorldError", "WorldNode", "WorldResult"]
 
 log = logging.getLogger(__name__)
 
 
 MAX_MISSES = 3
-
-
-def takeoff_altitudes(scenario: Scenario) -> np.ndarray:
-    """(N,) world z, m, each MAVLink vehicle climbs to: its bus-flight start altitude
-    (staggered altitudes, as swarm takeoffs use). The launcher gives them to the agents."""
-    start, _ = spawn(scenario.agents, np.random.default_rng(scenario.seed))
-    return start[
-        :, 2
-    ].copy()  # lockstep: consecutive unanswered ticks before the world stops waiting
 
 
 class WorldError(SkyflockError):
@@ -94,24 +84,11 @@ class WorldNode:
         if mavlink_ports is None:
             self.pos, self.vel = spawn(s.agents, rng)
         else:
-            # MAVLink vehicles start on the ground below the bus flight's start positions and
-            # take off to those positions' altitudes (`takeoff_altitudes`): the flight starts
-            # where the bus flight starts, hovering.
-            start, _ = spawn(s.agents, rng)
-            self.takeoff_z_m = start[:, 2].copy()
-            self.pos = start * np.array([1.0, 1.0, 0.0])
-            self.vel = np.zeros_like(self.pos)
-            m = s.mavlink
             if len(mavlink_ports) != self.n:
                 raise WorldError(f"{self.n} vehicles need {self.n} MAVLink ports")
-            self.fleet = Fleet(
-                [m.autopilots[i % len(m.autopilots)].value for i in range(self.n)],
-                mavlink_ports,
-                GeodeticOrigin(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m),
-                self.pos.copy(),
-                sensor_range_m=s.sensor.range_m,
-                reject=mavlink_reject,
-            )
+            self.fleet, self.takeoff_z_m = fleet_for(s, mavlink_ports, reject=mavlink_reject)
+            self.pos = np.array([ap.home_enu_m for ap in self.fleet.autopilots])
+            self.vel = np.zeros_like(self.pos)
         self.flying = np.ones(self.n, dtype=np.bool_)  # vehicles in the flight (MAVLink: ready)
         self.boot0_s = 0.0  # vehicle time at frame 0 (MAVLink: the preflight's length)
         self.wind = Wind.from_config(s.wind, np.random.default_rng([s.seed, 1]))
