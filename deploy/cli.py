@@ -91,6 +91,13 @@ def _add_net(p: argparse.ArgumentParser) -> None:
         help=f"Zenoh router to connect to (default {DEFAULT_ENDPOINT})",
     )
     p.add_argument("--swarm", default="default", help="swarm name (key prefix skyflock/SWARM)")
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="a Zenoh JSON5 config (e.g. deploy/companion/zenoh-client.json5); its endpoints "
+        "are used unless --connect is given; multicast and gossip scouting stay off",
+    )
 
 
 def _add_processes(sub: argparse._SubParsersAction) -> None:
@@ -272,7 +279,9 @@ def _run_process(args: argparse.Namespace) -> int:
         return nodes.run_autopilots(
             args.scenario, base_port=args.mavlink, host=args.host, duration_s=args.duration
         )
-    connect = args.connect or [DEFAULT_ENDPOINT]
+    if args.zenoh_config is not None and not args.zenoh_config.is_file():
+        raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
+    connect = args.connect or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
     if args.command == "world":
         return nodes.run_world(
             args.scenario,
@@ -292,6 +301,7 @@ def _run_process(args: argparse.Namespace) -> int:
             clock=args.clock,
             vehicle=args.vehicle,
             system=args.system,
+            zenoh_config=args.zenoh_config,
             takeoff_alt_m=args.takeoff_alt,
         )
     if args.command == "monitor":

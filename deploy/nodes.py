@@ -116,6 +116,7 @@ def run_agent(
     vehicle: str = "bus",
     system: int | None = None,
     takeoff_alt_m: float | None = None,
+    zenoh_config: Path | None = None,
 ) -> int:
     """One UAV: its own tables, fed only by what it receives; until the world says done.
     `vehicle` is "bus" (the world's simulated vehicle) or "mavlink:URL" (an autopilot)."""
@@ -130,7 +131,7 @@ def run_agent(
         raise ConfigError("--takeoff-alt", "a world altitude in metres > 0", takeoff_alt_m)
     if system is not None and not 1 <= system <= 255:
         raise ConfigError("--system", "a MAVLink system id in 1..255", system)
-    bus = ZenohBus(connect)
+    bus = ZenohBus(connect, config_file=zenoh_config)
     mav = None
     try:
         if vehicle.startswith("mavlink:"):

@@ -52,7 +52,7 @@ def zenoh_config(
         elif mode != "client":
             # Zenoh's default would listen on every interface: loopback unless asked otherwise.
             conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-        if mode == "client":
+        if mode == "client" and config_file is None:
             # Keep trying the router instead of failing when it starts a moment later.
             conf.insert_json5("connect/timeout_ms", "10000")
     except Exception as exc:  # zenoh raises its own ZError for any bad value
