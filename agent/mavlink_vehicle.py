@@ -154,6 +154,8 @@ class MavlinkVehicle:
                 self.home_enu_m = self.origin.to_enu(
                     msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3
                 )
+            elif kind == "GLOBAL_POSITION_INT" and self.home_enu_m is None:
+                self._home_from_global(msg)
             elif kind == "EXTENDED_SYS_STATE":
                 self.landed_state = msg.landed_state
             elif kind == "OBSTACLE_DISTANCE_3D" and msg.frame == M.MAV_FRAME_LOCAL_NED:
@@ -164,6 +166,16 @@ class MavlinkVehicle:
                     if np.isfinite(p).all():
                         self._obstacles.append((int(msg.obstacle_id), *map(float, p)))  # type: ignore[arg-type]
         self._service_link(now)
+
+    def _home_from_global(self, g: Any) -> None:
+        """Without HOME_POSITION: the home is where GLOBAL_POSITION_INT says the vehicle is,
+        less its LOCAL_POSITION_NED offset of the same instant (within one tick)."""
+        loc = self.local
+        if loc is None or abs(int(g.time_boot_ms) - int(loc.time_boot_ms)) > 1000 * self.dt_s:
+            return
+        here = self.origin.to_enu(g.lat * 1e-7, g.lon * 1e-7, g.alt * 1e-3)
+        self.home_enu_m = here - ned_to_enu(np.array([loc.x, loc.y, loc.z]))
+        log.info("agent %d: home from GLOBAL_POSITION_INT (no HOME_POSITION)", self.id)
 
     def _service_link(self, now: float) -> None:
         if now >= self._heartbeat_due_s:
@@ -314,9 +326,14 @@ class MavlinkVehicle:
         self._interval(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.dt_s, service)
         self._interval(M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D, self.dt_s, service)
         self._interval(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1.0, service)
-        self.command_ack(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION, service=service)
+        try:
+            self.command_ack(
+                M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION, service=service
+            )
+        except VehicleCommandError as exc:  # older autopilots: GLOBAL_POSITION_INT will do
+            log.warning("agent %d: %s; placing home from GLOBAL_POSITION_INT", self.id, exc)
         self._wait(
-            "no HOME_POSITION and LOCAL_POSITION_NED",
+            "no HOME_POSITION (or GLOBAL_POSITION_INT) and LOCAL_POSITION_NED",
             lambda: self.position_enu_m() is not None,
             5.0,
             service,

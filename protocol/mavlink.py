@@ -176,28 +176,55 @@ class Link:
         except OSError as exc:
             raise MavlinkError(f"cannot open MAVLink link {url}: {exc}") from exc
         self.mav: Any = self.conn.mav
+        self._udp = url.startswith(("udpin:", "udpout:"))
         self.latest: dict[tuple[int, str], Any] = {}
         self.bad_data = 0
 
     def drain(self, limit: int = 10_000) -> Iterator[Any]:
         """Every message that has arrived, oldest first, without blocking. Bytes that are not
-        MAVLink are counted in `bad_data` and dropped."""
-        for _ in range(limit):
-            try:
-                msg = self.conn.recv_msg()
-            except (OSError, ValueError) as exc:  # a closed socket, a garbled frame
-                self.bad_data += 1
-                if isinstance(exc, OSError):
-                    return
-                continue
-            if msg is None:
-                return
+        MAVLink (a bad CRC, a truncated frame) are counted in `bad_data` and dropped. Over UDP
+        each datagram is parsed on its own: a truncated frame in one never swallows the next."""
+        for msg in self._datagrams(limit) if self._udp else self._stream(limit):
             kind = msg.get_type()
             if kind == "BAD_DATA":
                 self.bad_data += 1
                 continue
             self.latest[(msg.get_srcSystem(), kind)] = msg
             yield msg
+
+    def _stream(self, limit: int) -> Iterator[Any]:
+        for _ in range(limit):
+            try:
+                msg = self.conn.recv_msg()
+            except (OSError, ValueError):  # a closed socket, a garbled frame
+                self.bad_data += 1
+                return
+            if msg is None:
+                return
+            yield msg
+
+    def _datagrams(self, limit: int) -> Iterator[Any]:
+        mav = self.mav
+        for _ in range(limit):
+            try:
+                data = self.conn.recv()
+            except OSError:
+                return
+            if not data:
+                return
+            mav.buf, mav.buf_index = bytearray(), 0
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except (ValueError, TypeError):
+                msgs = []
+                self.bad_data += 1
+            if mav.buf_len() > 0:  # a truncated frame at the end of the datagram
+                self.bad_data += 1
+                mav.buf, mav.buf_index = bytearray(), 0
+            for msg in msgs:
+                if msg.get_type() != "BAD_DATA":
+                    self.conn.post_message(msg)
+                yield msg
 
     def close(self) -> None:
         self.conn.close()

@@ -325,15 +325,22 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
             for i in range(2)
         ]
         try:
-            threads = [threading.Thread(target=prepare, args=(v,)) for v in vs]
+            in_flight_mode: dict[int, bool] = {}
+
+            def run(i: int) -> None:
+                prepare(vs[i])
+                in_flight_mode[i] = sim.ap(i)._flight_mode()  # PX4 leaves OFFBOARD 1 s later
+
+            threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
             for t in threads:
                 t.start()
             for t in threads:
                 t.join(30.0)
+            assert in_flight_mode == {0: True, 1: True}
             for i, v in enumerate(vs):
                 assert v.flying and v.flavour == flavour and v.status == "ok"
                 ap = sim.ap(i)
-                assert ap.armed and ap._flight_mode() and not ap.landed
+                assert ap.armed and not ap.landed
                 state = None
                 deadline = time.monotonic() + 2.0
                 while state is None and time.monotonic() < deadline:
@@ -450,3 +457,68 @@ def test_free_udp_base_is_free() -> None:
     for p in range(base, base + 3):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", p))
+
+
+def test_garbage_and_malformed_commands_never_stop_an_autopilot(
+    client_for: Callable[..., Client],
+) -> None:
+    with autopilots(["px4"]) as sim:
+        c = client_for(sim.ports[0])
+        c.wait("HEARTBEAT")
+        c.conn.port.sendto(b"\xfd\x09garbage-not-mavlink" * 3, c.conn.clients.copy().pop())
+        nan = float("nan")
+        c.conn.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, nan, *[0.0] * 6)
+        ack = c.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_COMPONENT_ARM_DISARM)
+        assert ack.result == M.MAV_RESULT_DENIED and not sim.ap().armed
+        c.conn.mav.set_position_target_local_ned_send(
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3527, 0, 0, 0, nan, 0, 0, 0, 0, 0, 0, 0
+        )
+        assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+        assert sim.fleet.links[0].bad_data > 0
+        assert sim.ap().counts.get("setpoint_refused") == 1
+
+
+def test_home_from_global_position_when_home_position_is_refused() -> None:
+    with autopilots(["ardupilot"], [[25.0, -40.0, 0.0]], reject={0: frozenset({512})}) as sim:
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        try:
+            prepare(v)
+            state = None
+            while state is None:
+                state = v.poll()
+            assert np.allclose(state.pos_m, sim.pos[0], atol=0.05)
+        finally:
+            v.close()
+
+
+def test_a_degraded_agent_tells_its_peers_and_commands_nothing() -> None:
+    from agent.node import AgentNode
+    from protocol.bus import MemoryHub
+    from protocol.keys import Keys
+    from protocol.messages import AgentBroadcast, decode
+
+    hub = MemoryHub()
+    watcher = hub.client().subscribe(Keys("t").peer_all())
+    reject = {0: frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM})}
+    with autopilots(["px4"], [[0.0, 0.0, 0.0]], reject=reject) as sim:
+        s = scenario()
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, s, clock="realtime")
+        node = AgentNode(0, s, hub.client(), swarm="t", clock="realtime", vehicle=v)
+        runner = threading.Thread(target=node.run, kwargs={"idle_timeout_s": 5.0}, daemon=True)
+        runner.start()
+        try:
+            deadline = time.monotonic() + 15.0
+            seen: list[AgentBroadcast] = []
+            while time.monotonic() < deadline and len(seen) < 5:
+                seen += [decode(d, AgentBroadcast) for _, d in watcher.drain()]
+                time.sleep(0.05)
+            assert len(seen) >= 5 and {b.status for b in seen} == {"degraded"}
+            assert sim.ap().counts.get("setpoints", 0) > 0  # the PX4 stream before OFFBOARD ...
+            before = sim.ap().counts["setpoints"]
+            time.sleep(0.5)
+            assert sim.ap().counts["setpoints"] == before  # ... and nothing since
+            assert not sim.ap().armed
+        finally:
+            node.done = True
+            runner.join(10.0)
+            v.close()
