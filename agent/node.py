@@ -19,6 +19,7 @@ wall clock at the control rate with the latest vehicle state.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -179,6 +180,7 @@ class AgentNode:
         self._cmd_seq = 0
         self._status_pub = bus.publisher(self.keys.monitor_agent(agent_id))
         self._last_seq: dict[int, int] = {}
+        self._key_ids: dict[str, int] = {}  # peer key -> sender id (keys repeat every tick)
         self._held: list[AgentBroadcast] = []
         self._tick = -1
         self._last_answered = -1
@@ -232,11 +234,16 @@ class AgentNode:
     def _receive_peers(self, sim_now_s: float, pos_m: np.ndarray) -> list[AgentBroadcast]:
         for sub in self._peer_subs.values():
             for key, data in sub.drain():
-                try:
-                    _, key_id = self.keys.parse_peer(key)
-                except PeerMessageError as exc:
-                    self._drop(exc.reason, key)
-                    continue
+                key_id = self._key_ids.get(key)
+                if key_id is None:
+                    try:
+                        _, key_id = self.keys.parse_peer(key)
+                    except PeerMessageError as exc:
+                        self._drop(exc.reason, key)
+                        continue
+                    if len(self._key_ids) > 4096:  # keys of departed or moving peers
+                        self._key_ids.clear()
+                    self._key_ids[key] = key_id
                 if key_id == self.id:
                     continue
                 msg = self._decode(data, AgentBroadcast, key)
@@ -252,6 +259,7 @@ class AgentNode:
                 self.inbox.offer(msg.sender, msg.seq, msg, sim_now_s)
         out = []
         st = self.stats
+        own = (float(pos_m[0]), float(pos_m[1]), float(pos_m[2]))
         ready = self._held + self.inbox.drain(sim_now_s)
         self._held = []
         for msg in ready:
@@ -260,7 +268,7 @@ class AgentNode:
             if self.clock == "lockstep" and msg.tick >= self._tick:
                 self._held.append(msg)  # sent for this tick by a faster peer: next tick's news
                 continue
-            if np.linalg.norm(np.asarray(msg.pos_m) - pos_m) > self.radius_m:
+            if math.dist(msg.pos_m, own) > self.radius_m:
                 st.beyond_radius += 1
                 self._last_seq.pop(msg.sender, None)
                 continue
@@ -282,8 +290,8 @@ class AgentNode:
             0 <= msg.sender < self.scenario.agents.count
             and max(map(abs, msg.pos_m)) < limit
             and max(map(abs, msg.centre_m)) < limit
-            and float(np.linalg.norm(msg.error_m)) < limit
-            and float(np.linalg.norm(msg.vel_m_s)) < 10.0 * self.scenario.vehicle.max_speed_m_s
+            and math.hypot(*msg.error_m) < limit
+            and math.hypot(*msg.vel_m_s) < 10.0 * self.scenario.vehicle.max_speed_m_s
         )
 
     def _membership(self) -> None:
@@ -367,7 +375,8 @@ class AgentNode:
         pts = np.zeros((len(peers), self.capacity, 3))
         pmask = np.zeros((len(peers), self.capacity), dtype=np.bool_)
         for k, p in enumerate(peers):
-            pts[k], pmask[k] = readings(p.obstacles, self.capacity)
+            if p.obstacles:  # most peers see none: their rows stay empty
+                pts[k], pmask[k] = readings(p.obstacles, self.capacity)
         own_pts, own_mask = readings(state.obstacles, self.capacity)
         out = self.brains.tick(
             sim_now,

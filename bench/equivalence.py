@@ -19,7 +19,6 @@ from pathlib import Path
 from deploy.outputs import fly, scenario_metrics
 from protocol.scenario_file import load_scenario, shipped_scenarios
 
-
 VARIANTS: dict[str, dict[str, str]] = {
     "inproc": {"backend": "inproc"},
     "processes": {"backend": "processes"},

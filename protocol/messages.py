@@ -202,6 +202,8 @@ def _is_int(value: object) -> bool:
 
 
 def _check_float(value: object, path: str) -> float:
+    if type(value) is float and value - value == 0.0:  # the common case: a finite float
+        return value
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _fail("wrong_type", path, value)
     out = float(value)
@@ -212,6 +214,8 @@ def _check_float(value: object, path: str) -> float:
 
 def _check_count(value: object, path: str) -> int:
     """A non-negative int64: ids, sequence numbers, ticks."""
+    if type(value) is int and 0 <= value <= _INT64_MAX:
+        return value
     if not _is_int(value):
         raise _fail("wrong_type", path, value)
     assert isinstance(value, int)
@@ -221,6 +225,17 @@ def _check_count(value: object, path: str) -> int:
 
 
 def _check_vec3(value: object, path: str) -> Vec3:
+    if type(value) is list and len(value) == 3:  # the common case: three finite floats
+        x, y, z = value
+        if (
+            type(x) is float
+            and type(y) is float
+            and type(z) is float
+            and x - x == 0.0
+            and y - y == 0.0
+            and z - z == 0.0
+        ):
+            return (x, y, z)
     if not isinstance(value, list | tuple) or len(value) != 3:
         raise _fail("wrong_type", path, value)
     return (
@@ -236,7 +251,12 @@ def _check_bool(value: object, path: str) -> bool:
     return value
 
 
+_MODES: Final = {int(m): m for m in (Mode.FORMATION, Mode.AVOIDANCE)}
+
+
 def _check_mode(value: object, path: str) -> Mode:
+    if type(value) is int and value in _MODES:
+        return _MODES[value]
     if not _is_int(value):
         raise _fail("wrong_type", path, value)
     if value not in (Mode.FORMATION, Mode.AVOIDANCE):
@@ -274,6 +294,20 @@ def _check_obstacles(value: object, path: str) -> tuple[ObstacleReading, ...]:
         raise PeerMessageError("oversized", f"{path}: {len(value)} > {MAX_OBSTACLES} readings")
     out = []
     for i, reading in enumerate(value):
+        if type(reading) is list and len(reading) == 4:  # the common case, checked quickly
+            part, x, y, z = reading
+            if (
+                type(part) is int
+                and 0 <= part <= _INT64_MAX
+                and type(x) is float
+                and type(y) is float
+                and type(z) is float
+                and x - x == 0.0
+                and y - y == 0.0
+                and z - z == 0.0
+            ):
+                out.append((part, x, y, z))
+                continue
         at = f"{path}[{i}]"
         if not isinstance(reading, list | tuple) or len(reading) != 4:
             raise _fail("wrong_type", at, reading)
@@ -403,6 +437,11 @@ _SPECS: Final[dict[type, tuple[tuple[str, _Kind], ...]]] = {
 }
 
 MESSAGE_TYPES: Final[Mapping[str, type]] = {cls.__name__: cls for cls in _SPECS}
+# Each field with the path its errors name ("AgentBroadcast.pos_m"), built once.
+_PATHS: Final = {
+    cls: tuple((name, kind, f"{cls.__name__}.{name}") for name, kind in spec)
+    for cls, spec in _SPECS.items()
+}
 
 
 def wire_fields(cls: type) -> tuple[str, ...]:
@@ -449,19 +488,23 @@ def _unpack(data: object) -> dict[Any, Any]:
 
 def _build(cls: type, obj: Mapping[Any, Any]) -> Any:
     """The generic validator: one pass over the type's field table."""
-    name = cls.__name__
     values: dict[str, Any] = {}
-    for field_name, kind in _SPECS[cls]:
+    for field_name, kind, path in _PATHS[cls]:
         raw = obj.get(field_name)
         if raw is None:
             if kind.optional:
                 values[field_name] = None
                 continue
             if field_name not in obj:
-                raise PeerMessageError("missing_field", f"{name}.{field_name}")
-            raise _fail("wrong_type", f"{name}.{field_name}", raw)
-        values[field_name] = kind.check(raw, f"{name}.{field_name}")
-    return cls(**values)
+                raise PeerMessageError("missing_field", path)
+            raise _fail("wrong_type", path, raw)
+        values[field_name] = kind.check(raw, path)
+    # Every field was just checked: fill the frozen instance directly (what its generated
+    # __init__ would do, without one object.__setattr__ per field; a peer's message is decoded
+    # thousands of times a second). No message type has a __post_init__ (a test checks).
+    msg = object.__new__(cls)
+    msg.__dict__.update(values)
+    return msg
 
 
 def decode(data: bytes, expected: type[T]) -> T:

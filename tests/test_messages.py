@@ -411,3 +411,13 @@ def test_deep_nesting_is_malformed_not_a_crash() -> None:
 
 def test_schema_version_constant() -> None:
     assert SCHEMA_VERSION == 1
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
+def test_decoded_messages_equal_constructed_ones(msg: Any) -> None:
+    """`decode` fills frozen instances directly: they must equal, hash and print like ones
+    built by their __init__ (which is why no message type may have a __post_init__)."""
+    back = decode(encode(msg), type(msg))
+    assert back == msg and hash(back) == hash(msg)
+    assert repr(back) == repr(decode(encode(back), type(msg)))
+    assert not hasattr(type(msg), "__post_init__")
