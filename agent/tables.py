@@ -239,10 +239,9 @@ class ObstacleTable:
         received = np.where(fresh, self.received_s, -np.inf)
         best = np.where(fresh, np.linalg.norm(point - owner_pos_m[:, None, :], axis=-1), np.inf)
         rows = np.asarray(rows, dtype=np.int64)
-        for o in range(min(self.capacity, points_m.shape[1])):
+        width = min(self.capacity, points_m.shape[1])
+        for o in np.flatnonzero(mask[:, :width].any(axis=0)):  # only obstacles offered
             m = mask[:, o]
-            if not m.any():
-                continue
             r, p = rows[m], points_m[m, o]
             d = np.linalg.norm(p - owner_pos_m[r], axis=-1)
             order = np.lexsort((d, r))
