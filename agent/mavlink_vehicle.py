@@ -38,6 +38,7 @@ import numpy as np
 
 from agent.vehicle import VehicleError
 from protocol.bus import Publisher
+from protocol.errors import ConfigError
 from protocol.frames import GeodeticOrigin, enu_to_ned, ned_to_enu
 from protocol.mavlink import (
     ARDUPILOT,
@@ -58,6 +59,7 @@ __all__ = ["LINK_TIMEOUT_S", "MavlinkVehicle", "VehicleCommandError", "VehicleEr
 
 log = logging.getLogger(__name__)
 
+MIN_RATE_HZ: Final = 10.0  # setpoints go out once per tick
 LINK_TIMEOUT_S: Final = 2.5  # no message from the autopilot for this long: the link is lost
 ACK_TIMEOUT_S: Final = 1.0
 ACK_TRIES: Final = 3
@@ -93,6 +95,12 @@ class MavlinkVehicle:
         heartbeat_timeout_s: float = 30.0,
         climb_timeout_s: float = 60.0,
     ) -> None:
+        if scenario.run.control_rate_hz < MIN_RATE_HZ:
+            raise ConfigError(
+                "scenario.run.control_rate_hz",
+                f">= {MIN_RATE_HZ:.0f} Hz with a MAVLink vehicle (PX4 wants setpoints at 10-20 Hz)",
+                scenario.run.control_rate_hz,
+            )
         self.id = agent_id
         self.target = agent_id + 1 if system is None else system
         self.link = Link(url, system=self.target, component=M.MAV_COMP_ID_ONBOARD_COMPUTER)
@@ -110,7 +118,10 @@ class MavlinkVehicle:
         self.flavour: str | None = None
         self.flying = False  # airborne under this agent's command
         self.holding = False
-        self.home_enu_m: np.ndarray | None = None
+        # World position of the autopilot's local (EKF) origin, which LOCAL_POSITION_NED is
+        # relative to; and the world altitude of its home (the ground it took off from).
+        self.local_origin_m: np.ndarray | None = None
+        self.home_z_m: float | None = None
         self.heartbeat: Any = None
         self.local: Any = None
         self.landed_state = M.MAV_LANDED_STATE_UNDEFINED
@@ -141,9 +152,7 @@ class MavlinkVehicle:
             self._last_rx_s = now
             kind = msg.get_type()
             if kind == "HEARTBEAT":
-                self.heartbeat = msg
-                if self.flavour is None:
-                    self.flavour = flavour_of(msg.autopilot)
+                self._on_heartbeat(msg, now)
             elif kind == "LOCAL_POSITION_NED":
                 self.local = msg
                 self._new_local = True
@@ -151,31 +160,37 @@ class MavlinkVehicle:
                 if msg.target_system in (0, self.target):
                     self.acks[msg.command] = msg.result
             elif kind == "HOME_POSITION":
-                self.home_enu_m = self.origin.to_enu(
+                # LOCAL_POSITION_NED is relative to the EKF origin, and HOME_POSITION gives home
+                # both geodetically and in that local frame: the origin is their difference.
+                home = self.origin.to_enu(
                     msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3
                 )
-            elif kind == "GLOBAL_POSITION_INT" and self.home_enu_m is None:
+                self.local_origin_m = home - ned_to_enu(np.array([msg.x, msg.y, msg.z]))
+                self.home_z_m = float(home[2])
+            elif kind == "GLOBAL_POSITION_INT" and self.local_origin_m is None:
                 self._home_from_global(msg)
             elif kind == "EXTENDED_SYS_STATE":
                 self.landed_state = msg.landed_state
             elif kind == "OBSTACLE_DISTANCE_3D" and msg.frame == M.MAV_FRAME_LOCAL_NED:
                 if msg.time_boot_ms != self._obstacles_ms:
                     self._obstacles, self._obstacles_ms = [], msg.time_boot_ms
-                if self.home_enu_m is not None and 0 <= msg.obstacle_id < 65535:
-                    p = self.home_enu_m + ned_to_enu(np.array([msg.x, msg.y, msg.z]))
+                if self.local_origin_m is not None and 0 <= msg.obstacle_id < 65535:
+                    p = self.local_origin_m + ned_to_enu(np.array([msg.x, msg.y, msg.z]))
                     if np.isfinite(p).all():
                         self._obstacles.append((int(msg.obstacle_id), *map(float, p)))  # type: ignore[arg-type]
         self._service_link(now)
 
     def _home_from_global(self, g: Any) -> None:
-        """Without HOME_POSITION: the home is where GLOBAL_POSITION_INT says the vehicle is,
-        less its LOCAL_POSITION_NED offset of the same instant (within one tick)."""
+        """Without HOME_POSITION: the local origin is where GLOBAL_POSITION_INT says the
+        vehicle is, less its LOCAL_POSITION_NED offset of the same instant (within one tick)."""
         loc = self.local
         if loc is None or abs(int(g.time_boot_ms) - int(loc.time_boot_ms)) > 1000 * self.dt_s:
             return
         here = self.origin.to_enu(g.lat * 1e-7, g.lon * 1e-7, g.alt * 1e-3)
-        self.home_enu_m = here - ned_to_enu(np.array([loc.x, loc.y, loc.z]))
-        log.info("agent %d: home from GLOBAL_POSITION_INT (no HOME_POSITION)", self.id)
+        self.local_origin_m = here - ned_to_enu(np.array([loc.x, loc.y, loc.z]))
+        if self.home_z_m is None:
+            self.home_z_m = float(here[2]) - g.relative_alt * 1e-3
+        log.info("agent %d: local origin from GLOBAL_POSITION_INT (no HOME_POSITION)", self.id)
 
     def _service_link(self, now: float) -> None:
         if now >= self._heartbeat_due_s:
@@ -193,10 +208,29 @@ class MavlinkVehicle:
         elif not lost and self.status == "lost":
             log.info("agent %d: MAVLink link to system %d back", self.id, self.target)
             self.status = "ok"
-            if self.flying and not self.holding and not self._in_flight_mode():
-                self._recover_from_s, self._recover_sent = now, False
+            self.heartbeat = None  # decide on a heartbeat sent after the link came back
+            if self.flying and not self.holding:
+                self._start_recovery(now)
         if self._recover_from_s is not None:
             self._recover(now)
+
+    def _on_heartbeat(self, msg: Any, now: float) -> None:
+        self.heartbeat = msg
+        if self.flavour is None:
+            self.flavour = flavour_of(msg.autopilot)
+        if (
+            self.flying
+            and not self.holding
+            and self.status == "ok"
+            and self._recover_from_s is None
+            and not self._in_flight_mode()
+        ):
+            log.warning(
+                "agent %d: the autopilot is in %s, not under the agent; taking it back",
+                self.id,
+                self._mode(),
+            )
+            self._start_recovery(now)
 
     def _boot_ms(self) -> int:
         return int(self.local.time_boot_ms) if self.local is not None else 0
@@ -208,22 +242,43 @@ class MavlinkVehicle:
         want = COPTER_MODES["GUIDED"] if self.flavour == ARDUPILOT else PX4_OFFBOARD
         return bool(hb.custom_mode == want)
 
+    def _start_recovery(self, now: float) -> None:
+        self._recover_from_s, self._recover_sent = now, False
+
+    def _stop_recovery(self) -> None:
+        self._recover_from_s, self._recover_sent, self._stream_vel = None, False, None
+
     def _recover(self, now: float) -> None:
-        """Back from a link loss outside GUIDED/OFFBOARD: stream, then ask for the mode again."""
+        """Back under the agent (after a link loss, a hold, or a mode change it did not ask
+        for): stream hold setpoints, ask for GUIDED/OFFBOARD (PX4: after 1.2 s of stream),
+        done when a heartbeat shows it. A refused mode change degrades the vehicle."""
         assert self._recover_from_s is not None
         self._stream_vel = np.zeros(3)
+        if self.heartbeat is None:
+            return  # wait for a fresh one
         if self._in_flight_mode():
-            self._recover_from_s, self._stream_vel = None, None
+            self._stop_recovery()
             log.info("agent %d: back in %s", self.id, self._mode())
             return
         waited = now - self._recover_from_s
+        result = self.acks.get(M.MAV_CMD_DO_SET_MODE)
+        if self._recover_sent and result not in (
+            None,
+            M.MAV_RESULT_ACCEPTED,
+            M.MAV_RESULT_IN_PROGRESS,
+        ):
+            self.degrade(
+                str(VehicleCommandError(M.MAV_CMD_DO_SET_MODE, self.target, result_name(result)))
+            )
+            return
         if not self._recover_sent and (
             self.flavour == ARDUPILOT or waited >= STREAM_BEFORE_OFFBOARD_S
         ):
+            self.acks.pop(M.MAV_CMD_DO_SET_MODE, None)
             self._send_mode_command()
             self._recover_sent = True
         elif self._recover_sent and waited > STREAM_BEFORE_OFFBOARD_S + 3 * ACK_TIMEOUT_S:
-            self._recover_from_s, self._recover_sent = now, False  # try again
+            self._start_recovery(now)  # no answer, or no mode change: try again
 
     def _mode(self) -> str:
         hb = self.heartbeat
@@ -298,9 +353,11 @@ class MavlinkVehicle:
             time.sleep(0.002)
 
     def position_enu_m(self) -> np.ndarray | None:
-        if self.local is None or self.home_enu_m is None:
+        if self.local is None or self.local_origin_m is None:
             return None
-        return self.home_enu_m + ned_to_enu(np.array([self.local.x, self.local.y, self.local.z]))
+        return self.local_origin_m + ned_to_enu(
+            np.array([self.local.x, self.local.y, self.local.z])
+        )
 
     # The seam ------------------------------------------------------------------------------
     def prepare(self, service: Callable[[], None], started: Callable[[], bool]) -> None:
@@ -324,7 +381,10 @@ class MavlinkVehicle:
             self._mode(),
         )
         self._interval(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.dt_s, service)
-        self._interval(M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D, self.dt_s, service)
+        try:  # skyflock's simulated autopilots send it; real ones may refuse (DENIED)
+            self._interval(M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D, self.dt_s, service)
+        except VehicleCommandError as exc:
+            log.warning("agent %d: %s; no obstacle readings from the autopilot", self.id, exc)
         self._interval(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1.0, service)
         try:
             self.command_ack(
@@ -338,44 +398,15 @@ class MavlinkVehicle:
             5.0,
             service,
         )
-        home_z = float(self.home_enu_m[2])  # type: ignore[index]
-        if self.takeoff_z_m <= home_z + 1.0:
-            raise VehicleError(
-                f"system {self.target}: takeoff altitude {self.takeoff_z_m:.1f} m is not above "
-                f"home ({home_z:.1f} m)"
-            )
-        if self.flavour == ARDUPILOT:
-            self.command_ack(M.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["GUIDED"], service=service)
-            self.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, service=service)
-            self.command_ack(
-                M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.takeoff_z_m - home_z, service=service
-            )
-            self._wait(
-                "no climb to takeoff altitude", self._at_altitude, self.climb_timeout_s, service
-            )
-            self._stream_vel = np.zeros(3)
+        assert self.local_origin_m is not None and self.heartbeat is not None
+        home_z = self.home_z_m if self.home_z_m is not None else float(self.local_origin_m[2])
+        pos = self.position_enu_m()
+        armed = bool(self.heartbeat.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        if armed and pos is not None and float(pos[2]) > home_z + 1.0:
+            log.info("agent %d: the vehicle is airborne already; taking it over", self.id)
+            self._take_over(service)
         else:
-            self._stream_vel = np.zeros(3)
-            t0 = self.now()
-            self._wait(
-                "(streaming setpoints)",
-                lambda: self.now() - t0 >= STREAM_BEFORE_OFFBOARD_S,
-                10.0,
-                service,
-            )
-            self.command_ack(M.MAV_CMD_DO_SET_MODE, 1, 6, 0, service=service)
-            self.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, service=service)
-            self._stream_vel = np.array([0.0, 0.0, CLIMB_M_S])
-
-            def climbed() -> bool:
-                pos = self.position_enu_m()
-                if pos is not None:
-                    up = min(CLIMB_M_S, max(0.3, self.takeoff_z_m - float(pos[2])))
-                    self._stream_vel = np.array([0.0, 0.0, up])
-                return self._at_altitude()
-
-            self._wait("no climb to takeoff altitude", climbed, self.climb_timeout_s, service)
-            self._stream_vel = np.zeros(3)
+            self._take_off(home_z, service)
         self.flying = True
         log.info(
             "agent %d: airborne at %.1f m in %s; waiting for the start",
@@ -388,6 +419,55 @@ class MavlinkVehicle:
             service()
             time.sleep(0.002)
         self._stream_vel = None
+
+    def _take_off(self, home_z: float, service: Callable[[], None]) -> None:
+        """ArduPilot: GUIDED, arm, NAV_TAKEOFF. PX4: stream, OFFBOARD, arm, climb."""
+        if self.takeoff_z_m <= home_z + 1.0:
+            raise VehicleError(
+                f"system {self.target}: takeoff altitude {self.takeoff_z_m:.1f} m is not above "
+                f"home ({home_z:.1f} m)"
+            )
+        self._enter_flight_mode(service)
+        self.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, service=service)
+        if self.flavour == ARDUPILOT:
+            self.command_ack(
+                M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.takeoff_z_m - home_z, service=service
+            )
+            self._wait(
+                "no climb to takeoff altitude", self._at_altitude, self.climb_timeout_s, service
+            )
+        else:
+
+            def climbed() -> bool:
+                pos = self.position_enu_m()
+                if pos is not None:
+                    up = min(CLIMB_M_S, max(0.3, self.takeoff_z_m - float(pos[2])))
+                    self._stream_vel = np.array([0.0, 0.0, up])
+                return self._at_altitude()
+
+            self._wait("no climb to takeoff altitude", climbed, self.climb_timeout_s, service)
+        self._stream_vel = np.zeros(3)
+
+    def _enter_flight_mode(self, service: Callable[[], None]) -> None:
+        """PX4: stream hold setpoints for 1.2 s, then OFFBOARD. ArduPilot: GUIDED (no stream:
+        on ArduPilot a velocity setpoint would cancel a takeoff)."""
+        if self.flavour == ARDUPILOT:
+            self.command_ack(M.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["GUIDED"], service=service)
+            return
+        self._stream_vel = np.zeros(3)
+        t0 = self.now()
+        self._wait(
+            "(streaming setpoints)",
+            lambda: self.now() - t0 >= STREAM_BEFORE_OFFBOARD_S,
+            10.0,
+            service,
+        )
+        self.command_ack(M.MAV_CMD_DO_SET_MODE, 1, 6, 0, service=service)
+
+    def _take_over(self, service: Callable[[], None]) -> None:
+        """An agent (re)started under an airborne vehicle: GUIDED or OFFBOARD, then hold."""
+        self._enter_flight_mode(service)
+        self._stream_vel = np.zeros(3)
 
     def _landed(self) -> bool:
         hb = self.heartbeat
@@ -452,6 +532,7 @@ class MavlinkVehicle:
         if self.holding or not self.flying:
             return
         self.holding = True
+        self._stop_recovery()
         try:
             if self.flavour == ARDUPILOT:
                 self.command_ack(M.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["LOITER"])
@@ -465,14 +546,22 @@ class MavlinkVehicle:
         if not self.holding:
             return
         self.holding = False
-        self._recover_from_s, self._recover_sent = self.now(), False
+        if self.flying:
+            self._start_recovery(self.now())
 
     def finish(self, land: bool) -> None:
-        """Land (and wait until it is down and disarmed, up to a minute)."""
-        self._stream_vel = None
-        if not (land and self.flying) or self.status != "ok":
+        """Land (if airborne) and disarm, and wait until it is down, up to a minute. Also for a
+        degraded vehicle: whatever went wrong, it does not stay in the air."""
+        self._stop_recovery()
+        self.flying = False
+        if not land or self.status == "lost" or self.heartbeat is None:
             return
+        armed = bool(self.heartbeat.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
         try:
+            if self.landed_state == M.MAV_LANDED_STATE_ON_GROUND or not armed:
+                if armed:
+                    self.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+                return
             self.command_ack(M.MAV_CMD_NAV_LAND)
             self._wait(
                 "no landing", lambda: self._landed() or self.status == "lost", 60.0, lambda: None
@@ -483,14 +572,13 @@ class MavlinkVehicle:
                 log.info("agent %d: landed", self.id)
         except VehicleError as exc:
             log.error("agent %d: land: %s", self.id, exc)
-        self.flying = False
 
     def degrade(self, reason: str) -> None:
         """The vehicle is no longer ours to command: say so to the peers, send nothing."""
         log.error("agent %d: vehicle degraded: %s", self.id, reason)
         self.status = "degraded"
         self.flying = False
-        self._stream_vel = None
+        self._stop_recovery()
 
     def close(self) -> None:
         self.link.close()

@@ -192,6 +192,7 @@ class AgentNode:
         )
         self.started = False
         self.holding = False
+        self._hold_seq = -1
 
     # Receiving --------------------------------------------------------------------------------
     def _drop(self, reason: str, detail: str) -> None:
@@ -329,14 +330,16 @@ class AgentNode:
         """The run state from the world or an operator (see `RunControl`)."""
         if msg.state == "running":
             if not self.started:
+                if self.clock == "lockstep" and msg.stamp_s <= 0.0:
+                    return  # under lockstep the world starts the flight (with its tick 0 time)
                 self.vehicle.start(msg.stamp_s)
                 self.started = True
-            elif self.holding:
+            elif self.holding and msg.seq > self._hold_seq:  # not a repeat of an old start
                 self.holding = False
                 self.vehicle.resume()
                 log.info("agent %d: resuming", self.id)
         elif msg.state == "hold" and not self.holding:
-            self.holding = True
+            self.holding, self._hold_seq = True, msg.seq
             self.vehicle.hold()
             log.info("agent %d: holding", self.id)
         elif msg.state in ("land", "done"):
@@ -498,7 +501,8 @@ class AgentNode:
             if state is not None:
                 self._last_state, last = state, self.now()
             if self._last_state is None or self.now() < next_tick:
-                if self.now() - last > idle_timeout_s:
+                # A lost MAVLink link is waited out: the autopilot's failsafe holds meanwhile.
+                if self.now() - last > idle_timeout_s and self.vehicle.status != "lost":
                     return
                 time.sleep(min(0.002, max(0.0, next_tick - self.now())))
                 continue

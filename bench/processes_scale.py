@@ -4,8 +4,9 @@ Run: python bench/processes_scale.py [--agents 10 30 60 100] [--seconds 20] [--r
 For each N it flies the `formation` scenario (spread start, the structure holding still) on the
 realtime clock and prints: real-time factor (agent ticks achieved / ticks due), message age at
 receipt p50/p99 (sender's stamp to receiver's clock, both CLOCK_MONOTONIC on this host),
-in-radius loss (sequence numbers missing from peers within R), and per agent process the CPU
-share and resident memory, sampled near the end of the flight. Nothing here is a test.
+in-radius loss (sequence numbers missing from peers within R), per agent process the CPU share
+(of one core) and resident memory, and the router's and the world's CPU share, sampled near the
+end of the flight. Nothing here is a test.
 """
 
 from __future__ import annotations
@@ -63,10 +64,13 @@ def fly(n: int, seconds: float, rate_hz: float, out: Path) -> dict[str, float]:
         while not (out / "progress.json").exists():
             time.sleep(0.1)
         agents = {k: p.pid for k, p in launcher.procs.items() if k.startswith("agent-")}
+        others = {k: launcher.procs[k].pid for k in ("router", "world")}
         c0 = {k: cpu_s(pid) for k, pid in agents.items()}
+        o0 = {k: cpu_s(pid) for k, pid in others.items()}
         t0 = time.monotonic()
         time.sleep(seconds * 0.8)
         c1 = {k: cpu_s(pid) for k, pid in agents.items() if Path(f"/proc/{pid}").exists()}
+        o1 = {k: cpu_s(pid) for k, pid in others.items()}
         mem = [memory_mb(pid) for pid in agents.values() if Path(f"/proc/{pid}").exists()]
         t1 = time.monotonic()
         world_cpu = cpu_s(launcher.procs["world"].pid)
@@ -96,6 +100,8 @@ def fly(n: int, seconds: float, rate_hz: float, out: Path) -> dict[str, float]:
         "pss_mb": float(np.median([m["pss"] for m in mem])) if mem else float("nan"),
         "private_mb": float(np.median([m["private"] for m in mem])) if mem else float("nan"),
         "world_cpu_s": world_cpu,
+        "router_cpu": (o1["router"] - o0["router"]) / (t1 - t0),
+        "world_cpu": (o1["world"] - o0["world"]) / (t1 - t0),
         "startup_s": t0 - t_start,
     }
 
@@ -113,7 +119,7 @@ def main() -> None:
     print(
         f"{'agents':>6} {'RTF':>6} {'age p50 ms':>10} {'age p99 ms':>10} {'in-R loss':>9} "
         f"{'deliv/s':>8} {'CPU/agent':>9} {'RSS MB':>7} {'PSS MB':>7} {'priv MB':>7} "
-        f"{'start s':>7}"
+        f"{'start s':>7} {'router CPU':>10} {'world CPU':>9}"
     )
     for n in args.agents:
         with tempfile.TemporaryDirectory() as tmp:
@@ -122,7 +128,8 @@ def main() -> None:
             f"{n:>6} {r['rtf']:>6.3f} {r['age_p50_ms']:>10.1f} {r['age_p99_ms']:>10.1f} "
             f"{r['in_radius_loss']:>9.4f} {r['deliveries_per_s']:>8.0f} "
             f"{r['cpu_per_agent']:>9.1%} {r['rss_mb']:>7.1f} {r['pss_mb']:>7.1f} "
-            f"{r['private_mb']:>7.1f} {r['startup_s']:>7.1f}",
+            f"{r['private_mb']:>7.1f} {r['startup_s']:>7.1f} {r['router_cpu']:>10.1%} "
+            f"{r['world_cpu']:>9.1%}",
             flush=True,
         )
 

@@ -3,6 +3,7 @@ and the operator's `skyflock mission`. Each is a typed function returning an exi
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import math
@@ -239,11 +240,16 @@ def run_autopilots(
 ) -> int:
     """The scenario's vehicles as MAVLink autopilots only (no bus, no agents), in real time
     until Ctrl-C: for any MAVLink client (MAVSDK, QGroundControl, a companion under test)."""
-    from protocol.scenario import VehicleConfig
     from world.autopilot import fleet_for, serve
     from world.kinematics import VehicleLimits
     from world.obstacles import ObstacleField
 
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise ConfigError("--duration", "a number of seconds > 0", duration_s)
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise ConfigError("--host", "an IP address (default 127.0.0.1)", host) from None
     scenario = load_scenario(scenario_ref)
     n = scenario.agents.count
     if not 1024 <= base_port <= 65535 - n:
@@ -256,17 +262,22 @@ def run_autopilots(
             f"{host}:{base_port + i} (connect with udpin://{host}:{base_port + i})",
             flush=True,
         )
+    timer = None
     if duration_s is not None:
-        threading.Timer(duration_s, stop.set).start()
+        timer = threading.Timer(duration_s, stop.set)
+        timer.daemon = True
+        timer.start()
     try:
         serve(
             fleet,
-            VehicleLimits.from_config(scenario.vehicle or VehicleConfig()),
+            VehicleLimits.from_config(scenario.vehicle),
             scenario.dt_s,
             stop,
             field=ObstacleField.from_configs(scenario.obstacles),
             sensor_range_m=scenario.sensor.range_m,
         )
     finally:
+        if timer is not None:
+            timer.cancel()
         fleet.close()
     return 0

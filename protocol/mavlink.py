@@ -173,8 +173,8 @@ class Link:
                 dialect="ardupilotmega",
                 autoreconnect=url.startswith("tcp:"),
             )
-        except OSError as exc:
-            raise MavlinkError(f"cannot open MAVLink link {url}: {exc}") from exc
+        except (OSError, ImportError) as exc:  # ImportError: pyserial missing, serial links
+            raise MavlinkError(f"{field}: cannot open MAVLink link {url}: {exc}") from exc
         self.mav: Any = self.conn.mav
         self._udp = url.startswith(("udpin:", "udpout:"))
         self.latest: dict[tuple[int, str], Any] = {}

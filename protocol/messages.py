@@ -502,7 +502,7 @@ def _build(cls: type, obj: Mapping[Any, Any]) -> Any:
     # Every field was just checked: fill the frozen instance directly (what its generated
     # __init__ would do, without one object.__setattr__ per field; a peer's message is decoded
     # thousands of times a second). No message type has a __post_init__ (a test checks).
-    msg = object.__new__(cls)
+    msg: Any = object.__new__(cls)
     msg.__dict__.update(values)
     return msg
 

@@ -452,6 +452,24 @@ def test_a_bad_url_is_a_config_error_naming_the_flag() -> None:
             MavlinkVehicle(url, 0, scenario(), clock="realtime")
 
 
+def test_a_missing_serial_device_is_a_clear_error() -> None:
+    from protocol.mavlink import MavlinkError
+
+    with pytest.raises(MavlinkError, match=r"--vehicle: cannot open MAVLink link /dev/ttyNONE0"):
+        MavlinkVehicle("/dev/ttyNONE0,57600", 0, scenario(), clock="realtime")
+
+
+def test_a_control_rate_too_slow_for_px4_is_a_config_error() -> None:
+    from dataclasses import replace
+
+    from protocol.errors import ConfigError
+
+    s = scenario()
+    slow = replace(s, run=replace(s.run, control_rate_hz=5.0))
+    with pytest.raises(ConfigError, match="scenario.run.control_rate_hz"):
+        MavlinkVehicle("udpin:127.0.0.1:1", 0, slow, clock="realtime")
+
+
 def test_free_udp_base_is_free() -> None:
     base = free_udp_base(3)
     for p in range(base, base + 3):

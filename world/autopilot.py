@@ -180,13 +180,18 @@ class Autopilot:
         return COPTER_MODES["LAND"] if self.flavour == ARDUPILOT else PX4_AUTO_LAND
 
     def ready(self, now_s: float) -> bool:
-        """Airborne, armed, in GUIDED or OFFBOARD, done climbing and getting setpoints."""
+        """Airborne, armed, in GUIDED or OFFBOARD, done with any takeoff, and getting setpoints
+        that say hold (a companion that climbs on velocity setpoints is not done yet)."""
+        sp = self.setpoint_enu
         return (
             self.armed
             and not self.landed
             and self.takeoff_target_z_m is None
             and self._flight_mode()
             and now_s - self.setpoint_s <= 0.5
+            and sp is not None
+            and self.setpoint_kind == "vel"
+            and float(np.linalg.norm(sp)) < 0.05
         )
 
     def describe(self) -> str:
@@ -247,15 +252,16 @@ class Autopilot:
         )
 
     def _setpoint(self, msg: Any, now_s: float) -> None:
-        values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
-        if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED or not all(map(math.isfinite, values)):
-            self._count("setpoint_refused")
-            return
-        if msg.type_mask & 0b111000 == 0:
+        # Only the fields the type mask uses are read (and must be finite), as autopilots do.
+        if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED:
+            vec: tuple[float, ...] = ()
+        elif msg.type_mask & 0b111000 == 0:
             self.setpoint_kind, vec = "vel", (msg.vx, msg.vy, msg.vz)
         elif msg.type_mask & 0b111 == 0:
             self.setpoint_kind, vec = "pos", (msg.x, msg.y, msg.z)
         else:
+            vec = ()
+        if not vec or not all(map(math.isfinite, vec)):
             self._count("setpoint_refused")
             return
         self.setpoint_enu = ned_to_enu(np.array(vec, dtype=np.float64))
@@ -272,7 +278,6 @@ class Autopilot:
             return _FAILED if self.flavour == ARDUPILOT else _DENIED
         if command in _INT_PARAMS and not all(math.isfinite(p[k]) for k in _INT_PARAMS[command]):
             return _DENIED
-            return _FAILED if self.flavour == ARDUPILOT else _DENIED
         if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
             return self._arm(p[0] >= 0.5, p[1] == 21196, now_s)
         if command == M.MAV_CMD_NAV_TAKEOFF:
@@ -557,7 +562,7 @@ class Autopilot:
                     float(self.sensor_range_m),
                 )
         elif msg_id == _SCAN:
-            max_cm = int(round(self.sensor_range_m * 100))
+            max_cm = min(65534, int(round(self.sensor_range_m * 100)))  # uint16 on the wire
             ranges = scan()
             cm = [
                 max_cm + 1 if not math.isfinite(r) else max(1, int(round(r * 100))) for r in ranges

@@ -212,12 +212,12 @@ class WorldNode:
             )
 
     def _preflight(self) -> None:
-        """Real time until every live vehicle is airborne under its agent (or the timeout)."""
+        """Real time, from the moment the world starts (the autopilots answer while agents come
+        up), until every vehicle hovers under its agent, or the timeout: then those that do."""
         assert self.fleet is not None
         dt = self.s.dt_s
         t0 = self.now()
         timeout = self.s.mavlink.preflight_timeout_s
-        takeoff_z = self.takeoff_z_m
         j = 0
         while True:
             boot = j * dt
@@ -226,10 +226,10 @@ class WorldNode:
             self._telemetry(boot, points, mask, ground_velocity(self.vel, self.w))
             self._membership()
             self._commands()
-            # Airborne under its agent and settled at the takeoff altitude the agents climb to.
-            settled = (np.abs(self.pos[:, 2] - takeoff_z) < 0.5) & (np.abs(self.vel[:, 2]) < 0.3)
+            # Airborne under its agent, told to hold (done climbing) and no longer climbing.
+            settled = np.abs(self.vel[:, 2]) < 0.3
             ready = settled & np.array([ap.ready(boot) for ap in self.fleet.autopilots])
-            if (ready | ~self.alive).all() and self.alive.any():
+            if (ready | (self.seen & ~self.alive)).all():  # a crashed agent is not waited for
                 break
             if self.now() - t0 > timeout:
                 for ap in self.fleet.autopilots:
@@ -333,11 +333,12 @@ class WorldNode:
                 "route_end_m": list(self.s.route.end_m),
             },
         )
-        self._wait_for_agents()
         arrived = False
-        if not self.alive.any():
-            raise WorldError(f"no agent came up within {self.start_timeout_s:.0f} s")
-        if self.fleet is not None:
+        if self.fleet is None:
+            self._wait_for_agents()
+            if not self.alive.any():
+                raise WorldError(f"no agent came up within {self.start_timeout_s:.0f} s")
+        else:
             self._preflight()
             self._announce_start()
         t0 = self.now()
