@@ -504,7 +504,10 @@ class AgentNode:
                 # A lost MAVLink link is waited out: the autopilot's failsafe holds meanwhile.
                 if self.now() - last > idle_timeout_s and self.vehicle.status != "lost":
                     return
-                time.sleep(min(0.002, max(0.0, next_tick - self.now())))
+                # Sleep to the tick (everything that arrives meanwhile waits in its queue):
+                # waking more often costs every agent CPU that a crowded host does not have.
+                wait = 0.01 if self._last_state is None else next_tick - self.now()
+                time.sleep(min(0.05, max(0.0, wait)))
                 continue
             next_tick = max(next_tick + self.dt_s, self.now())  # late: skip, no burst of ticks
             self.step(self._last_state)

@@ -1,8 +1,9 @@
 """Scale of the distributed runtime: N agent processes, a world and a router, real time, 20 Hz.
 
 Run: python bench/processes_scale.py [--agents 10 30 60 100] [--seconds 20] [--rate 20]
-For each N it flies the `formation` scenario (spread start, the structure holding still) on the
-realtime clock and prints: real-time factor (agent ticks achieved / ticks due), message age at
+For each N (and each agent niceness given with --nice) it flies the `formation` scenario (spread
+start, the structure holding still) on the realtime clock and prints: real-time factor (the
+world's simulated time over its wall time), ticks (agent ticks achieved / world frames), age at
 receipt p50/p99 (sender's stamp to receiver's clock, both CLOCK_MONOTONIC on this host),
 in-radius loss (sequence numbers missing from peers within R), per agent process the CPU share
 (of one core) and resident memory, and the router's and the world's CPU share, sampled near the
@@ -47,7 +48,7 @@ def memory_mb(pid: int) -> dict[str, float]:
     }
 
 
-def fly(n: int, seconds: float, rate_hz: float, out: Path) -> dict[str, float]:
+def fly(n: int, seconds: float, rate_hz: float, out: Path, nice: int = 0) -> dict[str, float]:
     s = load_scenario("formation")
     side = max(40.0, (n * 1600.0 / 10.0) ** 0.5)
     s = replace(
@@ -59,7 +60,7 @@ def fly(n: int, seconds: float, rate_hz: float, out: Path) -> dict[str, float]:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "scenario.json"
     path.write_text(json.dumps(scenario_to_dict(s)))
-    with Launcher(path, n, out, clock="realtime") as launcher:
+    with Launcher(path, n, out, clock="realtime", agent_nice=nice) as launcher:
         t_start = time.monotonic()
         while not (out / "progress.json").exists():
             time.sleep(0.1)
@@ -82,6 +83,7 @@ def fly(n: int, seconds: float, rate_hz: float, out: Path) -> dict[str, float]:
                 rows.append(json.loads(line.removeprefix("agent summary ")))
     world = json.loads((out / "world_result.json").read_text())
     rtf = world["frames"] * (1.0 / rate_hz) / world["wall_s"]
+    ticks = float(np.mean([r["ticks"] for r in rows])) / max(world["frames"], 1) if rows else 0.0
     got = sum(r["in_radius_received"] for r in rows)
     gaps = sum(r["in_radius_gaps"] for r in rows)
     p50 = [r["age_p50_s"] for r in rows if r["age_p50_s"] is not None]
@@ -91,6 +93,7 @@ def fly(n: int, seconds: float, rate_hz: float, out: Path) -> dict[str, float]:
         "agents": n,
         "agents_reporting": len(rows),
         "rtf": rtf,
+        "ticks": ticks,
         "age_p50_ms": 1e3 * float(np.median(p50)) if p50 else float("nan"),
         "age_p99_ms": 1e3 * float(np.max(p99)) if p99 else float("nan"),
         "in_radius_loss": gaps / max(got + gaps, 1),
@@ -111,27 +114,33 @@ def main() -> None:
     ap.add_argument("--agents", type=int, nargs="+", default=[10, 30, 60, 100])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=20.0)
+    ap.add_argument(
+        "--nice", type=int, nargs="+", default=[0], help="agent niceness values to compare"
+    )
     args = ap.parse_args()
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
         f"{platform.python_version()}; realtime clock, {args.rate:.0f} Hz, {args.seconds:.0f} s"
     )
     print(
-        f"{'agents':>6} {'RTF':>6} {'age p50 ms':>10} {'age p99 ms':>10} {'in-R loss':>9} "
+        f"{'agents':>6} {'nice':>4} {'RTF':>6} {'ticks':>6} {'age p50 ms':>10} "
+        f"{'age p99 ms':>10} {'in-R loss':>9} "
         f"{'deliv/s':>8} {'CPU/agent':>9} {'RSS MB':>7} {'PSS MB':>7} {'priv MB':>7} "
         f"{'start s':>7} {'router CPU':>10} {'world CPU':>9}"
     )
     for n in args.agents:
-        with tempfile.TemporaryDirectory() as tmp:
-            r = fly(n, args.seconds, args.rate, Path(tmp))
-        print(
-            f"{n:>6} {r['rtf']:>6.3f} {r['age_p50_ms']:>10.1f} {r['age_p99_ms']:>10.1f} "
-            f"{r['in_radius_loss']:>9.4f} {r['deliveries_per_s']:>8.0f} "
-            f"{r['cpu_per_agent']:>9.1%} {r['rss_mb']:>7.1f} {r['pss_mb']:>7.1f} "
-            f"{r['private_mb']:>7.1f} {r['startup_s']:>7.1f} {r['router_cpu']:>10.1%} "
-            f"{r['world_cpu']:>9.1%}",
-            flush=True,
-        )
+        for nice in args.nice:
+            with tempfile.TemporaryDirectory() as tmp:
+                r = fly(n, args.seconds, args.rate, Path(tmp), nice)
+            print(
+                f"{n:>6} {nice:>4} {r['rtf']:>6.3f} {r['ticks']:>6.3f} "
+                f"{r['age_p50_ms']:>10.1f} {r['age_p99_ms']:>10.1f} "
+                f"{r['in_radius_loss']:>9.4f} {r['deliveries_per_s']:>8.0f} "
+                f"{r['cpu_per_agent']:>9.1%} {r['rss_mb']:>7.1f} {r['pss_mb']:>7.1f} "
+                f"{r['private_mb']:>7.1f} {r['startup_s']:>7.1f} {r['router_cpu']:>10.1%} "
+                f"{r['world_cpu']:>9.1%}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

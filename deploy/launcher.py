@@ -77,6 +77,9 @@ class Launcher:
     clock: str = "lockstep"
     vehicles: str = "bus"  # or "mavlink": the world poses as autopilots, agents fly MAVLink
     mavlink_base_port: int = 0
+    # Agents run this much nicer than the router and the world, so that on a loaded host the
+    # simulated physics and the transport keep time and the agents share what is left.
+    agent_nice: int = 0
     port: int = 0
     grace_s: float = 5.0
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
@@ -86,7 +89,7 @@ class Launcher:
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
 
-    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
+    def _spawn(self, name: str, argv: list[str], nice: int = 0) -> subprocess.Popen[bytes]:
         logs = self.out_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         with open(logs / f"{name}.log", "wb") as out:
@@ -96,7 +99,12 @@ class Launcher:
                 "ZENOH_RUNTIME": "(app: (worker_threads: 2))",
             }
             p = subprocess.Popen(
-                argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+                argv,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                preexec_fn=(lambda: os.nice(nice)) if nice else None,
             )
         self.procs[name] = p
         log.debug("started %s pid %d", name, p.pid)
@@ -151,6 +159,7 @@ class Launcher:
             self._spawn(
                 f"agent-{i}",
                 _cli("agent", "--id", str(i), str(self.scenario_path), *common, *vehicle),
+                nice=self.agent_nice,
             )
 
     def kill(self, name: str) -> None:

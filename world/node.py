@@ -352,9 +352,9 @@ class WorldNode:
                 self._wait_for_answers(k)
             else:
                 target = t0 + (k + 1) * dt
-                while self.now() < target:
-                    self._commands()
-                    time.sleep(min(0.001, max(0.0, target - self.now())))
+                pause = target - self.now()
+                if pause > 0:
+                    time.sleep(pause)  # commands wait in their queue until the tick
                 self._commands()
                 self._membership()
             if self.fleet is not None:
