@@ -12,8 +12,10 @@ message from beyond R. A peer's bad message is dropped, counted by reason and lo
 rate; it never reaches the tables.
 
 Clocks: in `lockstep` the node answers each tick the world announces (its vehicle state carries
-the tick number) and uses simulated time, so runs are reproducible; in `realtime` it ticks on the
-wall clock at the control rate with the latest vehicle state.
+the tick number) and uses simulated time, so runs are reproducible; in `realtime` it ticks at the
+control rate (scheduled on the monotonic clock) with the latest vehicle state, and stamps its
+broadcasts and ages its peers' with the wall clock (`time.time`): on companion computers the hosts'
+wall clocks are kept in step (chrony), their monotonic clocks have no common origin.
 """
 
 from __future__ import annotations
@@ -140,6 +142,7 @@ class AgentNode:
         clock: str = "lockstep",
         now: Callable[[], float] = time.monotonic,
         vehicle: Vehicle | None = None,
+        wall: Callable[[], float] = time.time,
     ) -> None:
         s = scenario
         self.id = agent_id
@@ -147,7 +150,10 @@ class AgentNode:
         self.bus = bus
         self.keys = Keys(swarm)
         self.clock = clock
-        self.now = now
+        self.now = now  # monotonic: scheduling, timeouts
+        # Realtime stamps and ages: the wall clock, which companion computers keep in step
+        # (chrony, GPS or the ground station); monotonic clocks of two hosts share no origin.
+        self.wall = wall
         self.dt_s = s.dt_s
         self.capacity = obstacle_capacity
         self.radius_m = s.comms.broadcast_radius_m
@@ -280,7 +286,7 @@ class AgentNode:
                 self._last_seq[msg.sender] = msg.seq
             st.in_radius_received += 1
             if self.clock == "realtime" and len(st.ages_s) < 50_000:
-                st.ages_s.append(self.now() - msg.stamp_s)
+                st.ages_s.append(self.wall() - msg.stamp_s)
             out.append(msg)
         return out
 
@@ -368,7 +374,7 @@ class AgentNode:
         """Run one tick on the vehicle state `state`; publish broadcast and command."""
         tick = state.tick
         self._tick = tick
-        sim_now = tick * self.dt_s if self.clock == "lockstep" else self.now()
+        sim_now = tick * self.dt_s if self.clock == "lockstep" else self.wall()
         pos = np.asarray(state.pos_m, dtype=np.float64)
         self._membership()
         self._missions()

@@ -4,7 +4,7 @@ Run: python bench/processes_scale.py [--agents 10 30 60 100] [--seconds 20] [--r
 For each N (and each agent niceness given with --nice) it flies the `formation` scenario (spread
 start, the structure holding still) on the realtime clock and prints: real-time factor (the
 world's simulated time over its wall time), ticks (agent ticks achieved / world frames), age at
-receipt p50/p99 (sender's stamp to receiver's clock, both CLOCK_MONOTONIC on this host),
+receipt p50/p99 (sender's stamp to receiver's clock, both the wall clock of this host),
 in-radius loss (sequence numbers missing from peers within R), per agent process the CPU share
 (of one core) and resident memory, and the router's and the world's CPU share, sampled near the
 end of the flight. Nothing here is a test.
