@@ -190,13 +190,20 @@ def brake(
     velocity (moving peers). The potential field alone is blind to the vehicle's inertia: an
     agent entering the obstacle boundary fast cannot turn in time.
     """
+    # Only points some row masks can bind; the rest never change the result (a column whose
+    # mask is all False has zero excess): drop them first, an agent process has few that count.
+    cols = np.flatnonzero(mask.any(axis=0))
+    v = vel_m_s
+    if cols.size == 0:
+        return v
+    if cols.size < mask.shape[1]:
+        points_m, mask = points_m[:, cols], mask[:, cols]
+        if points_vel_m_s is not None:
+            points_vel_m_s = points_vel_m_s[:, cols]
     diff = points_m - pos_m[:, None, :]
     n_hat, d = _unit(diff)
     allowed = np.sqrt(2.0 * accel_m_s2 * np.clip(d - margin_m, 0.0, None))
     other = 0.0 if points_vel_m_s is None else (points_vel_m_s * n_hat).sum(-1)
-    v = vel_m_s
-    if points_m.shape[1] == 0:
-        return v
     rows = np.arange(v.shape[0])
     # Alternating projections onto the half-spaces {v : v.n_k - other_k <= allowed_k}: each
     # pass removes the largest remaining excess of every row; a few passes settle them all.
