@@ -5,8 +5,9 @@ link pymavlink opens (`udpin:`, `udpout:`, `tcp:`, a serial device with its baud
 - heartbeats both ways at 1 Hz; the autopilot's heartbeat names its flavour, mode and arming;
 - telemetry asked for with MAV_CMD_SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED and
   OBSTACLE_DISTANCE_3D at the control rate, GLOBAL_POSITION_INT at 1 Hz, HOME_POSITION once;
-- a receive pump keeps the latest message per (system, type) (`protocol.mavlink.Link`) and
-  ignores every system but its own autopilot's, so several vehicles can share one port;
+- a receive pump keeps the latest message per (system, component, type)
+  (`protocol.mavlink.Link`) and ignores every system but its own autopilot's, so several vehicles
+  can share one port;
 - every command carries the target system and component and waits for its COMMAND_ACK; a
   refusal or three unanswered tries raise `VehicleCommandError`, naming command and result;
 - ArduPilot: GUIDED, arm, NAV_TAKEOFF, then velocity setpoints (SET_POSITION_TARGET_LOCAL_NED,
@@ -122,8 +123,6 @@ class MavlinkVehicle:
         # relative to; and the world altitude of its home (the ground it took off from).
         self.local_origin_m: np.ndarray | None = None
         self.home_z_m: float | None = None
-        self.heartbeat: Any = None
-        self.local: Any = None
         self.landed_state = M.MAV_LANDED_STATE_UNDEFINED
         self.acks: dict[int, int] = {}
         self.other_systems = 0
@@ -154,7 +153,6 @@ class MavlinkVehicle:
             if kind == "HEARTBEAT":
                 self._on_heartbeat(msg, now)
             elif kind == "LOCAL_POSITION_NED":
-                self.local = msg
                 self._new_local = True
             elif kind == "COMMAND_ACK":
                 if msg.target_system in (0, self.target):
@@ -208,14 +206,24 @@ class MavlinkVehicle:
         elif not lost and self.status == "lost":
             log.info("agent %d: MAVLink link to system %d back", self.id, self.target)
             self.status = "ok"
-            self.heartbeat = None  # decide on a heartbeat sent after the link came back
+            # Decide on a heartbeat sent after the link came back, not the one before it.
+            self.link.latest.pop((self.target, 1, "HEARTBEAT"), None)
             if self.flying and not self.holding:
                 self._start_recovery(now)
         if self._recover_from_s is not None:
             self._recover(now)
 
+    @property
+    def heartbeat(self) -> Any:
+        """The autopilot's latest HEARTBEAT (None before the first, and after a link loss)."""
+        return self.link.latest.get((self.target, 1, "HEARTBEAT"))
+
+    @property
+    def local(self) -> Any:
+        """The autopilot's latest LOCAL_POSITION_NED."""
+        return self.link.latest.get((self.target, 1, "LOCAL_POSITION_NED"))
+
     def _on_heartbeat(self, msg: Any, now: float) -> None:
-        self.heartbeat = msg
         if self.flavour is None:
             self.flavour = flavour_of(msg.autopilot)
         if (
@@ -289,11 +297,14 @@ class MavlinkVehicle:
         p = (*params, *([0.0] * (7 - len(params))))
         self.link.mav.command_long_send(self.target, 1, command, confirmation, *p)
 
-    def _send_mode_command(self) -> None:
+    def _flight_mode_params(self) -> tuple[float, ...]:
+        """MAV_CMD_DO_SET_MODE's parameters for GUIDED (ArduPilot) or OFFBOARD (PX4)."""
         if self.flavour == ARDUPILOT:
-            self._send_command(M.MAV_CMD_DO_SET_MODE, (1, COPTER_MODES["GUIDED"]), 0)
-        else:
-            self._send_command(M.MAV_CMD_DO_SET_MODE, (1, 6, 0), 0)
+            return (1, COPTER_MODES["GUIDED"])
+        return (1, 6, 0)  # custom mode enabled; PX4 main mode 6, OFFBOARD
+
+    def _send_mode_command(self) -> None:
+        self._send_command(M.MAV_CMD_DO_SET_MODE, self._flight_mode_params(), 0)
 
     def command_ack(
         self, command: int, *params: float, service: Callable[[], None] = lambda: None
@@ -451,18 +462,16 @@ class MavlinkVehicle:
     def _enter_flight_mode(self, service: Callable[[], None]) -> None:
         """PX4: stream hold setpoints for 1.2 s, then OFFBOARD. ArduPilot: GUIDED (no stream:
         on ArduPilot a velocity setpoint would cancel a takeoff)."""
-        if self.flavour == ARDUPILOT:
-            self.command_ack(M.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["GUIDED"], service=service)
-            return
-        self._stream_vel = np.zeros(3)
-        t0 = self.now()
-        self._wait(
-            "(streaming setpoints)",
-            lambda: self.now() - t0 >= STREAM_BEFORE_OFFBOARD_S,
-            10.0,
-            service,
-        )
-        self.command_ack(M.MAV_CMD_DO_SET_MODE, 1, 6, 0, service=service)
+        if self.flavour != ARDUPILOT:
+            self._stream_vel = np.zeros(3)
+            t0 = self.now()
+            self._wait(
+                "(streaming setpoints)",
+                lambda: self.now() - t0 >= STREAM_BEFORE_OFFBOARD_S,
+                10.0,
+                service,
+            )
+        self.command_ack(M.MAV_CMD_DO_SET_MODE, *self._flight_mode_params(), service=service)
 
     def _take_over(self, service: Callable[[], None]) -> None:
         """An agent (re)started under an airborne vehicle: GUIDED or OFFBOARD, then hold."""

@@ -33,6 +33,13 @@ def _stop_event() -> threading.Event:
     return stop
 
 
+def _mavlink_ports(flag: str, base_port: int, n: int) -> list[int]:
+    """Vehicle i's port BASE + i, for all n vehicles, or a ConfigError naming `flag`."""
+    if not 1024 <= base_port <= 65535 - n:
+        raise ConfigError(flag, f"a base port in 1024..{65535 - n}", base_port)
+    return [base_port + i for i in range(n)]
+
+
 def run_router(listen: Sequence[str]) -> int:
     """A Zenoh router (no zenohd binary needed) until SIGTERM or Ctrl-C."""
     stop = _stop_event()
@@ -63,10 +70,7 @@ def run_world(
     scenario = load_scenario(scenario_ref)
     ports = None
     if mavlink_base_port is not None:
-        n = scenario.agents.count
-        if not 1024 <= mavlink_base_port <= 65535 - n:
-            raise ConfigError("--mavlink", f"a base port in 1024..{65535 - n}", mavlink_base_port)
-        ports = [mavlink_base_port + i for i in range(n)]
+        ports = _mavlink_ports("--mavlink", mavlink_base_port, scenario.agents.count)
     out.mkdir(parents=True, exist_ok=True)
     bus = ZenohBus(connect)
     progress_file = out / "progress.json"
@@ -252,10 +256,9 @@ def run_autopilots(
         raise ConfigError("--host", "an IP address (default 127.0.0.1)", host) from None
     scenario = load_scenario(scenario_ref)
     n = scenario.agents.count
-    if not 1024 <= base_port <= 65535 - n:
-        raise ConfigError("--mavlink", f"a base port in 1024..{65535 - n}", base_port)
+    ports = _mavlink_ports("--mavlink", base_port, n)
     stop = _stop_event()
-    fleet, _ = fleet_for(scenario, [base_port + i for i in range(n)], host=host)
+    fleet = fleet_for(scenario, ports, host=host)
     for i, ap in enumerate(fleet.autopilots):
         print(
             f"vehicle {i}: {ap.flavour}, system id {ap.system}, sending to "

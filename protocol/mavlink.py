@@ -2,7 +2,8 @@
 
 Both sides of a MAVLink link use it: the agent's MAVLink vehicle (a companion computer talking to
 its autopilot) and the world's simulated autopilots. It holds the link (`Link`: open a pymavlink
-connection from a URL, drain it without blocking, keep the latest message per (system, type)),
+connection from a URL, drain it without blocking, keep the latest message per (system,
+component, type)),
 the dialect's constants (`M`, pymavlink's ardupilotmega dialect, which includes the common set),
 and the two autopilot flavours' mode numbers, which are part of the contract between a companion
 and its autopilot.
@@ -157,7 +158,7 @@ def parse_url(url: str, field: str = "--vehicle") -> LinkUrl:
 class Link:
     """One MAVLink connection. `send` is `link.mav` (pymavlink's `*_send` methods); `drain`
     returns what arrived without blocking; `latest` keeps the newest message per (system,
-    type), because a queue of old telemetry is worse than none (architecture.md)."""
+    component, type), because a queue of old telemetry is worse than none (architecture.md)."""
 
     def __init__(self, url: str, *, system: int, component: int, field: str = "--vehicle") -> None:
         parsed = parse_url(url, field)
@@ -177,7 +178,7 @@ class Link:
             raise MavlinkError(f"{field}: cannot open MAVLink link {url}: {exc}") from exc
         self.mav: Any = self.conn.mav
         self._udp = url.startswith(("udpin:", "udpout:"))
-        self.latest: dict[tuple[int, str], Any] = {}
+        self.latest: dict[tuple[int, int, str], Any] = {}
         self.bad_data = 0
 
     def drain(self, limit: int = 10_000) -> Iterator[Any]:
@@ -189,7 +190,7 @@ class Link:
             if kind == "BAD_DATA":
                 self.bad_data += 1
                 continue
-            self.latest[(msg.get_srcSystem(), kind)] = msg
+            self.latest[(msg.get_srcSystem(), msg.get_srcComponent(), kind)] = msg
             yield msg
 
     def _stream(self, limit: int) -> Iterator[Any]:

@@ -25,6 +25,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402  (the test's own, independent client)
 
 from agent.mavlink_vehicle import MavlinkVehicle, VehicleCommandError  # noqa: E402
+from deploy.launcher import free_udp_ports  # noqa: E402
 from protocol.frames import GeodeticOrigin  # noqa: E402
 from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, PX4_OFFBOARD, M  # noqa: E402
 from protocol.messages import VelocityCommand  # noqa: E402
@@ -35,12 +36,6 @@ from world.obstacles import ObstacleField  # noqa: E402
 
 ORIGIN = GeodeticOrigin(47.397742, 8.545594, 488.0)
 GUIDED, LAND, LOITER = COPTER_MODES["GUIDED"], COPTER_MODES["LAND"], COPTER_MODES["LOITER"]
-
-
-def free_udp_base(count: int) -> int:
-    from deploy.launcher import free_udp_ports
-
-    return free_udp_ports(count)
 
 
 @dataclass
@@ -64,7 +59,7 @@ def autopilots(
     obstacles: ObstacleField | None = None,
 ) -> Iterator[Sim]:
     n = len(flavours)
-    base = free_udp_base(n)
+    base = free_udp_ports(n)
     ports = [base] * n if one_port else [base + i for i in range(n)]
     h = np.array(homes if homes is not None else [[10.0 * i, 0.0, 0.0] for i in range(n)])
     fleet = Fleet(flavours, ports, ORIGIN, h, sensor_range_m=15.0, reject=reject)
@@ -471,7 +466,7 @@ def test_a_control_rate_too_slow_for_px4_is_a_config_error() -> None:
 
 
 def test_free_udp_base_is_free() -> None:
-    base = free_udp_base(3)
+    base = free_udp_ports(3)
     for p in range(base, base + 3):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", p))

@@ -370,12 +370,17 @@ class Autopilot:
         return _ACCEPTED
 
     # Acting ------------------------------------------------------------------------------
+    @staticmethod
+    def _toward(target_m: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
+        """A position controller's velocity toward `target_m`, speed-limited."""
+        v = HOLD_GAIN_1_S * (target_m - pos_m)
+        n = float(np.linalg.norm(v))
+        return v if n <= HOLD_MAX_M_S else v * (HOLD_MAX_M_S / n)
+
     def _hold(self, pos_m: np.ndarray) -> np.ndarray:
         if self.hold_enu_m is None:
             self.hold_enu_m = np.array(pos_m, dtype=np.float64)
-        v = HOLD_GAIN_1_S * (self.hold_enu_m - pos_m)
-        n = float(np.linalg.norm(v))
-        return v if n <= HOLD_MAX_M_S else v * (HOLD_MAX_M_S / n)
+        return self._toward(self.hold_enu_m, pos_m)
 
     def control(self, now_s: float, pos_m: np.ndarray) -> tuple[np.ndarray, bool]:
         """(velocity setpoint ENU m/s, on the ground) for the kinematics, now."""
@@ -409,15 +414,11 @@ class Autopilot:
                     self.custom_mode = PX4_AUTO_LOITER
             else:
                 climb = min(CLIMB_M_S, max(0.3, self.takeoff_target_z_m - float(pos_m[2])))
-                v = self._hold(
-                    np.array(
-                        [
-                            pos_m[0],
-                            pos_m[1],
-                            self.hold_enu_m[2] if self.hold_enu_m is not None else pos_m[2],
-                        ]
-                    )
-                )
+                if self.hold_enu_m is None:
+                    self.hold_enu_m = np.array(pos_m, dtype=np.float64)
+                # Hold the spot horizontally only: the climb is the vertical command.
+                level = np.array([pos_m[0], pos_m[1], self.hold_enu_m[2]])
+                v = self._toward(self.hold_enu_m, level)
                 return np.array([v[0], v[1], climb]), False
         if self._flight_mode() and self.setpoint_enu is not None:
             age = now_s - self.setpoint_s
@@ -427,7 +428,7 @@ class Autopilot:
             if age <= limit:
                 self.hold_enu_m = None
                 if self.setpoint_kind == "pos":
-                    return self._hold_to(self.setpoint_enu, pos_m), False
+                    return self._toward(self.setpoint_enu, pos_m), False
                 return self.setpoint_enu.copy(), False
             if self.flavour == PX4:
                 log.warning(
@@ -437,22 +438,18 @@ class Autopilot:
                 self._count("offboard_loss")
         return self._hold(pos_m), False
 
-    def _hold_to(self, target: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
-        self.hold_enu_m = target
-        v = self._hold(pos_m)
-        self.hold_enu_m = None
-        return v
-
     # Telemetry ---------------------------------------------------------------------------
     def telemetry(
         self,
         now_s: float,
         pos_m: np.ndarray,
         vel_m_s: np.ndarray,
-        sensed: Sequence[tuple[int, np.ndarray]],
+        points_m: np.ndarray,
+        mask: np.ndarray,
         scan: Callable[[], np.ndarray],
     ) -> None:
-        """Send whatever is due at `now_s`: periodic messages at their intervals, one-shots."""
+        """Send whatever is due at `now_s`: periodic messages at their intervals, one-shots.
+        `points_m` (O, 3) and `mask` (O,) are the sensor's reading, `scan` its 72-sector scan."""
         now_us = int(round(now_s * 1e6))
         boot_ms = int(round(now_s * 1000))
         due = set(self.once)
@@ -469,7 +466,7 @@ class Autopilot:
         # Obstacles before the position of the same instant: a companion that ticks on the
         # position has them.
         for msg_id in sorted(due, key=lambda m: (m not in (_OBSTACLE_3D, _SCAN), m == _LOCAL)):
-            self._send(msg_id, boot_ms, now_us, pos_m, vel_m_s, sensed, scan)
+            self._send(msg_id, boot_ms, now_us, pos_m, vel_m_s, points_m, mask, scan)
 
     def _send(
         self,
@@ -478,12 +475,11 @@ class Autopilot:
         now_us: int,
         pos_m: np.ndarray,
         vel_m_s: np.ndarray,
-        sensed: Sequence[tuple[int, np.ndarray]],
+        points_m: np.ndarray,
+        mask: np.ndarray,
         scan: Callable[[], np.ndarray],
     ) -> None:
         s = self.send
-        local = enu_to_ned(pos_m - self.home_enu_m)
-        vned = enu_to_ned(vel_m_s)
         if msg_id == _HEARTBEAT:
             base = (
                 M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -510,8 +506,11 @@ class Autopilot:
                 landed = M.MAV_LANDED_STATE_IN_AIR
             s.extended_sys_state_send(M.MAV_VTOL_STATE_UNDEFINED, landed)
         elif msg_id == _LOCAL:
+            local = enu_to_ned(pos_m - self.home_enu_m)
+            vned = enu_to_ned(vel_m_s)
             s.local_position_ned_send(boot_ms, *map(float, local), *map(float, vned))
         elif msg_id == _GLOBAL:
+            vned = enu_to_ned(vel_m_s)
             lat, lon, alt = self.origin.to_geodetic(pos_m)
             rel = float(pos_m[2] - self.home_enu_m[2])
             s.global_position_int_send(
@@ -548,8 +547,8 @@ class Autopilot:
             )
             s.autopilot_version_send(caps, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.system)
         elif msg_id == _OBSTACLE_3D:
-            for part, point in sensed:
-                x, y, z = enu_to_ned(point - self.home_enu_m)
+            for part in map(int, np.flatnonzero(mask)):
+                x, y, z = enu_to_ned(points_m[part] - self.home_enu_m)
                 s.obstacle_distance_3d_send(
                     boot_ms,
                     M.MAV_DISTANCE_SENSOR_UNKNOWN,
@@ -642,8 +641,14 @@ class Fleet:
         scan: Callable[[int], np.ndarray],
     ) -> None:
         for i, ap in enumerate(self.autopilots):
-            sensed = [(int(p), points_m[i, p]) for p in np.flatnonzero(mask[i])]
-            ap.telemetry(now_s, pos_m[i], vel_m_s[i], sensed, lambda i=i: scan(i))  # type: ignore[misc]
+            ap.telemetry(
+                now_s,
+                pos_m[i],
+                vel_m_s[i],
+                points_m[i],
+                mask[i],
+                lambda i=i: scan(i),  # type: ignore[misc]
+            )
 
     def ground_z(self) -> np.ndarray:
         return np.array([ap.home_enu_m[2] for ap in self.autopilots])
@@ -690,13 +695,12 @@ def fleet_for(
     *,
     host: str = "127.0.0.1",
     reject: dict[int, frozenset[int]] | None = None,
-) -> tuple[Fleet, np.ndarray]:
+) -> Fleet:
     """The scenario's vehicles as autopilots, each on the ground below its bus-flight start
-    position (home), flavour i from `scenario.mavlink.autopilots`; and their takeoff altitudes.
-    A MAVLink flight thus starts where the bus flight starts, hovering."""
+    position (home), flavour i from `scenario.mavlink.autopilots`. With the agents climbing to
+    `takeoff_altitudes`, a MAVLink flight starts where the bus flight starts, hovering."""
     m = scenario.mavlink
     start, _ = spawn(scenario.agents, np.random.default_rng(scenario.seed))
-    z = start[:, 2].copy()
     homes = start * np.array([1.0, 1.0, 0.0])
     n = scenario.agents.count
     fleet = Fleet(
@@ -708,7 +712,7 @@ def fleet_for(
         host=host,
         reject=reject,
     )
-    return fleet, z
+    return fleet
 
 
 def serve(

@@ -86,7 +86,7 @@ class WorldNode:
         else:
             if len(mavlink_ports) != self.n:
                 raise WorldError(f"{self.n} vehicles need {self.n} MAVLink ports")
-            self.fleet, self.takeoff_z_m = fleet_for(s, mavlink_ports, reject=mavlink_reject)
+            self.fleet = fleet_for(s, mavlink_ports, reject=mavlink_reject)
             self.pos = np.array([ap.home_enu_m for ap in self.fleet.autopilots])
             self.vel = np.zeros_like(self.pos)
         self.flying = np.ones(self.n, dtype=np.bool_)  # vehicles in the flight (MAVLink: ready)
@@ -160,11 +160,11 @@ class WorldNode:
 
     # Ticking --------------------------------------------------------------------------------
     def _publish_states(self, tick: int, stamp_s: float) -> None:
+        if self.fleet is not None:
+            self._telemetry(self.boot0_s + stamp_s)
+            return
         points, mask = sense(self.sensed_field, self.pos, self.s.sensor.range_m)
         ground = ground_velocity(self.vel, self.w)
-        if self.fleet is not None:
-            self._telemetry(self.boot0_s + stamp_s, points, mask, ground)
-            return
         self._seq += 1
         for i in range(self.n):
             obs = tuple((int(p), *map(float, points[i, p])) for p in np.flatnonzero(mask[i]))
@@ -180,28 +180,30 @@ class WorldNode:
             self._state_pubs[i].put(encode(msg))
 
     # MAVLink ------------------------------------------------------------------------------
-    def _telemetry(
-        self, boot_s: float, points: np.ndarray, mask: np.ndarray, ground: np.ndarray
-    ) -> None:
+    def _telemetry(self, boot_s: float) -> None:
+        """Each autopilot's telemetry due at vehicle time `boot_s`, with the sensor's reading."""
         assert self.fleet is not None
         rng = self.s.sensor.range_m
+        points, mask = sense(self.sensed_field, self.pos, rng)
         self.fleet.telemetry(
             boot_s,
             self.pos,
-            ground,
+            ground_velocity(self.vel, self.w),
             points,
             mask,
             lambda i: horizontal_scan(self.sensed_field, self.pos[i], rng),
         )
 
-    def _mavlink_step(self, boot_s: float, dt: float) -> np.ndarray:
-        """Pump, let each autopilot decide, integrate one tick; returns the commands flown."""
+    def _unscored_tick(self, boot_s: float, dt: float) -> None:
+        """One tick outside the scored flight (preflight, landing): the autopilots fly what they
+        were told, the world integrates and answers with telemetry."""
         assert self.fleet is not None
         self.fleet.pump(boot_s, self.pos)
         cmd, grounded = self.fleet.control(boot_s, self.pos)
         self.w = self.wind.velocity_m_s(max(0.0, boot_s - self.boot0_s), self.pos)
         self._integrate(cmd, grounded, dt)
-        return cmd
+        self._telemetry(boot_s)
+        self._membership()
 
     def _integrate(self, cmd: np.ndarray, grounded: np.ndarray, dt: float) -> None:
         if self.fleet is None:
@@ -221,10 +223,7 @@ class WorldNode:
         j = 0
         while True:
             boot = j * dt
-            self._mavlink_step(boot, dt)
-            points, mask = sense(self.sensed_field, self.pos, self.s.sensor.range_m)
-            self._telemetry(boot, points, mask, ground_velocity(self.vel, self.w))
-            self._membership()
+            self._unscored_tick(boot, dt)
             self._commands()
             # Airborne under its agent, told to hold (done climbing) and no longer climbing.
             settled = np.abs(self.vel[:, 2]) < 0.3
@@ -237,8 +236,9 @@ class WorldNode:
                         log.warning("world: not ready after %.0f s: %s", timeout, ap.describe())
                 break
             j += 1
-            while self.now() < t0 + j * dt:
-                time.sleep(0.0005)
+            pause = t0 + j * dt - self.now()
+            if pause > 0:
+                time.sleep(pause)
         self.flying = ready & self.alive
         self.boot0_s = (j + 1) * dt
         log.info(
@@ -265,10 +265,7 @@ class WorldNode:
         settle = int(2.0 / dt)
         for _ in range(int(90.0 / dt)):
             boot += dt
-            self._mavlink_step(boot, dt)
-            points, mask = sense(self.sensed_field, self.pos, self.s.sensor.range_m)
-            self._telemetry(boot, points, mask, ground_velocity(self.vel, self.w))
-            self._membership()
+            self._unscored_tick(boot, dt)
             if all(ap.landed for ap in self.fleet.autopilots) or not self.alive.any():
                 settle -= 1  # a few seconds more, so that the agents hear they are down
                 if settle == 0:
