@@ -21,6 +21,11 @@ __all__ = ["main"]
 
 log = logging.getLogger("skyflock")
 
+# The paper's experiments by name, kept here so that parsing the command line never imports
+# the experiment code (and scipy with it) into every agent process; a test checks it against
+# deploy.paper.EXPERIMENTS.
+EXPERIMENT_NAMES = ("formation", "figure-eight", "obstacles", "recovery", "wind")
+
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -67,15 +72,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_paper(sub: argparse._SubParsersAction) -> None:
-    from deploy.paper import EXPERIMENTS
-
     p = sub.add_parser(
         "paper",
         help="reproduce the paper's experiments",
         description="Run one of the paper's experiments (or all) and print the result table "
         "beside the paper's stated results. Writes DIR/EXPERIMENT.json and plots.",
     )
-    p.add_argument("experiment", choices=[*EXPERIMENTS, "all"])
+    p.add_argument("experiment", choices=[*EXPERIMENT_NAMES, "all"])
     p.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder")
     p.add_argument("--seeds", type=int, help="seeds per configuration (default: the paper's 10)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

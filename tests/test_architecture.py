@@ -113,3 +113,32 @@ def test_checker_sees_every_kind_of_import(tmp_path: Path) -> None:
     )
     assert imported(src, own="pkg") == {"os", "pkg", "numpy", "zenoh", "deploy", "time"}
     assert imported(src, own="pkg", top_level_only=True) == {"os", "pkg", "numpy", "zenoh", "time"}
+
+
+def test_cli_names_every_paper_experiment() -> None:
+    from deploy.cli import EXPERIMENT_NAMES
+    from deploy.paper import EXPERIMENTS
+
+    assert EXPERIMENT_NAMES == tuple(EXPERIMENTS)
+
+
+def test_agent_process_imports_no_world_plotting_or_scipy() -> None:
+    """An agent process is a hundred copies of itself: what it imports, it pays for in memory."""
+    import subprocess
+
+    code = (
+        "import sys; import deploy.cli as c; c.build_parser(); "
+        "import deploy.nodes, agent.node, agent.route, agent.mavlink_vehicle; "
+        "print(' '.join(sorted({m.split('.')[0] for m in sys.modules})))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    loaded = set(out.stdout.split())
+    assert loaded.isdisjoint({"scipy", "matplotlib", "world", "tqdm"}), loaded & {
+        "scipy",
+        "matplotlib",
+        "world",
+        "tqdm",
+    }
