@@ -119,7 +119,7 @@ def test_cli_names_every_paper_experiment() -> None:
     from deploy.cli import EXPERIMENT_NAMES
     from deploy.paper import EXPERIMENTS
 
-    assert EXPERIMENT_NAMES == tuple(EXPERIMENTS)
+    assert tuple(EXPERIMENTS) == EXPERIMENT_NAMES
 
 
 def test_agent_process_imports_no_world_plotting_or_scipy() -> None:
