@@ -1,6 +1,6 @@
 """The measurements behind the choices in docs/algorithm.md: each named option against the others.
 
-Run: python bench/ablation.py [--seeds 3]
+Run: python bench/ablation.py [--seeds 3] [--only OPTION]
 Prints one markdown table per choice: for each variant, over the seeds, the share of runs that
 formed, the median frames to form, the worst recovery, the minimum separation and obstacle
 clearance, collisions, and whether the swarm arrived. Settings are the shipped scenarios'.
@@ -35,6 +35,12 @@ CHOICES: list[tuple[str, str, str, list[dict[str, Any]]]] = [
     (
         "Eq 19: obstacle repulsion",
         "obstacles",
+        "obstacle_repulsion",
+        [{"obstacle_repulsion": "sum"}, {"obstacle_repulsion": "mean"}],
+    ),
+    (
+        "Eq 19: obstacle repulsion in a slot narrower than 2 R",
+        "narrow-gap",
         "obstacle_repulsion",
         [{"obstacle_repulsion": "sum"}, {"obstacle_repulsion": "mean"}],
     ),
@@ -84,10 +90,13 @@ def _fmt(x: float | None, digits: int = 1) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
+    options = sorted({c[2] for c in CHOICES})
+    ap.add_argument("--only", choices=options, help="only the tables of this option")
     args = ap.parse_args()
+    choices = [c for c in CHOICES if args.only in (None, c[2])]
     jobs = [
         (name, change, seed)
-        for _, name, _, variants in CHOICES
+        for _, name, _, variants in choices
         for change in variants
         for seed in range(args.seeds)
     ]
@@ -95,7 +104,7 @@ def main() -> None:
         results = dict(
             zip([(n, tuple(c.items()), s) for n, c, s in jobs], pool.map(one, jobs), strict=True)
         )
-    for title, name, _, variants in CHOICES:
+    for title, name, _, variants in choices:
         print(f"\n### {title} (scenario `{name}`, {args.seeds} seeds)\n")
         print(
             "| variant | formed | median frames to form | worst recovery frames | "

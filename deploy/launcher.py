@@ -62,6 +62,17 @@ def free_udp_ports(count: int, tries: int = 50) -> int:
     raise LaunchError(f"no {count} consecutive free UDP ports on 127.0.0.1")
 
 
+# Zenoh's thread pools per process. An agent moves a few kilobytes per tick: one worker per pool
+# (6 threads instead of 8) costs it nothing and, with 100 processes on 2 cores, halved the p99
+# message age of bench/transport_floor.py (175-207 ms against 362-478 ms, two runs each). The
+# router and the world carry every agent's traffic and keep two application workers.
+AGENT_RUNTIME = (
+    "(app: (worker_threads: 1), net: (worker_threads: 1), rx: (worker_threads: 1), "
+    "tx: (worker_threads: 1), acc: (worker_threads: 1))"
+)
+HUB_RUNTIME = "(app: (worker_threads: 2))"
+
+
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", "-v", *args]  # -v: INFO in the logs
 
@@ -89,14 +100,16 @@ class Launcher:
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
 
-    def _spawn(self, name: str, argv: list[str], nice: int = 0) -> subprocess.Popen[bytes]:
+    def _spawn(
+        self, name: str, argv: list[str], nice: int = 0, runtime: str = HUB_RUNTIME
+    ) -> subprocess.Popen[bytes]:
         logs = self.out_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         with open(logs / f"{name}.log", "wb") as out:
             env = {
                 **os.environ,
                 "PYTHONUNBUFFERED": "1",
-                "ZENOH_RUNTIME": "(app: (worker_threads: 2))",
+                "ZENOH_RUNTIME": runtime,
             }
             p = subprocess.Popen(
                 argv,
@@ -160,6 +173,7 @@ class Launcher:
                 f"agent-{i}",
                 _cli("agent", "--id", str(i), str(self.scenario_path), *common, *vehicle),
                 nice=self.agent_nice,
+                runtime=AGENT_RUNTIME,
             )
 
     def kill(self, name: str) -> None:

@@ -107,6 +107,9 @@ class _MemQueue(Generic[T]):
         with self.hub.lock:
             if self in self.registry:
                 self.registry.remove(self)
+                for route in self.hub.routes.values():
+                    if self in route:
+                        route.remove(self)
 
 
 @dataclass
@@ -142,15 +145,19 @@ class MemoryHub:
         self.watches: list[_MemQueue[tuple[str, bool]]] = []
         self.alive: set[str] = set()
         self.deliveries = 0
+        # key -> the subscriptions it matches, kept up to date as subscriptions come and go
+        self.routes: dict[str, list[_MemQueue[tuple[str, bytes]]]] = {}
 
     def publish(self, key: str, payload: bytes) -> None:
         with self.lock:
-            for sub in self.subs:
-                if key_matches(sub.keyexpr, key):
-                    if len(sub.queue) >= sub.capacity:
-                        sub.queue.popleft()  # a ring: the oldest sample goes
-                    sub.queue.append((key, bytes(payload)))
-                    self.deliveries += 1
+            route = self.routes.get(key)
+            if route is None:
+                route = self.routes[key] = [s for s in self.subs if key_matches(s.keyexpr, key)]
+            for sub in route:
+                if len(sub.queue) >= sub.capacity:
+                    sub.queue.popleft()  # a ring: the oldest sample goes
+                sub.queue.append((key, bytes(payload)))
+                self.deliveries += 1
 
     def liveliness(self, key: str, alive: bool) -> None:
         with self.lock:
@@ -180,6 +187,9 @@ class MemoryBus:
         sub: _MemQueue[tuple[str, bytes]] = _MemQueue(self.hub, keyexpr, self.hub.subs, capacity)
         with self.hub.lock:
             self.hub.subs.append(sub)
+            for key, route in self.hub.routes.items():
+                if key_matches(keyexpr, key):
+                    route.append(sub)
         return sub
 
     def token(self, key: str) -> Token:

@@ -1,0 +1,130 @@
+"""Cost of one agent process's tick, without the transport: where an agent's CPU goes.
+
+Run: python bench/agent_tick.py [--agents 10 30] [--ticks 200] [--profile]
+It builds N agent nodes (the same `AgentNode` an agent process runs, each with its own B = 1
+kernel and tables) on the in-memory bus in this one process, starts them spread so that every
+agent has its peers within R, and ticks them together for `--ticks` ticks, each on its own
+vehicle state (a first-order vehicle integrating the agent's command). It prints the wall time
+per agent tick split into the node's phases (receive and decode, kernel, send); `--profile`
+adds a cProfile table of the hottest functions. Nothing here is a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import platform
+import pstats
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from agent.node import AgentNode
+from protocol.bus import MemoryHub
+from protocol.messages import VehicleState
+from protocol.scenario import AgentsConfig, RouteConfig, RunConfig
+from protocol.scenario_file import load_scenario
+from world.spawn import spawn
+
+
+def build(n: int) -> tuple[list[AgentNode], np.ndarray]:
+    s = load_scenario("formation")
+    side = max(40.0, (n * 1600.0 / 10.0) ** 0.5)
+    s = replace(
+        s,
+        agents=AgentsConfig(count=n, start_extent_m=(side, side, 10.0)),
+        route=RouteConfig(destination_m=s.agents.start_centre_m),
+        run=RunConfig(control_rate_hz=20.0, max_duration_s=1e6, stop_on_arrival=False),
+    )
+    hub = MemoryHub()
+    nodes = [AgentNode(i, s, hub.client(), swarm="bench") for i in range(n)]
+    return nodes, spawn(s.agents, np.random.default_rng(s.seed))[0]
+
+
+def fly(nodes: list[AgentNode], pos: np.ndarray, ticks: int) -> tuple[float, dict[str, float]]:
+    n = len(nodes)
+    vel = np.zeros_like(pos)
+    dt = nodes[0].dt_s
+    phases = {"receive": 0.0, "kernel": 0.0, "total": 0.0}
+    recv0 = AgentNode._receive_peers
+    tick0 = nodes[0].brains.tick.__func__  # type: ignore[attr-defined]
+
+    def timed_receive(self: AgentNode, *a: object) -> object:
+        t = time.perf_counter()
+        try:
+            return recv0(self, *a)  # type: ignore[arg-type]
+        finally:
+            phases["receive"] += time.perf_counter() - t
+
+    def timed_tick(self: object, *a: object) -> object:
+        t = time.perf_counter()
+        try:
+            return tick0(self, *a)
+        finally:
+            phases["kernel"] += time.perf_counter() - t
+
+    AgentNode._receive_peers = timed_receive  # type: ignore[method-assign,assignment]
+    type(nodes[0].brains).tick = timed_tick  # type: ignore[method-assign]
+    peers = 0
+    try:
+        for k in range(ticks):
+            cmds = np.zeros_like(pos)
+            for i, node in enumerate(nodes):
+                state = VehicleState(
+                    vehicle=i,
+                    seq=k + 1,
+                    tick=k,
+                    stamp_s=k * dt,
+                    pos_m=tuple(map(float, pos[i])),  # type: ignore[arg-type]
+                    vel_m_s=tuple(map(float, vel[i])),  # type: ignore[arg-type]
+                )
+                t = time.perf_counter()
+                cmd = node.step(state)
+                phases["total"] += time.perf_counter() - t
+                cmds[i] = cmd.vel_m_s
+            vel += (cmds - vel) * min(1.0, dt / 0.3)
+            pos += vel * dt
+        peers = int(np.mean([nd.stats.in_radius_received for nd in nodes]) / max(ticks - 1, 1))
+    finally:
+        AgentNode._receive_peers = recv0  # type: ignore[method-assign]
+        type(nodes[0].brains).tick = tick0  # type: ignore[method-assign]
+    per = {k: v / (n * ticks) for k, v in phases.items()}
+    return peers, per
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--agents", type=int, nargs="+", default=[10, 30, 60])
+    ap.add_argument("--ticks", type=int, default=200)
+    ap.add_argument("--profile", action="store_true", help="print a cProfile table as well")
+    args = ap.parse_args()
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
+        f"{platform.python_version()}, numpy {np.__version__}"
+    )
+    print(f"{'agents':>6} {'peers':>5} {'tick ms':>8} {'receive':>8} {'kernel':>8} {'rest':>8}")
+    for n in args.agents:
+        nodes, pos = build(n)
+        fly(nodes, pos.copy(), 20)  # warm up: membership, subscriptions
+        prof = cProfile.Profile() if args.profile else None
+        if prof:
+            prof.enable()
+        peers, per = fly(nodes, pos, args.ticks)
+        if prof:
+            prof.disable()
+        rest = per["total"] - per["receive"] - per["kernel"]
+        print(
+            f"{n:>6} {peers:>5} {1e3 * per['total']:>8.3f} {1e3 * per['receive']:>8.3f} "
+            f"{1e3 * per['kernel']:>8.3f} {1e3 * rest:>8.3f}",
+            flush=True,
+        )
+        if prof:
+            pstats.Stats(prof).sort_stats("tottime").print_stats(25)
+        for node in nodes:
+            node.close()
+
+
+if __name__ == "__main__":
+    main()
