@@ -146,7 +146,7 @@ class MemoryHub:
         self.alive: set[str] = set()
         self.deliveries = 0
         # key -> the subscriptions it matches, kept up to date as subscriptions come and go
-        self.routes: dict[str, list[_MemQueue[tuple[str, bytes]]]] = {}
+        self.routes: dict[str, list[_MemQueue[Any]]] = {}
 
     def publish(self, key: str, payload: bytes) -> None:
         with self.lock:
