@@ -41,7 +41,16 @@ from protocol.scenario_file import (
     with_overrides,
 )
 
-SHIPPED = {"demo", "formation", "figure-eight", "cross", "obstacles", "recovery", "wind"}
+SHIPPED = {
+    "demo",
+    "formation",
+    "figure-eight",
+    "cross",
+    "obstacles",
+    "narrow-gap",
+    "recovery",
+    "wind",
+}
 
 
 def error_of(text: str) -> str:

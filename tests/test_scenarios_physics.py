@@ -10,7 +10,7 @@ import pytest
 
 from deploy.inproc import run_inproc
 from deploy.outputs import scenario_metrics
-from protocol.scenario import Scenario
+from protocol.scenario import ObstacleRepulsion, Scenario
 from protocol.scenario_file import load_scenario, with_overrides
 
 
@@ -72,3 +72,19 @@ def test_cross_with_triangle_no_collision_positive_clearance() -> None:
     assert len(m["recovery_frames"]) >= 1
     assert m["collisions"]["total"] == 0
     assert m["min_obstacle_clearance_m"] > 0.0
+
+
+def test_narrow_gap_sum_centres_the_file_where_the_printed_mean_pushes_it_to_the_walls() -> None:
+    """An 8 m slot, obstacle boundary 6 m: each agent in it sees both walls. The per-point sum
+    centres it (clearance near the slot's half-width, 4 m); Eq 19's mean repels it from the
+    slot's middle, towards a wall (measured 1.4 m, bench/ablation.py)."""
+    s = load_scenario("narrow-gap")
+    mean = dataclasses.replace(
+        s, algorithm=dataclasses.replace(s.algorithm, obstacle_repulsion=ObstacleRepulsion.MEAN)
+    )
+    by_sum, by_mean = fly(s), fly(mean)
+    for m in (by_sum, by_mean):
+        assert m["collisions"]["total"] == 0
+        assert m["arrived"]
+    assert by_sum["min_obstacle_clearance_m"] > 2.5
+    assert by_mean["min_obstacle_clearance_m"] < by_sum["min_obstacle_clearance_m"] - 1.0
