@@ -4,8 +4,11 @@ Run: python bench/agent_tick.py [--agents 10 30] [--ticks 200] [--profile]
 It builds N agent nodes (the same `AgentNode` an agent process runs, each with its own B = 1
 kernel and tables) on the in-memory bus in this one process, starts them spread so that every
 agent has its peers within R, and ticks them together for `--ticks` ticks, each on its own
-vehicle state (a first-order vehicle integrating the agent's command). It prints the wall time
-per agent tick split into the node's phases (receive and decode, kernel, send); `--profile`
+vehicle state (a first-order vehicle integrating the agent's command), after a 20-tick warm-up
+it continues from. It prints the mean peers received per tick and the wall time per agent tick:
+in total, in the receive path (drain, decode, checks, impairment), in `Brains.tick` (table
+merge and classification, structure, kernel) and the rest (encoding and publishing, which here
+includes the in-memory hub copying each message into its subscribers' queues). `--profile`
 adds a cProfile table of the hottest functions. Nothing here is a test.
 """
 
@@ -18,6 +21,7 @@ import platform
 import pstats
 import time
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -43,55 +47,62 @@ def build(n: int) -> tuple[list[AgentNode], np.ndarray]:
     return nodes, spawn(s.agents, np.random.default_rng(s.seed))[0]
 
 
-def fly(nodes: list[AgentNode], pos: np.ndarray, ticks: int) -> tuple[float, dict[str, float]]:
-    n = len(nodes)
-    vel = np.zeros_like(pos)
-    dt = nodes[0].dt_s
-    phases = {"receive": 0.0, "kernel": 0.0, "total": 0.0}
-    recv0 = AgentNode._receive_peers
-    tick0 = nodes[0].brains.tick.__func__  # type: ignore[attr-defined]
+class Flight:
+    """The agents' vehicles: first-order, integrating each agent's command."""
 
-    def timed_receive(self: AgentNode, *a: object) -> object:
-        t = time.perf_counter()
+    def __init__(self, nodes: list[AgentNode], pos: np.ndarray) -> None:
+        self.nodes, self.pos, self.vel, self.tick = nodes, pos, np.zeros_like(pos), 0
+
+    def fly(self, ticks: int) -> tuple[float, dict[str, float]]:
+        """Continue for `ticks` ticks: (peers received per agent tick, seconds per agent tick)."""
+        nodes, pos, vel = self.nodes, self.pos, self.vel
+        n, dt = len(nodes), nodes[0].dt_s
+        phases = {"receive": 0.0, "brains": 0.0, "total": 0.0}
+        recv0 = AgentNode._receive_peers
+        brains_cls = type(nodes[0].brains)
+        tick0 = brains_cls.tick
+
+        def timed_receive(node: AgentNode, *a: Any) -> Any:
+            t = time.perf_counter()
+            try:
+                return recv0(node, *a)
+            finally:
+                phases["receive"] += time.perf_counter() - t
+
+        def timed_tick(brains: Any, *a: Any) -> Any:
+            t = time.perf_counter()
+            try:
+                return tick0(brains, *a)
+            finally:
+                phases["brains"] += time.perf_counter() - t
+
+        got0 = sum(nd.stats.in_radius_received for nd in nodes)
+        AgentNode._receive_peers = timed_receive  # type: ignore[method-assign]
+        brains_cls.tick = timed_tick  # type: ignore[method-assign]
         try:
-            return recv0(self, *a)  # type: ignore[arg-type]
+            for k in range(self.tick, self.tick + ticks):
+                cmds = np.zeros_like(pos)
+                for i, node in enumerate(nodes):
+                    state = VehicleState(
+                        vehicle=i,
+                        seq=k + 1,
+                        tick=k,
+                        stamp_s=k * dt,
+                        pos_m=tuple(map(float, pos[i])),  # type: ignore[arg-type]
+                        vel_m_s=tuple(map(float, vel[i])),  # type: ignore[arg-type]
+                    )
+                    t = time.perf_counter()
+                    cmd = node.step(state)
+                    phases["total"] += time.perf_counter() - t
+                    cmds[i] = cmd.vel_m_s
+                vel += (cmds - vel) * min(1.0, dt / 0.3)
+                pos += vel * dt
         finally:
-            phases["receive"] += time.perf_counter() - t
-
-    def timed_tick(self: object, *a: object) -> object:
-        t = time.perf_counter()
-        try:
-            return tick0(self, *a)
-        finally:
-            phases["kernel"] += time.perf_counter() - t
-
-    AgentNode._receive_peers = timed_receive  # type: ignore[method-assign,assignment]
-    type(nodes[0].brains).tick = timed_tick  # type: ignore[method-assign]
-    peers = 0
-    try:
-        for k in range(ticks):
-            cmds = np.zeros_like(pos)
-            for i, node in enumerate(nodes):
-                state = VehicleState(
-                    vehicle=i,
-                    seq=k + 1,
-                    tick=k,
-                    stamp_s=k * dt,
-                    pos_m=tuple(map(float, pos[i])),  # type: ignore[arg-type]
-                    vel_m_s=tuple(map(float, vel[i])),  # type: ignore[arg-type]
-                )
-                t = time.perf_counter()
-                cmd = node.step(state)
-                phases["total"] += time.perf_counter() - t
-                cmds[i] = cmd.vel_m_s
-            vel += (cmds - vel) * min(1.0, dt / 0.3)
-            pos += vel * dt
-        peers = int(np.mean([nd.stats.in_radius_received for nd in nodes]) / max(ticks - 1, 1))
-    finally:
-        AgentNode._receive_peers = recv0  # type: ignore[method-assign]
-        type(nodes[0].brains).tick = tick0  # type: ignore[method-assign]
-    per = {k: v / (n * ticks) for k, v in phases.items()}
-    return peers, per
+            AgentNode._receive_peers = recv0  # type: ignore[method-assign]
+            brains_cls.tick = tick0  # type: ignore[method-assign]
+        self.tick += ticks
+        peers = (sum(nd.stats.in_radius_received for nd in nodes) - got0) / (n * ticks)
+        return peers, {k: v / (n * ticks) for k, v in phases.items()}
 
 
 def main() -> None:
@@ -104,20 +115,21 @@ def main() -> None:
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
         f"{platform.python_version()}, numpy {np.__version__}"
     )
-    print(f"{'agents':>6} {'peers':>5} {'tick ms':>8} {'receive':>8} {'kernel':>8} {'rest':>8}")
+    print(f"{'agents':>6} {'peers':>5} {'tick ms':>8} {'receive':>8} {'brains':>8} {'rest':>8}")
     for n in args.agents:
         nodes, pos = build(n)
-        fly(nodes, pos.copy(), 20)  # warm up: membership, subscriptions
+        flight = Flight(nodes, pos)
+        flight.fly(20)  # warm up: membership, subscriptions, the first broadcasts
         prof = cProfile.Profile() if args.profile else None
         if prof:
             prof.enable()
-        peers, per = fly(nodes, pos, args.ticks)
+        peers, per = flight.fly(args.ticks)
         if prof:
             prof.disable()
-        rest = per["total"] - per["receive"] - per["kernel"]
+        rest = per["total"] - per["receive"] - per["brains"]
         print(
-            f"{n:>6} {peers:>5} {1e3 * per['total']:>8.3f} {1e3 * per['receive']:>8.3f} "
-            f"{1e3 * per['kernel']:>8.3f} {1e3 * rest:>8.3f}",
+            f"{n:>6} {peers:>5.1f} {1e3 * per['total']:>8.3f} {1e3 * per['receive']:>8.3f} "
+            f"{1e3 * per['brains']:>8.3f} {1e3 * rest:>8.3f}",
             flush=True,
         )
         if prof:

@@ -1,14 +1,18 @@
 """The transport's floor: what N agent-like processes cost with no algorithm at all.
 
-Run: python bench/transport_floor.py [--agents 10 30 60 100] [--peers 10] [--seconds 20]
-Each process opens a Zenoh client session to one router (the embedded router, as in `skyflock
-run`), sits still at a random point of a square sized so that about `--peers` others are within
-the broadcast radius R, subscribes to the 27 spatial cells around its own, and at 20 Hz (its own
-phase, on the monotonic clock) drains and decodes what arrived, drops what is beyond R, and
-publishes one `AgentBroadcast` (the real message, the real keys) on its cell's declared
-publisher. There is no world, no kernel and no tables: whatever this costs, an agent costs more.
-It prints ticks achieved, message age p50/p99 (sender's stamp to the tick that reads it, as in
-processes_scale.py), in-radius loss, CPU per process and the router's CPU. Nothing here is a test.
+Run: python bench/transport_floor.py [--agents 10 30 60 100] [--seconds 20]
+It starts a router (`skyflock router`, as `skyflock run` does), a stub world and N processes
+placed as bench/processes_scale.py places its agents (the same square, so about the same peers
+within the broadcast radius R). Each process does at 20 Hz (its own phase, monotonic clock) what
+an agent process does on the bus: it drains its vehicle state and the 27 spatial cells around
+its own, decodes every message (the real `AgentBroadcast` and `VehicleState`), drops what is
+beyond R, and publishes one broadcast on its cell's declared publisher and one `VelocityCommand`
+to the world. The stub world publishes every vehicle's state at 20 Hz and drains the commands.
+What is left out: the kernel and the tables, the liveliness token, mission and control
+subscriptions and the 1 Hz status. So whatever this costs, an agent costs more.
+It prints the peers received per tick, ticks achieved (over 20 Hz x the flight), message age
+p50/p99 (sender's stamp to the tick that reads it, as processes_scale.py measures it), in-radius
+loss, CPU per process (all its threads) and the router's CPU. Nothing here is a test.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import json
 import math
 import os
 import platform
+import socket
 import subprocess
 import sys
 import tempfile
@@ -29,27 +34,78 @@ import numpy as np
 from deploy.launcher import AGENT_RUNTIME, HUB_RUNTIME, free_port
 from protocol.cells import cell_of, cell_size_for, neighbour_cells
 from protocol.keys import Keys
-from protocol.messages import AgentBroadcast, decode, encode
+from protocol.messages import AgentBroadcast, VehicleState, VelocityCommand, decode, encode
 
 TICK_S = os.sysconf("SC_CLK_TCK")
 RADIUS_M = 60.0
 
 
+def side_m(n: int) -> float:
+    """The square bench/processes_scale.py spreads n agents over."""
+    return max(40.0, (n * 1600.0 / 10.0) ** 0.5)
+
+
+def position(i: int, n: int) -> tuple[float, float, float]:
+    rng = np.random.default_rng(i)
+    x, y = rng.uniform(-side_m(n) / 2, side_m(n) / 2, 2)
+    return (float(x), float(y), float(20.0 + rng.uniform(-5.0, 5.0)))
+
+
+def wait_start(start_at: float) -> None:
+    while time.time() < start_at:
+        time.sleep(0.01)
+
+
+def world(args: argparse.Namespace) -> None:
+    """Every vehicle's state at 20 Hz; the commands drained (and decoded) as the world does."""
+    from protocol.zenoh_bus import ZenohBus
+
+    bus = ZenohBus([args.connect])
+    keys = Keys(args.swarm)
+    pubs = [bus.publisher(keys.vehicle_state(i)) for i in range(args.n)]
+    cmds = bus.subscribe(keys.vehicle_cmd_all(), capacity=65536)
+    pos = [position(i, args.n) for i in range(args.n)]
+    wait_start(args.start_at)
+    dt, end, tick = 1.0 / args.rate, args.start_at + args.seconds + 1.0, 0
+    next_tick = time.monotonic()
+    got = 0
+    while time.time() < end:
+        now = time.monotonic()
+        if now < next_tick:
+            time.sleep(next_tick - now)
+        next_tick = max(next_tick + dt, time.monotonic())
+        for _, data in cmds.drain():
+            decode(data, VelocityCommand)
+            got += 1
+        tick += 1
+        for i, pub in enumerate(pubs):
+            state = VehicleState(
+                vehicle=i,
+                seq=tick,
+                tick=tick,
+                stamp_s=time.time(),
+                pos_m=pos[i],
+                vel_m_s=(0.0, 0.0, 0.0),
+            )
+            pub.put(encode(state))
+    print(json.dumps({"commands": got}), flush=True)
+    bus.close()
+
+
 def child(args: argparse.Namespace) -> None:
     from protocol.zenoh_bus import ZenohBus
 
-    rng = np.random.default_rng(args.id)
-    pos = (*map(float, rng.uniform(-args.side / 2, args.side / 2, 2)), 20.0)
+    pos = position(args.id, args.n)
     bus = ZenohBus([args.connect])
     keys = Keys(args.swarm)
     cell = cell_of(pos, cell_size_for(RADIUS_M))
     subs = [bus.subscribe(keys.peer_cell_sub(c)) for c in neighbour_cells(cell)]
     pub = bus.publisher(keys.peer(cell, args.id))
-    start = float(args.start_at)
-    while time.time() < start:
-        time.sleep(0.01)
+    state_sub = bus.subscribe(keys.vehicle_state(args.id), capacity=64)
+    cmd_pub = bus.publisher(keys.vehicle_cmd(args.id))
+    wait_start(args.start_at)
     dt = 1.0 / args.rate
-    end = start + args.seconds
+    end = args.start_at + args.seconds
     ticks, got, gaps, beyond = 0, 0, 0, 0
     last: dict[int, int] = {}
     ages: list[float] = []
@@ -61,6 +117,8 @@ def child(args: argparse.Namespace) -> None:
             time.sleep(next_tick - now)
         next_tick = max(next_tick + dt, time.monotonic())
         wall = time.time()
+        for _, data in state_sub.drain():
+            decode(data, VehicleState)
         for sub in subs:
             for _, data in sub.drain():
                 msg = decode(data, AgentBroadcast)
@@ -76,12 +134,13 @@ def child(args: argparse.Namespace) -> None:
                 got += 1
                 ages.append(wall - msg.stamp_s)
         ticks += 1
+        stamp = time.time()
         out = AgentBroadcast(
             sender=args.id,
             seq=ticks,
             tick=ticks,
-            stamp_s=time.time(),
-            pos_m=pos,  # type: ignore[arg-type]
+            stamp_s=stamp,
+            pos_m=pos,
             vel_m_s=(0.0, 0.0, 0.0),
             error_m=(0.5, -0.25, 0.0),
             centre_m=(0.0, 0.0, 20.0),
@@ -92,6 +151,18 @@ def child(args: argparse.Namespace) -> None:
             status="ok",
         )
         pub.put(encode(out))
+        cmd = VelocityCommand(
+            vehicle=args.id,
+            seq=ticks,
+            tick=ticks,
+            stamp_s=stamp,
+            vel_m_s=(0.0, 0.0, 0.0),
+            mode=1,
+            ideal_m=pos,
+            centre_m=(0.0, 0.0, 20.0),
+            heading_rad=0.0,
+        )
+        cmd_pub.put(encode(cmd))
     cpu = time.process_time() - c0
     print(
         json.dumps(
@@ -115,66 +186,75 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICK_S
 
 
-def run(n: int, peers: float, seconds: float, rate: float) -> dict[str, float]:
-    side = math.sqrt(n * math.pi * RADIUS_M**2 / max(peers, 1e-9))
+def wait_listening(router: subprocess.Popen[bytes], port: int, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if router.poll() is not None:
+            raise SystemExit(f"the router exited with code {router.returncode}")
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise SystemExit(f"the router did not listen on 127.0.0.1:{port} within {timeout_s} s")
+
+
+def stop(p: subprocess.Popen[bytes]) -> None:
+    """Stop one process we started, by its PID: SIGTERM, then SIGKILL after 10 s."""
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def run(n: int, seconds: float, rate: float) -> dict[str, float]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    # What the launcher gives the router and each agent (ZENOH_RUNTIME overrides the agents').
+    # What the launcher gives the router, the world and each agent (ZENOH_RUNTIME, if set,
+    # replaces the agents' for an experiment).
     env = {**os.environ, "ZENOH_RUNTIME": HUB_RUNTIME}
     agent_env = {**os.environ, "ZENOH_RUNTIME": os.environ.get("ZENOH_RUNTIME", AGENT_RUNTIME)}
-    procs: list[subprocess.Popen[str]] = []
-    with tempfile.TemporaryDirectory() as tmp:
-        router = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=env,
-        )
+    procs: list[subprocess.Popen[bytes]] = []
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+
+        def spawn(name: str, argv: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
+            with open(tmp / f"{name}.out", "wb") as out, open(tmp / f"{name}.err", "wb") as err:
+                p = subprocess.Popen(argv, stdout=out, stderr=err, env=env)
+            procs.append(p)
+            return p
+
         try:
-            time.sleep(1.5)
+            router = spawn(
+                "router", [sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint], env
+            )
+            wait_listening(router, port)
             start_at = time.time() + 3.0 + 0.12 * n  # every process connected by then
+            common = ["--connect", endpoint, "--swarm", f"floor{os.getpid()}", "--n", str(n),
+                      "--start-at", str(start_at), "--seconds", str(seconds),
+                      "--rate", str(rate)]  # fmt: skip
+            me = [sys.executable, str(Path(__file__).resolve())]
+            spawn("world", [*me, "--world", *common], env)
             for i in range(n):
-                procs.append(
-                    subprocess.Popen(
-                        [
-                            sys.executable,
-                            __file__,
-                            "--child",
-                            "--id",
-                            str(i),
-                            "--connect",
-                            endpoint,
-                            "--swarm",
-                            f"floor{os.getpid()}",
-                            "--side",
-                            str(side),
-                            "--start-at",
-                            str(start_at),
-                            "--seconds",
-                            str(seconds),
-                            "--rate",
-                            str(rate),
-                        ],  # fmt: skip
-                        stdout=open(Path(tmp) / f"{i}.json", "w"),  # noqa: SIM115
-                        stderr=subprocess.DEVNULL,
-                        env=agent_env,
-                    )
-                )
+                spawn(f"{i}", [*me, "--child", "--id", str(i), *common], agent_env)
             while time.time() < start_at + 1.0:
                 time.sleep(0.1)
             r0 = cpu_s(router.pid)
             time.sleep(seconds * 0.8)
             router_cpu = (cpu_s(router.pid) - r0) / (seconds * 0.8)
-            for p in procs:
+            for p in procs[1:]:
                 p.wait(timeout=seconds * 10 + 60)
-            rows = [json.loads((Path(tmp) / f"{i}.json").read_text()) for i in range(n)]
+            rows = []
+            for i, p in enumerate(procs[2:]):
+                if p.returncode != 0:
+                    err = (tmp / f"{i}.err").read_text()[-2000:]
+                    raise SystemExit(f"process {i} exited with code {p.returncode}:\n{err}")
+                rows.append(json.loads((tmp / f"{i}.out").read_text()))
         finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.kill()
-                    p.wait()
-            router.terminate()
-            router.wait(timeout=10)
+            for p in reversed(procs):
+                stop(p)
     got = sum(r["got"] for r in rows)
     gaps = sum(r["gaps"] for r in rows)
     p99 = [r["p99"] for r in rows if r["p99"] is not None]
@@ -193,18 +273,21 @@ def run(n: int, peers: float, seconds: float, rate: float) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--agents", type=int, nargs="+", default=[10, 30, 60, 100])
-    ap.add_argument("--peers", type=float, default=10.0, help="mean peers within R (sets spread)")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=20.0)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--world", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--id", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--connect", help=argparse.SUPPRESS)
     ap.add_argument("--swarm", help=argparse.SUPPRESS)
-    ap.add_argument("--side", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--start-at", type=float, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child(args)
+        return
+    if args.world:
+        world(args)
         return
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
@@ -215,7 +298,7 @@ def main() -> None:
         f"{'in-R loss':>9} {'CPU/proc':>8} {'router CPU':>10}"
     )
     for n in args.agents:
-        r = run(n, min(args.peers, n - 1), args.seconds, args.rate)
+        r = run(n, args.seconds, args.rate)
         print(
             f"{n:>5} {r['peers']:>5.1f} {r['ticks']:>6.3f} {r['p50_ms']:>10.1f} "
             f"{r['p99_ms']:>10.1f} {r['loss']:>9.4f} {r['cpu']:>8.1%} {r['router_cpu']:>10.1%}",

@@ -62,10 +62,10 @@ def free_udp_ports(count: int, tries: int = 50) -> int:
     raise LaunchError(f"no {count} consecutive free UDP ports on 127.0.0.1")
 
 
-# Zenoh's thread pools per process. An agent moves a few kilobytes per tick: one worker per pool
-# (6 threads instead of 8) costs it nothing and, with 100 processes on 2 cores, halved the p99
-# message age of bench/transport_floor.py (175-207 ms against 362-478 ms, two runs each). The
-# router and the world carry every agent's traffic and keep two application workers.
+# Zenoh's thread pools per process. An agent moves a few kilobytes per tick, so one worker per
+# pool is enough: 6 threads a process instead of 8. Measured with bench/transport_floor.py (100
+# processes, three runs each way), neither CPU nor message age changed. The router and the world
+# carry every agent's traffic and keep two application workers.
 AGENT_RUNTIME = (
     "(app: (worker_threads: 1), net: (worker_threads: 1), rx: (worker_threads: 1), "
     "tx: (worker_threads: 1), acc: (worker_threads: 1))"

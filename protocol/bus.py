@@ -87,6 +87,7 @@ def key_matches(keyexpr: str, key: str) -> bool:
 
 
 # In-memory implementation ---------------------------------------------------------------------
+ROUTES_MAX = 4096  # keys whose matching subscriptions a hub remembers
 @dataclass(eq=False)  # identity: two empty queues on one key are still two subscriptions
 class _MemQueue(Generic[T]):
     """What one subscription or liveliness watch has received; `registry` is the hub's list."""
@@ -152,6 +153,8 @@ class MemoryHub:
         with self.lock:
             route = self.routes.get(key)
             if route is None:
+                if len(self.routes) >= ROUTES_MAX:  # keys of moving or departed publishers
+                    self.routes.clear()
                 route = self.routes[key] = [s for s in self.subs if key_matches(s.keyexpr, key)]
             for sub in route:
                 if len(sub.queue) >= sub.capacity:

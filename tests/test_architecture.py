@@ -129,16 +129,13 @@ def test_agent_process_imports_no_world_plotting_or_scipy() -> None:
     code = (
         "import sys; import deploy.cli as c; c.build_parser(); "
         "import deploy.nodes, agent.node, agent.route, agent.mavlink_vehicle; "
-        "print(' '.join(sorted({m.split('.')[0] for m in sys.modules})))"
+        "print(' '.join(sorted(sys.modules)))"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
     assert out.returncode == 0, out.stderr
     loaded = set(out.stdout.split())
-    assert loaded.isdisjoint({"scipy", "matplotlib", "world", "tqdm"}), loaded & {
-        "scipy",
-        "matplotlib",
-        "world",
-        "tqdm",
-    }
+    heavy = {m for m in loaded if m.split(".")[0] in {"scipy", "matplotlib", "world", "tqdm"}}
+    heavy |= loaded & {"deploy.paper", "deploy.outputs", "deploy.inproc", "deploy.launcher"}
+    assert not heavy, sorted(heavy)

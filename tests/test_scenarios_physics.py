@@ -75,9 +75,10 @@ def test_cross_with_triangle_no_collision_positive_clearance() -> None:
 
 
 def test_narrow_gap_sum_centres_the_file_where_the_printed_mean_pushes_it_to_the_walls() -> None:
-    """An 8 m slot, obstacle boundary 6 m: each agent in it sees both walls. The per-point sum
-    centres it (clearance near the slot's half-width, 4 m); Eq 19's mean repels it from the
-    slot's middle, towards a wall (measured 1.4 m, bench/ablation.py)."""
+    """An 8 m slot, obstacle boundary 6 m: within 2 m of the middle an agent sees both walls.
+    The per-point sum centres it (clearance near the half-width, 4 m); Eq 19's mean repels it
+    from the middle until the far wall leaves its boundary, about 2 m from the nearer wall
+    (measured 1.4 m with overshoot, bench/ablation.py)."""
     s = load_scenario("narrow-gap")
     mean = dataclasses.replace(
         s, algorithm=dataclasses.replace(s.algorithm, obstacle_repulsion=ObstacleRepulsion.MEAN)

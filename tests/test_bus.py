@@ -1,0 +1,59 @@
+"""protocol.bus: the in-memory bus delivers what Zenoh would, route cache or not."""
+
+from __future__ import annotations
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol import bus as bus_module
+from protocol.bus import MemoryHub, Subscription, key_matches
+
+KEYS = ["a/b/c", "a/b/d", "a/x/c", "a/b", "z/b/c"]
+PATTERNS = ["a/b/c", "a/*/c", "a/b/*", "a/**", "**", "a/b/**", "*/b/c", "z/**"]
+
+op = st.one_of(
+    st.tuples(st.just("subscribe"), st.sampled_from(PATTERNS)),
+    st.tuples(st.just("close"), st.integers(0, 20)),
+    st.tuples(st.just("put"), st.sampled_from(KEYS)),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(op, max_size=40))
+def test_every_open_subscription_gets_exactly_the_keys_it_matches(ops: list[tuple]) -> None:
+    hub = MemoryHub()
+    client = hub.client()
+    subs: list[tuple[str, Subscription]] = []
+    open_: list[bool] = []
+    expected: list[list[str]] = []
+    for kind, arg in ops:
+        if kind == "subscribe":
+            subs.append((arg, client.subscribe(arg)))
+            open_.append(True)
+            expected.append([])
+        elif kind == "close" and subs:
+            i = arg % len(subs)
+            subs[i][1].close()  # closing twice is allowed and changes nothing
+            open_[i] = False
+        elif kind == "put":
+            client.put(arg, arg.encode())
+            for i, (pattern, _) in enumerate(subs):
+                if open_[i] and key_matches(pattern, arg):
+                    expected[i].append(arg)
+    for (_, sub), want in zip(subs, expected, strict=True):
+        assert [k for k, _ in sub.drain()] == want
+
+
+def test_the_route_table_is_bounded_and_stays_right_after_it_is_cleared(monkeypatch) -> None:
+    monkeypatch.setattr(bus_module, "ROUTES_MAX", 8)
+    hub = MemoryHub()
+    client = hub.client()
+    early = client.subscribe("p/**")
+    for i in range(20):
+        client.put(f"p/{i}", b"x")
+    assert len(hub.routes) <= 8
+    late = client.subscribe("p/3")
+    client.put("p/3", b"y")
+    client.put("p/19", b"z")
+    assert [k for k, _ in early.drain()] == [f"p/{i}" for i in range(20)] + ["p/3", "p/19"]
+    assert late.drain() == [("p/3", b"y")]
