@@ -88,6 +88,8 @@ def key_matches(keyexpr: str, key: str) -> bool:
 
 # In-memory implementation ---------------------------------------------------------------------
 ROUTES_MAX = 4096  # keys whose matching subscriptions a hub remembers
+
+
 @dataclass(eq=False)  # identity: two empty queues on one key are still two subscriptions
 class _MemQueue(Generic[T]):
     """What one subscription or liveliness watch has received; `registry` is the hub's list."""
