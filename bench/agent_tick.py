@@ -20,28 +20,20 @@ import os
 import platform
 import pstats
 import time
-from dataclasses import replace
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from processes_scale import scale_scenario
 
 from agent.node import AgentNode
 from protocol.bus import MemoryHub
 from protocol.messages import VehicleState
-from protocol.scenario import AgentsConfig, RouteConfig, RunConfig
-from protocol.scenario_file import load_scenario
 from world.spawn import spawn
 
 
 def build(n: int) -> tuple[list[AgentNode], np.ndarray]:
-    s = load_scenario("formation")
-    side = max(40.0, (n * 1600.0 / 10.0) ** 0.5)
-    s = replace(
-        s,
-        agents=AgentsConfig(count=n, start_extent_m=(side, side, 10.0)),
-        route=RouteConfig(destination_m=s.agents.start_centre_m),
-        run=RunConfig(control_rate_hz=20.0, max_duration_s=1e6, stop_on_arrival=False),
-    )
+    s = scale_scenario(n, 1e6, 20.0)
     hub = MemoryHub()
     nodes = [AgentNode(i, s, hub.client(), swarm="bench") for i in range(n)]
     return nodes, spawn(s.agents, np.random.default_rng(s.seed))[0]
@@ -62,23 +54,19 @@ class Flight:
         brains_cls = type(nodes[0].brains)
         tick0 = brains_cls.tick
 
-        def timed_receive(node: AgentNode, *a: Any) -> Any:
-            t = time.perf_counter()
-            try:
-                return recv0(node, *a)
-            finally:
-                phases["receive"] += time.perf_counter() - t
+        def timed(fn: Callable[..., Any], phase: str) -> Callable[..., Any]:
+            def run(*a: Any) -> Any:
+                t = time.perf_counter()
+                try:
+                    return fn(*a)
+                finally:
+                    phases[phase] += time.perf_counter() - t
 
-        def timed_tick(brains: Any, *a: Any) -> Any:
-            t = time.perf_counter()
-            try:
-                return tick0(brains, *a)
-            finally:
-                phases["brains"] += time.perf_counter() - t
+            return run
 
         got0 = sum(nd.stats.in_radius_received for nd in nodes)
-        AgentNode._receive_peers = timed_receive  # type: ignore[method-assign]
-        brains_cls.tick = timed_tick  # type: ignore[method-assign]
+        AgentNode._receive_peers = timed(recv0, "receive")  # type: ignore[method-assign]
+        brains_cls.tick = timed(tick0, "brains")  # type: ignore[method-assign]
         try:
             for k in range(self.tick, self.tick + ticks):
                 cmds = np.zeros_like(pos)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from deploy.launcher import Launcher
-from protocol.scenario import AgentsConfig, RouteConfig, RunConfig
+from protocol.scenario import AgentsConfig, RouteConfig, RunConfig, Scenario
 from protocol.scenario_file import load_scenario, scenario_to_dict
 
 TICK_S = os.sysconf("SC_CLK_TCK")
@@ -48,15 +48,25 @@ def memory_mb(pid: int) -> dict[str, float]:
     }
 
 
-def fly(n: int, seconds: float, rate_hz: float, out: Path, nice: int = 0) -> dict[str, float]:
+def side_m(n: int) -> float:
+    """The side of the square n agents start in: 160 m^2 each, at least 40 m."""
+    return max(40.0, (n * 1600.0 / 10.0) ** 0.5)
+
+
+def scale_scenario(n: int, seconds: float, rate_hz: float) -> Scenario:
+    """`formation` with n agents spread over side_m(n), the structure holding still."""
     s = load_scenario("formation")
-    side = max(40.0, (n * 1600.0 / 10.0) ** 0.5)
-    s = replace(
+    side = side_m(n)
+    return replace(
         s,
         agents=AgentsConfig(count=n, start_extent_m=(side, side, 10.0)),
         route=RouteConfig(destination_m=s.agents.start_centre_m),
         run=RunConfig(control_rate_hz=rate_hz, max_duration_s=seconds, stop_on_arrival=False),
     )
+
+
+def fly(n: int, seconds: float, rate_hz: float, out: Path, nice: int = 0) -> dict[str, float]:
+    s = scale_scenario(n, seconds, rate_hz)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "scenario.json"
     path.write_text(json.dumps(scenario_to_dict(s)))

@@ -22,27 +22,22 @@ import json
 import math
 import os
 import platform
-import socket
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from processes_scale import cpu_s, side_m
 
-from deploy.launcher import AGENT_RUNTIME, HUB_RUNTIME, free_port
+from deploy.launcher import AGENT_RUNTIME, HUB_RUNTIME, free_port, wait_listening
 from protocol.cells import cell_of, cell_size_for, neighbour_cells
 from protocol.keys import Keys
 from protocol.messages import AgentBroadcast, VehicleState, VelocityCommand, decode, encode
 
-TICK_S = os.sysconf("SC_CLK_TCK")
 RADIUS_M = 60.0
-
-
-def side_m(n: int) -> float:
-    """The square bench/processes_scale.py spreads n agents over."""
-    return max(40.0, (n * 1600.0 / 10.0) ** 0.5)
 
 
 def position(i: int, n: int) -> tuple[float, float, float]:
@@ -51,9 +46,19 @@ def position(i: int, n: int) -> tuple[float, float, float]:
     return (float(x), float(y), float(20.0 + rng.uniform(-5.0, 5.0)))
 
 
-def wait_start(start_at: float) -> None:
+def ticks(start_at: float, end_at: float, rate: float) -> Iterator[int]:
+    """Wait for wall time `start_at`, then yield tick numbers at `rate` (on the monotonic clock,
+    late ticks skipped, not bunched) until wall time `end_at`."""
     while time.time() < start_at:
         time.sleep(0.01)
+    dt, next_tick, k = 1.0 / rate, time.monotonic(), 0
+    while time.time() < end_at:
+        now = time.monotonic()
+        if now < next_tick:
+            time.sleep(next_tick - now)
+        next_tick = max(next_tick + dt, time.monotonic())
+        k += 1
+        yield k
 
 
 def world(args: argparse.Namespace) -> None:
@@ -65,19 +70,11 @@ def world(args: argparse.Namespace) -> None:
     pubs = [bus.publisher(keys.vehicle_state(i)) for i in range(args.n)]
     cmds = bus.subscribe(keys.vehicle_cmd_all(), capacity=65536)
     pos = [position(i, args.n) for i in range(args.n)]
-    wait_start(args.start_at)
-    dt, end, tick = 1.0 / args.rate, args.start_at + args.seconds + 1.0, 0
-    next_tick = time.monotonic()
     got = 0
-    while time.time() < end:
-        now = time.monotonic()
-        if now < next_tick:
-            time.sleep(next_tick - now)
-        next_tick = max(next_tick + dt, time.monotonic())
+    for tick in ticks(args.start_at, args.start_at + args.seconds + 1.0, args.rate):
         for _, data in cmds.drain():
             decode(data, VelocityCommand)
             got += 1
-        tick += 1
         for i, pub in enumerate(pubs):
             state = VehicleState(
                 vehicle=i,
@@ -103,19 +100,11 @@ def child(args: argparse.Namespace) -> None:
     pub = bus.publisher(keys.peer(cell, args.id))
     state_sub = bus.subscribe(keys.vehicle_state(args.id), capacity=64)
     cmd_pub = bus.publisher(keys.vehicle_cmd(args.id))
-    wait_start(args.start_at)
-    dt = 1.0 / args.rate
-    end = args.start_at + args.seconds
-    ticks, got, gaps, beyond = 0, 0, 0, 0
+    done, got, gaps, beyond = 0, 0, 0, 0
     last: dict[int, int] = {}
     ages: list[float] = []
     c0 = time.process_time()
-    next_tick = time.monotonic()
-    while time.time() < end:
-        now = time.monotonic()
-        if now < next_tick:
-            time.sleep(next_tick - now)
-        next_tick = max(next_tick + dt, time.monotonic())
+    for done in ticks(args.start_at, args.start_at + args.seconds, args.rate):
         wall = time.time()
         for _, data in state_sub.drain():
             decode(data, VehicleState)
@@ -133,12 +122,11 @@ def child(args: argparse.Namespace) -> None:
                 last[msg.sender] = max(msg.seq, prev or 0)
                 got += 1
                 ages.append(wall - msg.stamp_s)
-        ticks += 1
         stamp = time.time()
         out = AgentBroadcast(
             sender=args.id,
-            seq=ticks,
-            tick=ticks,
+            seq=done,
+            tick=done,
             stamp_s=stamp,
             pos_m=pos,
             vel_m_s=(0.0, 0.0, 0.0),
@@ -153,8 +141,8 @@ def child(args: argparse.Namespace) -> None:
         pub.put(encode(out))
         cmd = VelocityCommand(
             vehicle=args.id,
-            seq=ticks,
-            tick=ticks,
+            seq=done,
+            tick=done,
             stamp_s=stamp,
             vel_m_s=(0.0, 0.0, 0.0),
             mode=1,
@@ -167,7 +155,7 @@ def child(args: argparse.Namespace) -> None:
     print(
         json.dumps(
             {
-                "ticks": ticks,
+                "ticks": done,
                 "got": got,
                 "gaps": gaps,
                 "beyond": beyond,
@@ -179,23 +167,6 @@ def child(args: argparse.Namespace) -> None:
         flush=True,
     )
     bus.close()
-
-
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK_S
-
-
-def wait_listening(router: subprocess.Popen[bytes], port: int, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if router.poll() is not None:
-            raise SystemExit(f"the router exited with code {router.returncode}")
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise SystemExit(f"the router did not listen on 127.0.0.1:{port} within {timeout_s} s")
 
 
 def stop(p: subprocess.Popen[bytes]) -> None:

@@ -73,6 +73,22 @@ AGENT_RUNTIME = (
 HUB_RUNTIME = "(app: (worker_threads: 2))"
 
 
+def wait_listening(
+    router: subprocess.Popen[bytes], port: int, timeout_s: float = 20.0, log: Path | None = None
+) -> None:
+    """Return once the router process `router` accepts TCP connections on 127.0.0.1:`port`."""
+    see = f"; see {log}" if log else ""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if router.poll() is not None:
+            raise LaunchError(f"the router exited with code {router.returncode}{see}")
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise LaunchError(f"the router did not listen on 127.0.0.1:{port} within {timeout_s} s{see}")
+
+
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", "-v", *args]  # -v: INFO in the logs
 
@@ -132,15 +148,7 @@ class Launcher:
             raise
 
     def _wait_router(self, timeout_s: float = 20.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.procs["router"].poll() is not None:
-                raise LaunchError(f"the router exited; see {self.out_dir}/logs/router.log")
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                if s.connect_ex(("127.0.0.1", self.port)) == 0:
-                    return
-            time.sleep(0.05)
-        raise LaunchError(f"the router did not listen on {self.endpoint} within {timeout_s} s")
+        wait_listening(self.procs["router"], self.port, timeout_s, self.out_dir / "logs/router.log")
 
     def _start(self) -> None:
         if not self.port:

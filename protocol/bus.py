@@ -107,12 +107,7 @@ class _MemQueue(Generic[T]):
         return out
 
     def close(self) -> None:
-        with self.hub.lock:
-            if self in self.registry:
-                self.registry.remove(self)
-                for route in self.hub.routes.values():
-                    if self in route:
-                        route.remove(self)
+        self.hub.detach(self)
 
 
 @dataclass
@@ -164,6 +159,23 @@ class MemoryHub:
                 sub.queue.append((key, bytes(payload)))
                 self.deliveries += 1
 
+    def attach(self, sub: _MemQueue[tuple[str, bytes]]) -> None:
+        """A new subscription: listed, and added to the routes of the keys it matches."""
+        with self.lock:
+            self.subs.append(sub)
+            for key, route in self.routes.items():
+                if key_matches(sub.keyexpr, key):
+                    route.append(sub)
+
+    def detach(self, q: _MemQueue[Any]) -> None:
+        """A subscription or watch closes (again: nothing happens)."""
+        with self.lock:
+            if q in q.registry:
+                q.registry.remove(q)
+                for route in self.routes.values():
+                    if q in route:
+                        route.remove(q)
+
     def liveliness(self, key: str, alive: bool) -> None:
         with self.lock:
             (self.alive.add if alive else self.alive.discard)(key)
@@ -190,11 +202,7 @@ class MemoryBus:
 
     def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription:
         sub: _MemQueue[tuple[str, bytes]] = _MemQueue(self.hub, keyexpr, self.hub.subs, capacity)
-        with self.hub.lock:
-            self.hub.subs.append(sub)
-            for key, route in self.hub.routes.items():
-                if key_matches(keyexpr, key):
-                    route.append(sub)
+        self.hub.attach(sub)
         return sub
 
     def token(self, key: str) -> Token:
