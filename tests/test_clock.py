@@ -1,0 +1,46 @@
+"""The clock seam: one contract for the system clock and the fake one."""
+
+from __future__ import annotations
+
+import pytest
+
+from protocol.clock import Clock, FakeClock, Pacing, SystemClock, system_clock
+
+
+@pytest.mark.parametrize("make", [lambda: SystemClock("realtime"), lambda: FakeClock("realtime")])
+def test_contract(make) -> None:  # type: ignore[no-untyped-def]
+    clock = make()
+    assert isinstance(clock, Clock)
+    assert clock.pacing is Pacing.REALTIME
+    t0, w0 = clock.monotonic(), clock.wall()
+    clock.sleep(0.001)
+    assert clock.monotonic() > t0
+    assert clock.wall() > w0
+    clock.sleep(-1.0)  # nothing, and no error
+    assert clock.monotonic() >= t0
+
+
+def test_pacing_from_name() -> None:
+    assert system_clock("lockstep").pacing is Pacing.LOCKSTEP
+    with pytest.raises(ValueError):
+        SystemClock("sometimes")
+
+
+def test_fake_clock_moves_only_when_told() -> None:
+    clock = FakeClock(start_s=10.0, wall_offset_s=100.0)
+    assert clock.monotonic() == 10.0 and clock.wall() == 110.0
+    clock.advance(2.5)
+    assert clock.monotonic() == 12.5 and clock.wall() == 112.5
+    seen: list[float] = []
+    clock.on_sleep(seen.append)
+    clock.sleep(0.5)
+    assert seen == [13.0] and clock.sleeps == 1
+
+
+def test_fake_clock_never_freezes() -> None:
+    clock = FakeClock(min_step_s=0.01)
+    t0 = clock.monotonic()
+    clock.sleep(0.0)
+    assert clock.monotonic() == pytest.approx(t0 + 0.01)
+    with pytest.raises(ValueError, match="seconds"):
+        clock.advance(-1.0)
