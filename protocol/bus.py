@@ -6,7 +6,8 @@ Subscriptions queue samples until the owner drains them once per tick: no user c
 transport callback (measured: callbacks that do work collapse past about 60 processes).
 
 Key expressions follow Zenoh's: chunks separated by '/', `*` matches one chunk, `**` any number.
-This module imports the standard library only.
+`MemoryBus.open_handles()` lists what a client opened and has not closed yet, so a test can check
+that a node closes everything it opened. This module imports the standard library only.
 """
 
 from __future__ import annotations
@@ -99,6 +100,7 @@ class _MemQueue(Generic[T]):
     registry: list[Any]
     capacity: int = 1 << 30
     queue: deque[T] = field(default_factory=deque)
+    owner: MemoryBus | None = None  # the client that opened it
 
     def drain(self) -> list[T]:
         with self.hub.lock:
@@ -108,21 +110,25 @@ class _MemQueue(Generic[T]):
 
     def close(self) -> None:
         self.hub.detach(self)
+        if self.owner is not None:
+            self.owner._opened.pop(id(self), None)
 
 
-@dataclass
+@dataclass(eq=False)
 class _MemToken:
     hub: MemoryHub
     key: str
+    owner: MemoryBus
     closed: bool = False
 
     def close(self) -> None:
         if not self.closed:
             self.closed = True
+            self.owner._opened.pop(id(self), None)
             self.hub.liveliness(self.key, False)
 
 
-@dataclass
+@dataclass(eq=False)
 class _MemPublisher:
     bus: MemoryBus
     key: str
@@ -131,7 +137,7 @@ class _MemPublisher:
         self.bus.put(self.key, payload)
 
     def close(self) -> None:
-        pass
+        self.bus._opened.pop(id(self), None)
 
 
 class MemoryHub:
@@ -193,30 +199,45 @@ class MemoryBus:
     def __init__(self, hub: MemoryHub) -> None:
         self.hub = hub
         self._tokens: list[_MemToken] = []
+        # id -> (handle, kind, key) of every handle this client opened and has not closed yet
+        # (holding the handle keeps its id from being reused while it is listed)
+        self._opened: dict[int, tuple[object, str, str]] = {}
 
     def publisher(self, key: str) -> Publisher:
-        return _MemPublisher(self, key)
+        pub = _MemPublisher(self, key)
+        self._opened[id(pub)] = (pub, "publisher", key)
+        return pub
 
     def put(self, key: str, payload: bytes) -> None:
         self.hub.publish(key, payload)
 
     def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription:
-        sub: _MemQueue[tuple[str, bytes]] = _MemQueue(self.hub, keyexpr, self.hub.subs, capacity)
+        sub: _MemQueue[tuple[str, bytes]] = _MemQueue(
+            self.hub, keyexpr, self.hub.subs, capacity, owner=self
+        )
         self.hub.attach(sub)
+        self._opened[id(sub)] = (sub, "subscription", keyexpr)
         return sub
 
     def token(self, key: str) -> Token:
-        tok = _MemToken(self.hub, key)
+        tok = _MemToken(self.hub, key, self)
         self._tokens.append(tok)
+        self._opened[id(tok)] = (tok, "token", key)
         self.hub.liveliness(key, True)
         return tok
 
     def watch(self, keyexpr: str) -> LivelinessWatch:
-        w: _MemQueue[tuple[str, bool]] = _MemQueue(self.hub, keyexpr, self.hub.watches)
+        w: _MemQueue[tuple[str, bool]] = _MemQueue(self.hub, keyexpr, self.hub.watches, owner=self)
         with self.hub.lock:
             self.hub.watches.append(w)
             w.queue.extend((k, True) for k in sorted(self.hub.alive) if key_matches(keyexpr, k))
+        self._opened[id(w)] = (w, "watch", keyexpr)
         return w
+
+    def open_handles(self) -> list[tuple[str, str]]:
+        """(kind, key or key expression) of every publisher, subscription, token and watch this
+        client opened and has not closed yet, sorted."""
+        return sorted((kind, key) for _, kind, key in self._opened.values())
 
     def close(self) -> None:
         for tok in self._tokens:

@@ -57,3 +57,22 @@ def test_the_route_table_is_bounded_and_stays_right_after_it_is_cleared(monkeypa
     client.put("p/19", b"z")
     assert [k for k, _ in early.drain()] == [f"p/{i}" for i in range(20)] + ["p/3", "p/19"]
     assert late.drain() == [("p/3", b"y")]
+
+
+def test_open_handles_lists_what_a_client_has_not_closed() -> None:
+    hub = MemoryHub()
+    bus, other = hub.client(), hub.client()
+    pub, sub = bus.publisher("a/b"), bus.subscribe("a/*")
+    tok, watch = bus.token("alive/1"), bus.watch("alive/*")
+    other.subscribe("a/**")
+    assert bus.open_handles() == [
+        ("publisher", "a/b"),
+        ("subscription", "a/*"),
+        ("token", "alive/1"),
+        ("watch", "alive/*"),
+    ]
+    for handle in (pub, sub, tok, watch):
+        handle.close()
+        handle.close()  # closing twice is harmless
+    assert bus.open_handles() == []
+    assert other.open_handles() == [("subscription", "a/**")]
