@@ -1,10 +1,12 @@
 """One control tick of B agents: tables in, velocity commands and broadcasts out.
 
 `Brains` owns, per agent row, the six tables, the agent's own estimate of the virtual structure
-(centre, velocity, heading, route progress) and its velocity state. Each `tick` takes what the
-agents measured (own vehicle state, own obstacle sensor) and what they received since the last
-tick, and returns what they command and broadcast. An agent process has B = 1; the in-process
-runner has B = N. Nothing here knows about transports, processes or files.
+(centre, velocity, heading, route progress), its velocity state and its mission (formation,
+route). Each `tick` takes one `TickInput` (what the agents measured: own vehicle state, own
+obstacle sensor; and what they received since the last tick) and returns what they command and
+broadcast. An operator's mission changes go through `apply_mission`; nothing outside assigns
+these internals. An agent process has B = 1; the in-process runner has B = N. Nothing here
+knows about transports, processes, clocks or files.
 
 Virtual structure (section 3, readings in docs/algorithm.md):
 - Eq 3: the centre starts at the mean of the positions the agent knows (its own and its
@@ -37,10 +39,12 @@ from protocol.scenario import (
     InitialFormation,
     Orientation,
     RouteConfig,
+    RouteKind,
+    Shape,
 )
 from protocol.types import Mode
 
-__all__ = ["Brains", "Structure", "TickOutput"]
+__all__ = ["Brains", "Structure", "TickInput", "TickOutput"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,49 @@ class Structure:
             anchor_m=np.zeros((rows, 3)),
             start_s=np.zeros(rows),
             route_s_m=np.zeros(rows),
+        )
+
+
+@dataclass(frozen=True)
+class TickInput:
+    """What B agents measured and what they received since their last tick.
+
+    B agent rows, O obstacle slots, M delivered messages, K distinct broadcasts. Message m goes to
+    row `inbox_rows[m]` and is `inbox[m]`, or `inbox[inbox_index[m]]` when an index is given (one
+    broadcast delivered to many rows); `inbox_points_m` and `inbox_mask` have one row per message.
+    Positions and velocities in the world frame (x east, y north, z up)."""
+
+    now_s: float  # the agents' time: simulated (lockstep) or wall-clock seconds (realtime)
+    pos_m: np.ndarray  # (B, 3) own position
+    vel_m_s: np.ndarray  # (B, 3) own ground velocity
+    sensed_points_m: np.ndarray  # (B, O, 3) own obstacle readings, by part
+    sensed_mask: np.ndarray  # (B, O) which readings are valid
+    inbox_rows: np.ndarray  # (M,) int64 receiving row of each message
+    inbox: PeerState  # (M,) or (K,) with `inbox_index`
+    inbox_points_m: np.ndarray  # (M, O, 3) the obstacle readings each message carries
+    inbox_mask: np.ndarray  # (M, O)
+    inbox_index: np.ndarray | None = None  # (M,) int64 into `inbox`, or None: message m is row m
+
+    @classmethod
+    def alone(
+        cls,
+        now_s: float,
+        pos_m: np.ndarray,
+        vel_m_s: np.ndarray,
+        sensed_points_m: np.ndarray,
+        sensed_mask: np.ndarray,
+    ) -> TickInput:
+        """A tick with nothing received."""
+        return cls(
+            now_s,
+            pos_m,
+            vel_m_s,
+            sensed_points_m,
+            sensed_mask,
+            np.zeros(0, dtype=np.int64),
+            PeerState.none(),
+            sensed_points_m[:0],
+            sensed_mask[:0],
         )
 
 
@@ -153,35 +200,56 @@ class Brains:
     def drop_peers(self, departed: np.ndarray) -> None:
         self.peers = self.peers.drop_senders(departed)
 
-    # One tick -----------------------------------------------------------------------------
-    def tick(
+    # Mission --------------------------------------------------------------------------------
+    def apply_mission(
         self,
-        now_s: float,
-        pos_m: np.ndarray,
-        vel_m_s: np.ndarray,
-        sensed_points_m: np.ndarray,
-        sensed_mask: np.ndarray,
-        inbox_rows: np.ndarray,
-        inbox: PeerState,
-        inbox_points_m: np.ndarray,
-        inbox_mask: np.ndarray,
-        inbox_index: np.ndarray | None = None,
-    ) -> TickOutput:
-        """Drain the inbox into the tables, update the structure, run Algorithm 1.
+        *,
+        shape: Shape | None = None,
+        spacing_m: float | None = None,
+        destination_m: tuple[float, float, float] | None = None,
+    ) -> None:
+        """An operator's live change; None leaves that part as it is. A new shape or spacing
+        re-slots the members; a destination replaces the route with a point route to it, which
+        every row follows from its start."""
+        form = self.formation
+        if shape is not None:
+            form = replace(form, shape=Shape(shape))
+        if spacing_m is not None:
+            form = replace(form, spacing_m=float(spacing_m))
+        self.formation = form
+        if destination_m is not None:
+            x, y, z = map(float, destination_m)
+            cfg = RouteConfig(kind=RouteKind.POINT, destination_m=(x, y, z))
+            self.route = Route.from_config(cfg, self.route.lookahead_m)
+            self.structure = replace(self.structure, route_s_m=np.zeros(self.ids.shape[0]))
+        self.set_members(self.members)
 
-        Message m goes to row `inbox_rows[m]` and is `inbox[m]`, or `inbox[inbox_index[m]]`
-        when an index is given (one broadcast delivered to many rows); `inbox_points_m` and
-        `inbox_mask` have one row per message.
-        """
+    def hover(self, rows: np.ndarray) -> None:
+        """Zero the velocity state of `rows` (after a command that could not be flown)."""
+        vel = self.vel_state_m_s.copy()
+        vel[rows] = 0.0
+        self.vel_state_m_s = vel
+
+    def route_done(self) -> np.ndarray:
+        """(B,) whether each row's structure is formed and at the end of its route."""
+        st = self.structure
+        return st.formed & (st.route_s_m >= self.route.length_m - 1e-6)
+
+    # One tick -----------------------------------------------------------------------------
+    def tick(self, inp: TickInput) -> TickOutput:
+        """Drain the inbox into the tables, update the structure, run Algorithm 1."""
         cfg = self.cfg
+        now_s, pos_m, vel_m_s = inp.now_s, inp.pos_m, inp.vel_m_s
+        sensed_points_m, sensed_mask = inp.sensed_points_m, inp.sensed_mask
+        inbox_rows = inp.inbox_rows
         if self.first_tick_s is None:
             self.first_tick_s = now_s
         stale = self.comms.stale_after_s
-        self.peers = self.peers.merge(inbox_rows, inbox, now_s, stale, inbox_index)
+        self.peers = self.peers.merge(inbox_rows, inp.inbox, now_s, stale, inp.inbox_index)
         own_rows = np.arange(self.ids.shape[0])
         obs = self.obstacles.update(pos_m, own_rows, sensed_points_m, sensed_mask, now_s, stale)
         if len(inbox_rows):
-            obs = obs.update(pos_m, inbox_rows, inbox_points_m, inbox_mask, now_s, stale)
+            obs = obs.update(pos_m, inbox_rows, inp.inbox_points_m, inp.inbox_mask, now_s, stale)
         self.obstacles = obs
 
         offsets = slot_offsets(
@@ -218,7 +286,7 @@ class Brains:
         idx, near = compact(private.neighbours)
         take = np.arange(idx.shape[0])[:, None], idx
         e = self.peers.entries
-        inp = ControlInput(
+        kernel_in = ControlInput(
             pos_m=pos_m,
             vel_m_s=self.vel_state_m_s,
             error_m=error,
@@ -235,7 +303,7 @@ class Brains:
             ids=self.ids,
             peer_ids=e.sender[take],
         )
-        cmd, mode = control(inp, cfg)
+        cmd, mode = control(kernel_in, cfg)
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
         idle = ~st.initialised & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)

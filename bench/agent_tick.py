@@ -27,6 +27,7 @@ import numpy as np
 from processes_scale import scale_scenario
 
 from agent.node import AgentNode
+from agent.peers import PeerLink
 from protocol.bus import MemoryHub
 from protocol.messages import VehicleState
 from world.spawn import spawn
@@ -50,7 +51,7 @@ class Flight:
         nodes, pos, vel = self.nodes, self.pos, self.vel
         n, dt = len(nodes), nodes[0].dt_s
         phases = {"receive": 0.0, "brains": 0.0, "total": 0.0}
-        recv0 = AgentNode._receive_peers
+        recv0 = PeerLink.receive
         brains_cls = type(nodes[0].brains)
         tick0 = brains_cls.tick
 
@@ -65,7 +66,7 @@ class Flight:
             return run
 
         got0 = sum(nd.stats.in_radius_received for nd in nodes)
-        AgentNode._receive_peers = timed(recv0, "receive")  # type: ignore[method-assign]
+        PeerLink.receive = timed(recv0, "receive")  # type: ignore[method-assign]
         brains_cls.tick = timed(tick0, "brains")  # type: ignore[method-assign]
         try:
             for k in range(self.tick, self.tick + ticks):
@@ -86,7 +87,7 @@ class Flight:
                 vel += (cmds - vel) * min(1.0, dt / 0.3)
                 pos += vel * dt
         finally:
-            AgentNode._receive_peers = recv0  # type: ignore[method-assign]
+            PeerLink.receive = recv0  # type: ignore[method-assign]
             brains_cls.tick = tick0  # type: ignore[method-assign]
         self.tick += ticks
         peers = (sum(nd.stats.in_radius_received for nd in nodes) - got0) / (n * ticks)

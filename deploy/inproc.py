@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from agent.brain import Brains, TickOutput
+from agent.brain import Brains, TickInput, TickOutput
 from agent.tables import PeerState
 from protocol.scenario import Scenario
 from world.kinematics import VehicleLimits, ground_velocity, step_vehicles
@@ -103,7 +103,7 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRu
             in_pts, in_mask = outbox.obstacle_points_m[cols], outbox.obstacle_mask[cols]
         ground = ground_velocity(vel, w)
         out = brains.tick(
-            now, pos, ground, points, mask, rows, inbox, in_pts, in_mask, inbox_index=cols
+            TickInput(now, pos, ground, points, mask, rows, inbox, in_pts, in_mask, cols)
         )
         rec.append(
             positions_m=pos,

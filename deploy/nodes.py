@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.clock import system_clock
 from protocol.errors import ConfigError
 from protocol.keys import Keys
 from protocol.messages import Mission, RunControl, encode
@@ -156,7 +157,7 @@ def run_agent(
             scenario,
             bus,
             swarm=swarm,
-            clock=clock,
+            clock=system_clock(clock),
             obstacle_capacity=max(1, scenario.obstacle_parts),
             vehicle=mav,
         )

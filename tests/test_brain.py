@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agent.brain import Brains, TickOutput
+from agent.brain import Brains, TickInput, TickOutput
 from agent.tables import PeerState
 from deploy.inproc import radius_pairs
 from protocol.scenario import (
@@ -83,15 +83,17 @@ def tick(b: Brains, now_s: float, pos_m: np.ndarray, inbox: PeerState | None = N
     inbox = no_messages() if inbox is None else inbox
     m = len(inbox)
     return b.tick(
-        now_s,
-        pos_m,
-        np.zeros((n, 3)),
-        np.zeros((n, 1, 3)),
-        np.zeros((n, 1), bool),
-        np.zeros(m, np.int64),
-        inbox,
-        np.zeros((m, 1, 3)),
-        np.zeros((m, 1), bool),
+        TickInput(
+            now_s,
+            pos_m,
+            np.zeros((n, 3)),
+            np.zeros((n, 1, 3)),
+            np.zeros((n, 1), bool),
+            np.zeros(m, np.int64),
+            inbox,
+            np.zeros((m, 1, 3)),
+            np.zeros((m, 1), bool),
+        )
     )
 
 
@@ -151,7 +153,7 @@ def test_n_rows_equal_n_single_row_brains(radius_m: float, t0_s: float) -> None:
             rows, cols = radius_pairs(outbox.broadcast.pos_m, pos, radius_m)
             inbox = outbox.broadcast.take(cols)
             in_pts, in_mask = outbox.obstacle_points_m[cols], outbox.obstacle_mask[cols]
-        out = swarm.tick(now, pos, vel, points, mask, rows, inbox, in_pts, in_mask)
+        out = swarm.tick(TickInput(now, pos, vel, points, mask, rows, inbox, in_pts, in_mask))
         for i, b in enumerate(singles):
             r_i, inbox_i, pts_i, mask_i = (
                 (np.zeros(0, np.int64), no_messages(), points[:0], mask[:0])
@@ -159,7 +161,9 @@ def test_n_rows_equal_n_single_row_brains(radius_m: float, t0_s: float) -> None:
                 else _inbox_for(outbox, rows, cols, i)
             )
             sl = slice(i, i + 1)
-            one = b.tick(now, pos[sl], vel[sl], points[sl], mask[sl], r_i, inbox_i, pts_i, mask_i)
+            one = b.tick(
+                TickInput(now, pos[sl], vel[sl], points[sl], mask[sl], r_i, inbox_i, pts_i, mask_i)
+            )
             np.testing.assert_allclose(one.command_m_s, out.command_m_s[sl], rtol=0, atol=1e-9)
             np.testing.assert_array_equal(one.mode, out.mode[sl])
             np.testing.assert_allclose(one.ideal_m, out.ideal_m[sl], rtol=0, atol=1e-9)
@@ -267,17 +271,68 @@ def test_ideal_positions_are_slot_offsets_around_eq_3_centre() -> None:
     inbox = peer_messages(senders, [tuple(pos[j]) for j in senders])
     m = len(inbox)
     out = b.tick(
-        0.0,
-        pos,
-        np.zeros((3, 3)),
-        np.zeros((3, 1, 3)),
-        np.zeros((3, 1), bool),
-        np.array([0, 0, 1, 1, 2, 2]),
-        inbox,
-        np.zeros((m, 1, 3)),
-        np.zeros((m, 1), bool),
+        TickInput(
+            0.0,
+            pos,
+            np.zeros((3, 3)),
+            np.zeros((3, 1, 3)),
+            np.zeros((3, 1), bool),
+            np.array([0, 0, 1, 1, 2, 2]),
+            inbox,
+            np.zeros((m, 1, 3)),
+            np.zeros((m, 1), bool),
+        )
     )
     assert b.structure.initialised.all()
     expected = [[0.0, -6.0, 20.0], [0.0, 0.0, 20.0], [0.0, 6.0, 20.0]]
     np.testing.assert_allclose(out.ideal_m, expected, atol=1e-12)
     np.testing.assert_allclose(out.broadcast.error_m, np.array(expected) - pos, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- mission changes
+
+
+def test_apply_mission_changes_shape_and_spacing_and_re_slots() -> None:
+    still = AlgorithmConfig(w_destination=0.0, w_restore=0.0)
+    b = brains([0, 1, 2], still, shape=Shape.CIRCLE, spacing_m=5.0)
+    route_before = b.route
+    b.apply_mission(shape=Shape.LINE, spacing_m=8.0)
+    assert (b.formation.shape, b.formation.spacing_m) == (Shape.LINE, 8.0)
+    assert b.route is route_before  # no destination: the route stays
+    pos = np.array([[1.0, 5.0, 20.0], [-3.0, 1.0, 19.0], [2.0, -6.0, 21.0]])  # mean (0, 0, 20)
+    senders = [1, 2, 0, 2, 0, 1]
+    inbox = peer_messages(senders, [tuple(pos[j]) for j in senders])
+    m = len(inbox)
+    out = b.tick(
+        TickInput(
+            0.0,
+            pos,
+            np.zeros((3, 3)),
+            np.zeros((3, 1, 3)),
+            np.zeros((3, 1), bool),
+            np.array([0, 0, 1, 1, 2, 2]),
+            inbox,
+            np.zeros((m, 1, 3)),
+            np.zeros((m, 1), bool),
+        )
+    )
+    expected = [[0.0, -8.0, 20.0], [0.0, 0.0, 20.0], [0.0, 8.0, 20.0]]
+    np.testing.assert_allclose(out.ideal_m, expected, atol=1e-12)
+
+
+def test_apply_mission_with_a_destination_restarts_a_point_route_for_every_row() -> None:
+    b = brains([0, 1])
+    b.structure = dataclasses.replace(b.structure, route_s_m=np.array([12.0, 30.0]))
+    shape = b.formation.shape
+    b.apply_mission(destination_m=(0.0, -40.0, 25.0))
+    assert b.route.end_m == pytest.approx((0.0, -40.0, 25.0))
+    np.testing.assert_array_equal(b.structure.route_s_m, [0.0, 0.0])
+    assert b.formation.shape == shape
+    assert not b.route_done().any()
+
+
+def test_hover_zeroes_only_the_rows_it_is_given() -> None:
+    b = brains([0, 1])
+    b.vel_state_m_s = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    b.hover(np.array([1]))
+    np.testing.assert_array_equal(b.vel_state_m_s, [[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]])

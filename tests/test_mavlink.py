@@ -507,6 +507,7 @@ def test_home_from_global_position_when_home_position_is_refused() -> None:
 def test_a_degraded_agent_tells_its_peers_and_commands_nothing() -> None:
     from agent.node import AgentNode
     from protocol.bus import MemoryHub
+    from protocol.clock import SystemClock
     from protocol.keys import Keys
     from protocol.messages import AgentBroadcast, decode
 
@@ -516,7 +517,7 @@ def test_a_degraded_agent_tells_its_peers_and_commands_nothing() -> None:
     with autopilots(["px4"], [[0.0, 0.0, 0.0]], reject=reject) as sim:
         s = scenario()
         v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, s, clock="realtime")
-        node = AgentNode(0, s, hub.client(), swarm="t", clock="realtime", vehicle=v)
+        node = AgentNode(0, s, hub.client(), swarm="t", clock=SystemClock("realtime"), vehicle=v)
         runner = threading.Thread(target=node.run, kwargs={"idle_timeout_s": 5.0}, daemon=True)
         runner.start()
         try:

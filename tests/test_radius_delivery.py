@@ -14,6 +14,7 @@ import pytest
 from agent.node import AgentNode
 from deploy.launcher import free_port
 from protocol.bus import Bus, MemoryHub
+from protocol.clock import Pacing, SystemClock
 from protocol.messages import AgentBroadcast, encode
 from protocol.scenario import AgentsConfig, CommsConfig, Scenario
 from protocol.zenoh_bus import ZenohBus, open_router
@@ -45,18 +46,19 @@ def deliver(buses: list[Bus], positions: np.ndarray, settle_s: float) -> list[se
         agents=AgentsConfig(count=len(buses)),
         comms=CommsConfig(broadcast_radius_m=RADIUS_M),
     )
-    nodes = [AgentNode(i, s, bus, clock="realtime") for i, bus in enumerate(buses)]
+    realtime = SystemClock(Pacing.REALTIME)
+    nodes = [AgentNode(i, s, bus, clock=realtime) for i, bus in enumerate(buses)]
     ids = set(range(len(nodes)))
     for node, pos in zip(nodes, positions, strict=True):
-        node.members = ids
-        node._follow_cell(pos)
+        node.link.members = ids
+        node.link.follow_cell(pos)
     time.sleep(settle_s)  # let subscriptions reach the router
     for i, (node, pos) in enumerate(zip(nodes, positions, strict=True)):
-        assert node._publisher is not None
-        node._publisher.put(encode(broadcast(i, pos)))
+        assert node.link.publisher is not None
+        node.link.publisher.put(encode(broadcast(i, pos)))
     time.sleep(settle_s)
     got = [
-        {m.sender for m in node._receive_peers(0.0, pos)}
+        {m.sender for m in node.link.receive(0.0, pos, 0)}
         for node, pos in zip(nodes, positions, strict=True)
     ]
     for node in nodes:

@@ -1,0 +1,235 @@
+"""The agent's peer side of the bus: whom it hears, what it hears, where it speaks.
+
+`PeerLink` owns, for one agent node:
+- the spatial-cell subscriptions and the broadcast publisher (`follow_cell`): the node subscribes
+  to the 27 cells (size R) around its own and publishes on its own cell's key;
+- the members of the formation, from the liveliness watch (`membership`);
+- the receive path (`receive`): drain, decode, the sender and plausibility checks, the link
+  impairment model, the radius rule (a broadcast whose sender was farther than R is never used),
+  sequence gaps and receive ages. A peer's bad message is dropped through `drop(reason, detail)`
+  (counted by reason, logged at a limited rate by the node); it never reaches the tables.
+
+It also turns the accepted broadcasts into the arrays the tables merge (`peer_state`,
+`readings`). It knows nothing of `Brains` or the vehicle; the node passes it the tick.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from agent.report import NodeStats
+from agent.tables import PeerState
+from protocol.bus import Bus, LivelinessWatch, Publisher, Subscription
+from protocol.cells import cell_of, cell_size_for, neighbour_cells
+from protocol.clock import Clock, Pacing
+from protocol.errors import PeerMessageError
+from protocol.impairment import ImpairedInbox, LinkImpairment
+from protocol.keys import Keys
+from protocol.messages import AgentBroadcast, decode
+from protocol.scenario import Scenario
+
+__all__ = ["KEY_IDS_MAX", "PeerLink", "peer_state", "readings"]
+
+KEY_IDS_MAX = 4096  # peer keys remembered (keys of departed or moving peers are forgotten)
+AGES_MAX = 50_000  # receive-age samples kept for the summary
+
+
+def peer_state(msgs: list[AgentBroadcast]) -> PeerState:
+    """The broadcasts as the (M,) arrays the tables merge."""
+    m = len(msgs)
+
+    def vec(name: str) -> np.ndarray:
+        return np.array([getattr(b, name) for b in msgs], dtype=np.float64).reshape(m, 3)
+
+    return PeerState(
+        sender=np.array([b.sender for b in msgs], dtype=np.int64),
+        seq=np.array([b.seq for b in msgs], dtype=np.int64),
+        stamp_s=np.array([b.stamp_s for b in msgs], dtype=np.float64),
+        pos_m=vec("pos_m"),
+        vel_m_s=vec("vel_m_s"),
+        error_m=vec("error_m"),
+        centre_m=vec("centre_m"),
+        heading_rad=np.array([b.heading_rad for b in msgs], dtype=np.float64),
+        mode=np.array([b.mode for b in msgs], dtype=np.int8),
+        structure_ok=np.array([b.structure_ok for b in msgs], dtype=np.bool_),
+        formed=np.array([b.formed for b in msgs], dtype=np.bool_),
+    )
+
+
+def readings(
+    obstacles: tuple[tuple[int, float, float, float], ...], capacity: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Obstacle readings (part id, x, y, z) as (capacity, 3) points and a (capacity,) mask."""
+    pts, mask = np.zeros((capacity, 3)), np.zeros(capacity, dtype=np.bool_)
+    for part, x, y, z in obstacles:
+        if 0 <= part < capacity:
+            pts[part] = (x, y, z)
+            mask[part] = True
+    return pts, mask
+
+
+class PeerLink:
+    """Agent `agent_id`'s peers on `bus`: cells, membership and the receive path."""
+
+    def __init__(
+        self,
+        agent_id: int,
+        scenario: Scenario,
+        bus: Bus,
+        keys: Keys,
+        clock: Clock,
+        stats: NodeStats,
+        *,
+        extent_m: float,
+        drop: Callable[[str, str], None],
+    ) -> None:
+        self.id = agent_id
+        self.scenario = scenario
+        self.bus = bus
+        self.keys = keys
+        self.clock = clock
+        self.stats = stats
+        self.radius_m = scenario.comms.broadcast_radius_m
+        self.cell_size_m = cell_size_for(self.radius_m)
+        self.inbox: ImpairedInbox[AgentBroadcast] = ImpairedInbox(
+            LinkImpairment.from_config(scenario.comms, scenario.seed), agent_id
+        )
+        self.members: set[int] = {agent_id}
+        self.publisher: Publisher | None = None  # on our own cell's key, once it is known
+        self._extent_m = extent_m
+        self._drop = drop
+        self._cell: tuple[int, int, int] | None = None
+        self._subs: dict[tuple[int, int, int], Subscription] = {}
+        self._watch: LivelinessWatch = bus.watch(keys.alive_all())
+        self._last_seq: dict[int, int] = {}
+        self._key_ids: dict[str, int] = {}  # peer key -> sender id (keys repeat every tick)
+        self._held: list[AgentBroadcast] = []
+
+    # Where to listen and speak ----------------------------------------------------------------
+    def follow_cell(self, pos_m: np.ndarray) -> None:
+        """Subscribe to the 27 cells around our own and publish on our own cell's key."""
+        cell = tuple(int(c) for c in cell_of(pos_m, self.cell_size_m))
+        if cell == self._cell:
+            return
+        wanted = set(neighbour_cells(cell))  # type: ignore[arg-type]
+        for c in list(self._subs):
+            if c not in wanted:
+                self._subs.pop(c).close()
+        for c in wanted:
+            if c not in self._subs:
+                self._subs[c] = self.bus.subscribe(self.keys.peer_cell_sub(c))
+        if self.publisher is not None:
+            self.publisher.close()
+        self.publisher = self.bus.publisher(self.keys.peer(cell, self.id))
+        self._cell = cell  # type: ignore[assignment]
+
+    # Who the members are -------------------------------------------------------------------
+    def membership(self) -> tuple[list[int], bool]:
+        """Apply the liveliness changes: (the members that left, whether the members changed)."""
+        changed, departed = False, []
+        for key, alive in self._watch.drain():
+            try:
+                i = self.keys.parse_alive(key)
+            except PeerMessageError as exc:
+                self._drop(exc.reason, key)
+                continue
+            if not 0 <= i < self.scenario.agents.count:
+                self._drop("unknown_member", key)
+                continue
+            if alive and i not in self.members:
+                self.members.add(i)
+                changed = True
+            elif not alive and i in self.members and i != self.id:
+                self.members.discard(i)
+                departed.append(i)
+                changed = True
+        return departed, changed
+
+    # What they said ------------------------------------------------------------------------
+    def receive(self, now_s: float, pos_m: np.ndarray, tick: int) -> list[AgentBroadcast]:
+        """The broadcasts to use at tick `tick` (agent time `now_s`, own position `pos_m`)."""
+        for sub in self._subs.values():
+            for key, data in sub.drain():
+                msg = self._accept(key, data)
+                if msg is not None:
+                    self.stats.received += 1
+                    self.inbox.offer(msg.sender, msg.seq, msg, now_s)
+        out = []
+        st = self.stats
+        own = (float(pos_m[0]), float(pos_m[1]), float(pos_m[2]))
+        lockstep = self.clock.pacing is Pacing.LOCKSTEP
+        realtime = self.clock.pacing is Pacing.REALTIME
+        ready = self._held + self.inbox.drain(now_s)
+        self._held = []
+        for msg in ready:
+            if msg.sender not in self.members:
+                continue  # departed (or not yet announced): not a member of the formation
+            if lockstep and msg.tick >= tick:
+                self._held.append(msg)  # sent for this tick by a faster peer: next tick's news
+                continue
+            if math.dist(msg.pos_m, own) > self.radius_m:
+                st.beyond_radius += 1
+                self._last_seq.pop(msg.sender, None)
+                continue
+            last = self._last_seq.get(msg.sender)
+            if last is not None and msg.seq > last + 1:
+                st.in_radius_gaps += msg.seq - last - 1
+            if last is None or msg.seq > last:
+                self._last_seq[msg.sender] = msg.seq
+            st.in_radius_received += 1
+            if realtime and len(st.ages_s) < AGES_MAX:
+                st.ages_s.append(self.clock.wall() - msg.stamp_s)
+            out.append(msg)
+        return out
+
+    def _accept(self, key: str, data: bytes) -> AgentBroadcast | None:
+        """The broadcast in `data` from a peer, or None (our own, or dropped with a reason)."""
+        key_id = self._key_ids.get(key)
+        if key_id is None:
+            try:
+                _, key_id = self.keys.parse_peer(key)
+            except PeerMessageError as exc:
+                self._drop(exc.reason, key)
+                return None
+            if len(self._key_ids) > KEY_IDS_MAX:
+                self._key_ids.clear()
+            self._key_ids[key] = key_id
+        if key_id == self.id:
+            return None
+        try:
+            msg = decode(data, AgentBroadcast)
+        except PeerMessageError as exc:
+            self._drop(exc.reason, f"{key}: {exc.detail}")
+            return None
+        if msg.sender != key_id:
+            self._drop("spoofed", f"{key} carries sender {msg.sender}")
+            return None
+        if not self._plausible(msg):
+            self._drop("implausible", f"{key}: values beyond any flight")
+            return None
+        return msg
+
+    def _plausible(self, msg: AgentBroadcast) -> bool:
+        """Finite is not enough: a peer's values must be ones a flight can have."""
+        limit = self._extent_m
+        return (
+            0 <= msg.sender < self.scenario.agents.count
+            and max(map(abs, msg.pos_m)) < limit
+            and max(map(abs, msg.centre_m)) < limit
+            and math.hypot(*msg.error_m) < limit
+            and math.hypot(*msg.vel_m_s) < 10.0 * self.scenario.vehicle.max_speed_m_s
+        )
+
+    def close(self) -> None:
+        """Close the watch, the cell subscriptions and the publisher."""
+        self._watch.close()
+        for sub in self._subs.values():
+            sub.close()
+        self._subs.clear()
+        if self.publisher is not None:
+            self.publisher.close()
+            self.publisher = None
+        self._cell = None

@@ -1,0 +1,236 @@
+"""agent.node on the in-memory bus and a fake clock: the realtime loop's rate, a late tick, the idle
+timeout, wall-clock ages, missions through `Brains.apply_mission`, and a close that leaves nothing
+open. No test here sleeps in wall time."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agent.node import AgentNode
+from protocol.bus import MemoryBus, MemoryHub
+from protocol.cells import cell_of, cell_size_for
+from protocol.clock import FakeClock, Pacing
+from protocol.keys import Keys
+from protocol.messages import (
+    AgentBroadcast,
+    Mission,
+    VehicleState,
+    VelocityCommand,
+    decode,
+    encode,
+)
+from protocol.scenario import AgentsConfig, Scenario, Shape
+
+SWARM = "t"
+KEYS = Keys(SWARM)
+POS = (10.0, 5.0, 20.0)
+WATCHDOG_S = 600.0  # fake seconds: a loop that runs longer than this has not stopped
+
+
+def scenario(count: int = 3) -> Scenario:
+    return replace(Scenario(), agents=AgentsConfig(count=count))
+
+
+def vehicle_state(seq: int, pos: tuple[float, float, float] = POS) -> VehicleState:
+    return VehicleState(
+        vehicle=0, seq=seq, tick=seq, stamp_s=0.0, pos_m=pos, vel_m_s=(0.0, 0.0, 0.0)
+    )
+
+
+class FakeWorld:
+    """Sends agent 0 a new vehicle state after every sleep of the node (until `stop_s`), ends
+    the flight at `end_s` and can stall the node's host once, at `stall_at_s`, by `stall_s`."""
+
+    def __init__(
+        self,
+        clock: FakeClock,
+        node: AgentNode,
+        bus: MemoryBus,
+        *,
+        end_s: float,
+        stop_s: float = float("inf"),
+        stall_at_s: float = float("inf"),
+        stall_s: float = 0.0,
+    ) -> None:
+        self.clock, self.node, self.bus = clock, node, bus
+        self.t0 = clock.monotonic()
+        self.end_s, self.stop_s = end_s, stop_s
+        self.stall_at_s, self.stall_s = stall_at_s, stall_s
+        self.seq = 0
+        self.commands = bus.subscribe(KEYS.vehicle_cmd(0))
+        self.send()
+        clock.on_sleep(self.on_sleep)
+
+    def send(self) -> None:
+        self.seq += 1
+        self.bus.put(KEYS.vehicle_state(0), encode(vehicle_state(self.seq)))
+
+    def on_sleep(self, now_s: float) -> None:
+        t = now_s - self.t0
+        assert t < WATCHDOG_S, "the agent's loop did not stop"
+        if t >= self.stall_at_s:
+            self.stall_at_s = float("inf")
+            self.clock.advance(self.stall_s)
+        if t < self.stop_s:
+            self.send()
+        if t >= self.end_s:
+            self.node.done = True
+
+    def tick_stamps_s(self) -> np.ndarray:
+        """The wall-clock stamps of the commands the node sent, in order."""
+        cmds = [decode(d, VelocityCommand) for _, d in self.commands.drain()]
+        return np.array([c.stamp_s for c in cmds])
+
+
+def realtime_node(count: int = 3) -> tuple[AgentNode, FakeClock, MemoryBus]:
+    clock = FakeClock(Pacing.REALTIME)
+    bus = MemoryHub().client()
+    return AgentNode(0, scenario(count), bus, swarm=SWARM, clock=clock), clock, bus
+
+
+def test_realtime_ticks_at_the_control_rate_exactly() -> None:
+    node, clock, bus = realtime_node()
+    seconds = 3.0
+    world = FakeWorld(clock, node, bus, end_s=seconds - 0.5 * node.dt_s)
+    node.run()
+    assert node.dt_s == pytest.approx(0.02)
+    assert node.stats.ticks == round(seconds / node.dt_s) == 150
+    stamps = world.tick_stamps_s()
+    assert len(stamps) == 150
+    np.testing.assert_allclose(np.diff(stamps), node.dt_s, rtol=0, atol=2e-4)
+    node.close()
+
+
+def test_a_late_tick_is_skipped_not_made_up_in_a_burst() -> None:
+    node, clock, bus = realtime_node()
+    dt = node.dt_s
+    world = FakeWorld(clock, node, bus, end_s=3.0 - 0.5 * dt, stall_at_s=1.0, stall_s=0.25)
+    node.run()
+    gaps = np.diff(world.tick_stamps_s())
+    late = np.flatnonzero(gaps > dt + 1e-3)
+    assert late.size == 1  # one long gap: the stall
+    assert gaps[late[0]] == pytest.approx(dt + 0.25, abs=2e-3)
+    assert gaps.min() >= dt - 2e-4  # and no two ticks closer than a tick after it
+    # 50 ticks before the stall, then one every dt from its end (1.25 s) to 3 s.
+    assert node.stats.ticks == 50 + 88
+
+
+@pytest.mark.parametrize("pacing", [Pacing.REALTIME, Pacing.LOCKSTEP])
+def test_the_start_timeout_ends_the_loop_when_no_state_comes(pacing: Pacing) -> None:
+    clock = FakeClock(pacing)
+    node = AgentNode(0, scenario(), MemoryHub().client(), swarm=SWARM, clock=clock)
+    clock.on_sleep(lambda t: None if t < 1000.0 + WATCHDOG_S else pytest.fail("no stop"))
+    t0 = clock.monotonic()
+    node.run(idle_timeout_s=2.0, start_timeout_s=5.0)
+    assert 5.0 < clock.monotonic() - t0 <= 5.0 + 0.06
+    assert node.stats.ticks == 0
+    node.close()
+
+
+def test_the_idle_timeout_ends_the_loop_when_the_states_stop() -> None:
+    node, clock, bus = realtime_node()
+    FakeWorld(clock, node, bus, end_s=WATCHDOG_S - 1.0, stop_s=1.0)
+    t0 = clock.monotonic()
+    node.run(idle_timeout_s=2.0, start_timeout_s=5.0)
+    assert 3.0 < clock.monotonic() - t0 <= 3.0 + 0.06
+    # Until then it flew on its last state, at the control rate.
+    assert node.stats.ticks == pytest.approx(3.0 / node.dt_s, abs=3)
+    node.close()
+
+
+def peer_broadcast(stamp_s: float, pos: tuple[float, float, float]) -> AgentBroadcast:
+    return AgentBroadcast(
+        sender=1,
+        seq=1,
+        tick=0,
+        stamp_s=stamp_s,
+        pos_m=pos,
+        vel_m_s=(0.0, 0.0, 0.0),
+        error_m=(0.0, 0.0, 0.0),
+        centre_m=pos,
+        heading_rad=0.0,
+        mode=0,
+        structure_ok=False,
+        formed=False,
+        status="ok",
+    )
+
+
+def test_realtime_ages_and_stamps_are_on_the_wall_clock() -> None:
+    node, clock, bus = realtime_node()
+    peer = bus.hub.client()
+    token = peer.token(KEYS.alive(1))
+    first = node.step(vehicle_state(1))  # joins its cells
+    assert first.stamp_s == clock.wall()  # far from the monotonic reading: another origin
+    assert abs(clock.wall() - clock.monotonic()) > 1e6
+    pos = (POS[0] + 3.0, POS[1], POS[2])
+    cell = cell_of(pos, cell_size_for(node.scenario.comms.broadcast_radius_m))
+    clock.advance(node.dt_s)
+    peer.put(KEYS.peer(cell, 1), encode(peer_broadcast(clock.wall() - 0.25, pos)))
+    node.step(vehicle_state(2))
+    assert node.stats.in_radius_received == 1
+    assert node.stats.ages_s == [pytest.approx(0.25, abs=1e-6)]
+    assert int(node.brains.peers.valid[0].sum()) == 1
+    token.close()
+    node.close()
+
+
+def test_a_mission_goes_to_brains_apply_mission() -> None:
+    node, clock, bus = realtime_node()
+    node.step(vehicle_state(1))
+    bus.put(
+        KEYS.mission(),
+        encode(Mission(seq=1, formation="line", spacing_m=7.5, destination_m=(0.0, 90.0, 30.0))),
+    )
+    node.step(vehicle_state(2))
+    b = node.brains
+    assert (b.formation.shape, b.formation.spacing_m) == (Shape.LINE, 7.5)
+    assert b.route.end_m == pytest.approx((0.0, 90.0, 30.0))
+    np.testing.assert_array_equal(b.structure.route_s_m, [0.0])
+    node.close()
+
+
+def test_close_leaves_nothing_open_on_the_bus() -> None:
+    hub = MemoryHub()
+    bus = hub.client()
+    node = AgentNode(0, scenario(), bus, swarm=SWARM, clock=FakeClock(Pacing.LOCKSTEP))
+    node.step(vehicle_state(1))
+    far = (POS[0] + 500.0, POS[1], POS[2])  # another cell: new subscriptions and publisher
+    node.step(vehicle_state(2, far))
+    opened = bus.open_handles()
+    kinds = {kind for kind, _ in opened}
+    assert kinds == {"publisher", "subscription", "token", "watch"}
+    assert (
+        sum(kind == "subscription" for kind, _ in opened) == 27 + 3
+    )  # cells; mission, control, vehicle state
+    assert KEYS.alive(0) in hub.alive
+    node.close()
+    assert bus.open_handles() == []
+    assert KEYS.alive(0) not in hub.alive
+    assert hub.subs == [] and hub.watches == []
+    node.close()  # again: nothing happens
+    assert bus.open_handles() == []
+
+
+class KeptVehicle:
+    """A vehicle the node is given: it uses it, but its owner closes it."""
+
+    status = "ok"
+
+    def __init__(self) -> None:
+        self.closed = False
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_close_leaves_a_vehicle_it_was_given_to_its_owner() -> None:
+    bus = MemoryHub().client()
+    vehicle = KeptVehicle()
+    node = AgentNode(0, scenario(), bus, swarm=SWARM, vehicle=vehicle)  # type: ignore[arg-type]
+    node.close()
+    assert not vehicle.closed
+    assert bus.open_handles() == []
