@@ -96,28 +96,6 @@ class TickInput:
     inbox_mask: np.ndarray  # (M, O)
     inbox_index: np.ndarray | None = None  # (M,) int64 into `inbox`, or None: message m is row m
 
-    @classmethod
-    def alone(
-        cls,
-        now_s: float,
-        pos_m: np.ndarray,
-        vel_m_s: np.ndarray,
-        sensed_points_m: np.ndarray,
-        sensed_mask: np.ndarray,
-    ) -> TickInput:
-        """A tick with nothing received."""
-        return cls(
-            now_s,
-            pos_m,
-            vel_m_s,
-            sensed_points_m,
-            sensed_mask,
-            np.zeros(0, dtype=np.int64),
-            PeerState.none(),
-            sensed_points_m[:0],
-            sensed_mask[:0],
-        )
-
 
 @dataclass(frozen=True)
 class TickOutput:
