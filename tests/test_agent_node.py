@@ -234,3 +234,29 @@ def test_close_leaves_a_vehicle_it_was_given_to_its_owner() -> None:
     node.close()
     assert not vehicle.closed
     assert bus.open_handles() == []
+
+
+def test_lockstep_answers_each_announced_tick_once_on_simulated_time() -> None:
+    clock = FakeClock(Pacing.LOCKSTEP)
+    bus = MemoryHub().client()
+    node = AgentNode(0, scenario(), bus, swarm=SWARM, clock=clock)
+    commands = bus.subscribe(KEYS.vehicle_cmd(0))
+    sent = [0]
+
+    def world(_now_s: float) -> None:  # one state per sleep; tick 2 announced twice
+        ticks = [0, 1, 2, 2, 3]
+        if sent[0] < len(ticks):
+            t = ticks[sent[0]]
+            sent[0] += 1
+            state = replace(vehicle_state(sent[0]), tick=t)
+            bus.put(KEYS.vehicle_state(0), encode(state))
+        else:  # every state answered: the world says done
+            node.done = True
+
+    clock.on_sleep(world)
+    node.run()
+    cmds = [decode(d, VelocityCommand) for _, d in commands.drain()]
+    assert [c.tick for c in cmds] == [0, 1, 2, 3]
+    assert [c.stamp_s for c in cmds] == [t * node.dt_s for t in range(4)]
+    assert node.stats.drops["out_of_range"] == 1
+    node.close()
