@@ -1,10 +1,12 @@
 """One control tick of B agents: tables in, velocity commands and broadcasts out.
 
 `Brains` owns, per agent row, the six tables, the agent's own estimate of the virtual structure
-(centre, velocity, heading, route progress) and its velocity state. Each `tick` takes what the
-agents measured (own vehicle state, own obstacle sensor) and what they received since the last
-tick, and returns what they command and broadcast. An agent process has B = 1; the in-process
-runner has B = N. Nothing here knows about transports, processes or files.
+(centre, velocity, heading, route progress), its velocity state and its mission (formation,
+route). Each `tick` takes one `TickInput` (what the agents measured: own vehicle state, own
+obstacle sensor; and what they received since the last tick) and returns what they command and
+broadcast. An operator's mission changes go through `apply_mission`; nothing outside assigns
+these internals. An agent process has B = 1; the in-process runner has B = N. Nothing here
+knows about transports, processes, clocks or files.
 
 Virtual structure (section 3, readings in docs/algorithm.md):
 - Eq 3: the centre starts at the mean of the positions the agent knows (its own and its
@@ -22,12 +24,13 @@ This module imports numpy, the standard library and protocol's pure type modules
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
 from agent.formation import slot_offsets, to_world
 from agent.kernel import ControlInput, control
+from agent.records import Structure, TickInput, TickOutput
 from agent.route import Route
 from agent.tables import ObstacleTable, PeerState, PeerTable, classify, compact
 from protocol.scenario import (
@@ -37,49 +40,12 @@ from protocol.scenario import (
     InitialFormation,
     Orientation,
     RouteConfig,
+    RouteKind,
+    Shape,
 )
 from protocol.types import Mode
 
-__all__ = ["Brains", "Structure", "TickOutput"]
-
-
-@dataclass(frozen=True)
-class Structure:
-    """Each agent's own estimate of the virtual structure. Shapes (B,) or (B, 3)."""
-
-    initialised: np.ndarray
-    formed: np.ndarray
-    centre_m: np.ndarray
-    vel_m_s: np.ndarray
-    heading_rad: np.ndarray
-    turn_rate_rad_s: np.ndarray
-    anchor_m: np.ndarray
-    start_s: np.ndarray
-    route_s_m: np.ndarray
-
-    @classmethod
-    def empty(cls, rows: int) -> Structure:
-        return cls(
-            initialised=np.zeros(rows, dtype=np.bool_),
-            formed=np.zeros(rows, dtype=np.bool_),
-            centre_m=np.zeros((rows, 3)),
-            vel_m_s=np.zeros((rows, 3)),
-            heading_rad=np.zeros(rows),
-            turn_rate_rad_s=np.zeros(rows),
-            anchor_m=np.zeros((rows, 3)),
-            start_s=np.zeros(rows),
-            route_s_m=np.zeros(rows),
-        )
-
-
-@dataclass(frozen=True)
-class TickOutput:
-    command_m_s: np.ndarray  # (B, 3) velocity setpoint for each vehicle
-    mode: np.ndarray  # (B,) int8 protocol.types.Mode
-    ideal_m: np.ndarray  # (B, 3)
-    broadcast: PeerState  # (B,) what each agent tells its peers
-    obstacle_points_m: np.ndarray  # (B, O, 3) own readings, broadcast too
-    obstacle_mask: np.ndarray  # (B, O)
+__all__ = ["Brains", "Structure", "TickInput", "TickOutput"]
 
 
 def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
@@ -153,35 +119,56 @@ class Brains:
     def drop_peers(self, departed: np.ndarray) -> None:
         self.peers = self.peers.drop_senders(departed)
 
-    # One tick -----------------------------------------------------------------------------
-    def tick(
+    # Mission --------------------------------------------------------------------------------
+    def apply_mission(
         self,
-        now_s: float,
-        pos_m: np.ndarray,
-        vel_m_s: np.ndarray,
-        sensed_points_m: np.ndarray,
-        sensed_mask: np.ndarray,
-        inbox_rows: np.ndarray,
-        inbox: PeerState,
-        inbox_points_m: np.ndarray,
-        inbox_mask: np.ndarray,
-        inbox_index: np.ndarray | None = None,
-    ) -> TickOutput:
-        """Drain the inbox into the tables, update the structure, run Algorithm 1.
+        *,
+        shape: Shape | None = None,
+        spacing_m: float | None = None,
+        destination_m: tuple[float, float, float] | None = None,
+    ) -> None:
+        """An operator's live change; None leaves that part as it is. A new shape or spacing
+        re-slots the members; a destination replaces the route with a point route to it, which
+        every row follows from its start."""
+        form = self.formation
+        if shape is not None:
+            form = replace(form, shape=Shape(shape))
+        if spacing_m is not None:
+            form = replace(form, spacing_m=float(spacing_m))
+        self.formation = form
+        if destination_m is not None:
+            x, y, z = map(float, destination_m)
+            cfg = RouteConfig(kind=RouteKind.POINT, destination_m=(x, y, z))
+            self.route = Route.from_config(cfg, self.route.lookahead_m)
+            self.structure = replace(self.structure, route_s_m=np.zeros(self.ids.shape[0]))
+        self.set_members(self.members)
 
-        Message m goes to row `inbox_rows[m]` and is `inbox[m]`, or `inbox[inbox_index[m]]`
-        when an index is given (one broadcast delivered to many rows); `inbox_points_m` and
-        `inbox_mask` have one row per message.
-        """
+    def hover(self, rows: np.ndarray) -> None:
+        """Zero the velocity state of `rows` (after a command that could not be flown)."""
+        vel = self.vel_state_m_s.copy()
+        vel[rows] = 0.0
+        self.vel_state_m_s = vel
+
+    def route_done(self) -> np.ndarray:
+        """(B,) whether each row's structure is formed and at the end of its route."""
+        st = self.structure
+        return st.formed & (st.route_s_m >= self.route.length_m - 1e-6)
+
+    # One tick -----------------------------------------------------------------------------
+    def tick(self, inp: TickInput) -> TickOutput:
+        """Drain the inbox into the tables, update the structure, run Algorithm 1."""
         cfg = self.cfg
+        now_s, pos_m, vel_m_s = inp.now_s, inp.pos_m, inp.vel_m_s
+        sensed_points_m, sensed_mask = inp.sensed_points_m, inp.sensed_mask
+        inbox_rows = inp.inbox_rows
         if self.first_tick_s is None:
             self.first_tick_s = now_s
         stale = self.comms.stale_after_s
-        self.peers = self.peers.merge(inbox_rows, inbox, now_s, stale, inbox_index)
+        self.peers = self.peers.merge(inbox_rows, inp.inbox, now_s, stale, inp.inbox_index)
         own_rows = np.arange(self.ids.shape[0])
         obs = self.obstacles.update(pos_m, own_rows, sensed_points_m, sensed_mask, now_s, stale)
         if len(inbox_rows):
-            obs = obs.update(pos_m, inbox_rows, inbox_points_m, inbox_mask, now_s, stale)
+            obs = obs.update(pos_m, inbox_rows, inp.inbox_points_m, inp.inbox_mask, now_s, stale)
         self.obstacles = obs
 
         offsets = slot_offsets(
@@ -218,7 +205,7 @@ class Brains:
         idx, near = compact(private.neighbours)
         take = np.arange(idx.shape[0])[:, None], idx
         e = self.peers.entries
-        inp = ControlInput(
+        kernel_in = ControlInput(
             pos_m=pos_m,
             vel_m_s=self.vel_state_m_s,
             error_m=error,
@@ -235,7 +222,7 @@ class Brains:
             ids=self.ids,
             peer_ids=e.sender[take],
         )
-        cmd, mode = control(inp, cfg)
+        cmd, mode = control(kernel_in, cfg)
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
         idle = ~st.initialised & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)
