@@ -5,13 +5,11 @@ Per frame: every vehicle's sensor is read; every agent receives the broadcasts i
 the previous frame from within the broadcast radius R (a KD-tree over the senders' broadcast
 positions; the same rule the transport applies); the agents' logic runs once for all N rows
 (`agent.brain.Brains`, the same code an agent process runs with one row); the world integrates
-the commands, the obstacles and the wind. Deterministic for a given scenario and seed.
+the commands, the obstacles and the wind (`world.world.World`, the same world the world node
+drives, with the same stop rules). Deterministic for a given scenario and seed.
 """
 
 from __future__ import annotations
-
-from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -19,16 +17,9 @@ from scipy.spatial import cKDTree
 from agent.brain import Brains, TickOutput
 from agent.tables import PeerState
 from protocol.scenario import Scenario
-from world.kinematics import VehicleLimits, ground_velocity, step_vehicles
-from world.obstacles import ObstacleField
-from world.recording import Recorder, Recording
-from world.sensor import sense
-from world.spawn import spawn
-from world.wind import Wind
+from world.world import Progress, RunResult, World
 
-__all__ = ["InprocRun", "radius_pairs", "run_inproc"]
-
-Progress = Callable[[int, int], None]
+__all__ = ["radius_pairs", "route_done", "run_inproc"]
 
 
 def radius_pairs(
@@ -47,91 +38,68 @@ def radius_pairs(
     return rows[keep], cols[keep]
 
 
-@dataclass
-class InprocRun:
-    scenario: Scenario
-    recording: Recording
-    field: ObstacleField
-    arrived: bool
+def _tick(
+    brains: Brains,
+    now_s: float,
+    world: World,
+    sensed: tuple[np.ndarray, np.ndarray],
+    outbox: TickOutput | None,
+) -> TickOutput:
+    """One tick of every agent: its own vehicle and sensor, and the broadcasts its peers sent in
+    the previous tick from within the broadcast radius."""
+    points, mask = sensed
+    if outbox is None:
+        rows = cols = np.zeros(0, dtype=np.int64)
+        inbox = PeerState.none()
+        in_pts, in_mask = points[:0], mask[:0]
+    else:
+        radius = world.s.comms.broadcast_radius_m
+        rows, cols = radius_pairs(outbox.broadcast.pos_m, world.pos, radius)
+        inbox = outbox.broadcast
+        in_pts, in_mask = outbox.obstacle_points_m[cols], outbox.obstacle_mask[cols]
+    return brains.tick(
+        now_s,
+        world.pos,
+        world.ground_velocity(),
+        points,
+        mask,
+        rows,
+        inbox,
+        in_pts,
+        in_mask,
+        inbox_index=cols,
+    )
 
 
-def _arrived(brains: Brains, out: TickOutput, pos_m: np.ndarray, tol_m: float, r_m: float) -> bool:
+def route_done(brains: Brains) -> np.ndarray:
+    """(N,) what each agent reports as `route_done`: formed, and its carrot at the route's end."""
     st = brains.structure
-    if not st.formed.all() or (st.route_s_m < brains.route.length_m - 1e-6).any():
-        return False
-    centre = st.centre_m.mean(axis=0)
-    near = np.linalg.norm(centre - brains.route.end_m) <= r_m
-    return bool(near and np.linalg.norm(out.ideal_m - pos_m, axis=-1).max() <= tol_m)
+    return st.formed & (st.route_s_m >= brains.route.length_m - 1e-6)
 
 
-def run_inproc(scenario: Scenario, progress: Progress | None = None) -> InprocRun:
-    """Fly `scenario` with every agent in this process; returns the recording."""
+def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResult:
+    """Fly `scenario` with every agent in this process."""
     s = scenario
-    dt = s.dt_s
-    rng = np.random.default_rng(s.seed)
-    pos, vel = spawn(s.agents, rng)
-    wind = Wind.from_config(s.wind, np.random.default_rng([s.seed, 1]))
-    field = ObstacleField.from_configs(s.obstacles)
-    sensed_field = field.convex_parts()
-    limits = VehicleLimits.from_config(s.vehicle)
+    world = World(s, {"scenario": s.name, "seed": s.seed, "backend": "inproc"}, progress=progress)
     n = s.agents.count
-    brains = Brains(np.arange(n), s.algorithm, s.formation, s.route, s.comms, dt, len(sensed_field))
-    frames = int(round(s.run.max_duration_s / dt))
-    meta = {
-        "scenario": s.name,
-        "seed": s.seed,
-        "backend": "inproc",
-        "route_end_m": list(s.route.end_m),
-    }
-    rec = Recorder(dt, meta)
-    outbox: TickOutput | None = None
+    brains = Brains(
+        np.arange(n), s.algorithm, s.formation, s.route, s.comms, s.dt_s, len(world.sensed_field)
+    )
     alive = np.ones(n, dtype=np.bool_)
-    w = wind.velocity_m_s(0.0, pos)
-    arrived = False
-    encountered = False
-    tol = s.algorithm.formation_tolerance_m
-    for k in range(frames + 1):
-        now = k * dt
-        points, mask = sense(sensed_field, pos, s.sensor.range_m)
-        if outbox is None:
-            rows = cols = np.zeros(0, dtype=np.int64)
-            inbox = PeerState.none()
-            in_pts, in_mask = points[:0], mask[:0]
-        else:
-            rows, cols = radius_pairs(outbox.broadcast.pos_m, pos, s.comms.broadcast_radius_m)
-            inbox = outbox.broadcast
-            in_pts, in_mask = outbox.obstacle_points_m[cols], outbox.obstacle_mask[cols]
-        ground = ground_velocity(vel, w)
-        out = brains.tick(
-            now, pos, ground, points, mask, rows, inbox, in_pts, in_mask, inbox_index=cols
-        )
-        rec.append(
-            positions_m=pos,
-            velocities_m_s=ground,
+    outbox: TickOutput | None = None
+    while True:
+        out = _tick(brains, (world.tick + 1) * s.dt_s, world, world.sense(), outbox)
+        st = brains.structure
+        ended = world.record(
             commands_m_s=out.command_m_s,
             modes=out.mode,
             ideal_m=out.ideal_m,
-            centre_m=brains.structure.centre_m,
-            heading_rad=brains.structure.heading_rad,
-            wind_m_s=w,
+            centre_m=st.centre_m,
+            heading_rad=st.heading_rad,
+            route_done=route_done(brains),
             alive=alive,
         )
-        if progress is not None:
-            progress(k, frames)
-        if s.run.stop_on_arrival and _arrived(brains, out, pos, tol, s.route.arrive_radius_m):
-            arrived = True
-            break
-        complete = bool(np.linalg.norm(out.ideal_m - pos, axis=-1).max() <= tol)
-        if s.run.stop_on_formation and complete:
-            break
-        if s.run.stop_after_recovery and len(field):
-            near = bool(field.min_clearance(pos).min() <= s.algorithm.obstacle_radius_m)
-            if encountered and not near and complete:
-                break
-            encountered |= near
-        if k == frames:
-            break
-        w = wind.velocity_m_s(now, pos)
-        pos, vel = step_vehicles(pos, vel, out.command_m_s, w, limits, dt)
+        if ended:
+            return world.result()
+        world.step(out.command_m_s)
         outbox = out
-    return InprocRun(s, rec.finish(), field, arrived)

@@ -65,6 +65,7 @@ def run_world(
 ) -> int:
     """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
     `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i)."""
+    from protocol.clock import system_clock
     from world.node import WorldNode
 
     scenario = load_scenario(scenario_ref)
@@ -89,20 +90,16 @@ def run_world(
     node = None
     try:
         node = WorldNode(
-            scenario, bus, swarm=swarm, clock=clock, progress=progress, mavlink_ports=ports
+            scenario,
+            bus,
+            clock=system_clock(clock),
+            swarm=swarm,
+            progress=progress,
+            mavlink_ports=ports,
         )
         result = node.run()
         result.recording.save(out / "trajectories.npz")
-        (out / "world_result.json").write_text(
-            json.dumps(
-                {
-                    "arrived": result.arrived,
-                    "drops": result.drops,
-                    "frames": result.recording.frames,
-                    "wall_s": result.wall_s,
-                }
-            )
-        )
+        (out / "world_result.json").write_text(json.dumps(result.summary()))
         time.sleep(0.2)  # let the "done" reach the agents before the session closes
     finally:
         if node is not None:

@@ -13,12 +13,13 @@ from typing import Any
 
 import numpy as np
 
-from deploy.inproc import InprocRun, run_inproc
+from deploy.inproc import run_inproc
 from deploy.progress import progress_bar
 from protocol.errors import ConfigError
 from protocol.scenario import Scenario
 from protocol.scenario_file import scenario_to_dict
 from world.metrics import compute_metrics
+from world.world import RunResult
 
 __all__ = ["fly", "fly_and_report", "scenario_metrics"]
 
@@ -31,8 +32,8 @@ def fly(
     out_dir: Path | None = None,
     clock: str = "lockstep",
     vehicles: str = "bus",
-) -> InprocRun:
-    """Fly `scenario` on `backend` and return the run (recording, obstacles, arrival).
+) -> RunResult:
+    """Fly `scenario` on `backend` and return the run (recording, obstacles, outcome).
 
     `processes` needs `out_dir` (logs, the resolved scenario, the world's recording)."""
     frames = int(round(scenario.run.max_duration_s * scenario.run.control_rate_hz))
@@ -55,9 +56,8 @@ def _fly_processes(
     quiet: bool,
     clock: str,
     vehicles: str = "bus",
-) -> InprocRun:
+) -> RunResult:
     from deploy.launcher import Launcher
-    from world.obstacles import ObstacleField
     from world.recording import Recording
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -72,13 +72,15 @@ def _fly_processes(
     ):
         launcher.wait_world(timeout, progress=bar)
     rec = Recording.load(out_dir / "trajectories.npz")
-    result = json.loads((out_dir / "world_result.json").read_text())
-    field = ObstacleField.from_configs(scenario.obstacles)
-    return InprocRun(scenario, rec, field, bool(result["arrived"]))
+    summary = json.loads((out_dir / "world_result.json").read_text())
+    return RunResult.from_summary(scenario, rec, summary)
 
 
-def scenario_metrics(run: InprocRun) -> dict[str, Any]:
-    """world.metrics for a finished run, with the scenario's own settings beside them."""
+def scenario_metrics(run: RunResult) -> dict[str, Any]:
+    """world.metrics for a finished run, with the scenario's own settings beside them.
+
+    `arrived` and `outcome` are the world's verdict (`RunResult`); world.metrics reads the same
+    arrival rule from the recording's last frame, and the tests hold the two equal."""
     s = run.scenario
     end = np.asarray(s.route.end_m)
     m = compute_metrics(
@@ -90,7 +92,8 @@ def scenario_metrics(run: InprocRun) -> dict[str, Any]:
         destination_m=end,
         arrive_radius_m=s.route.arrive_radius_m,
     )
-    m["arrived"] = bool(run.arrived or m["arrived"])
+    m["arrived"] = run.arrived
+    m["outcome"] = run.outcome.value
     m["formation"] = s.formation.shape.value
     m["scenario"] = s.name
     m["seed"] = s.seed

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-import world.metrics as metrics
+import world.encounters as encounters
 from protocol.types import Mode
 from world.metrics import (
     clearance_series,
@@ -33,6 +33,7 @@ def make_rec(
     velocities_m_s: np.ndarray | None = None,
     modes: np.ndarray | None = None,
     alive: np.ndarray | None = None,
+    route_done: np.ndarray | None = None,
     dt_s: float = 0.1,
 ) -> Recording:
     pos = np.asarray(positions_m, dtype=float)
@@ -48,6 +49,7 @@ def make_rec(
         heading_rad=np.zeros((F, N)),
         wind_m_s=np.zeros_like(pos),
         alive=np.ones((F, N), bool) if alive is None else alive,
+        route_done=np.ones((F, N), bool) if route_done is None else route_done,
     )
 
 
@@ -283,9 +285,9 @@ def test_obstacle_pass_chunking_does_not_change_results(monkeypatch: pytest.Monk
     alive = rng.random((40, 5)) > 0.2
     field = ObstacleField((Box((0.0, 0.0, 0.0), (2.0, 2.0, 2.0), 30.0), Sphere((1, 1, 1), 1.5)))
     rec = make_rec(pos, alive=alive)
-    whole = metrics._obstacle_pass(rec, field, 1.0)
-    monkeypatch.setattr(metrics, "_CHUNK_POINTS", 7)
-    chunked = metrics._obstacle_pass(rec, field, 1.0)
+    whole = encounters.obstacle_pass(rec, field, 1.0)
+    monkeypatch.setattr(encounters, "CHUNK_POINTS", 7)
+    chunked = encounters.obstacle_pass(rec, field, 1.0)
     np.testing.assert_array_equal(whole.clearance_m, chunked.clearance_m)
     np.testing.assert_array_equal(whole.near, chunked.near)
     np.testing.assert_array_equal(whole.first_penetration, chunked.first_penetration)

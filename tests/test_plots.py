@@ -54,6 +54,7 @@ def synthetic_run(F: int = 240, N: int = 6, dt_s: float = 0.05) -> Recording:
         heading_rad=np.zeros((F, N)),
         wind_m_s=np.zeros_like(pos),
         alive=alive,
+        route_done=np.zeros((F, N), bool),
     )
 
 

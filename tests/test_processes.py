@@ -18,7 +18,6 @@ import msgpack
 import numpy as np
 import pytest
 
-from deploy.inproc import InprocRun
 from deploy.launcher import Launcher
 from deploy.outputs import fly, scenario_metrics
 from protocol.cells import cell_of, cell_size_for, neighbour_cells
@@ -27,8 +26,8 @@ from protocol.messages import AgentBroadcast, encode
 from protocol.scenario import AgentsConfig, Orientation, RouteConfig, RunConfig, Scenario
 from protocol.scenario_file import load_scenario, scenario_to_dict
 from protocol.zenoh_bus import ZenohBus
-from world.obstacles import ObstacleField
 from world.recording import Recording
+from world.world import RunResult
 
 pytestmark = pytest.mark.slow
 
@@ -180,8 +179,7 @@ def test_bad_messages_are_dropped_counted_and_change_nothing(tmp_path: Path) -> 
     assert sum(world["drops"].values()) > 0
     rec = Recording.load(tmp_path / "trajectories.npz")
     assert np.isfinite(rec.positions_m).all() and np.isfinite(rec.commands_m_s).all()
-    field = ObstacleField.from_configs(s.obstacles)
-    run = scenario_metrics(InprocRun(s, rec, field, bool(world["arrived"])))
+    run = scenario_metrics(RunResult.from_summary(s, rec, world))
     assert run["collisions"]["total"] == 0 == clean["collisions"]["total"]
     assert run["formation_frames"] == pytest.approx(clean["formation_frames"], abs=3)
 

@@ -10,25 +10,32 @@ JSON-able values. Numpy, scipy and the standard library only; it must not import
 Definitions (frame k is the state after k ticks of `dt_s`; only agents with `alive[k]` count):
 - formation complete at k: at least one agent alive and every alive agent's formation error
   |positions_m - ideal_m| <= formation_tolerance_m (the paper: "within 1 unit").
-- encounter with obstacle j (paper section 5.5): a maximal run of frames in which some alive agent
-  has signed distance <= obstacle_radius_m to j's surface; runs with the same obstacle separated
-  by fewer than `MERGE_GAP_FRAMES` frames, or with no complete formation between them, are merged
-  (an agent that leaves the risk zone and comes back before the formation recovered is still in
-  the same encounter). Its end frame is the first frame after the
-  run (the last agent has left the risk zone); recovery = first complete frame >= end, minus end.
+- encounter with obstacle j: `world.encounters` (which also holds the clearance series);
+  recovery = first complete frame >= the encounter's end, minus its end.
+- arrived: `world.rules.arrived` at the last frame, the rule the world stopped on.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from protocol.types import Mode
+from world.encounters import (
+    MERGE_GAP_FRAMES,
+    ObstaclePass,
+    SignedDistanceField,
+    clearance_series,
+    encounters_from_near,
+    obstacle_encounters,
+    obstacle_pass,
+)
 from world.recording import Recording
+from world.rules import arrived
 
 __all__ = [
     "MERGE_GAP_FRAMES",
@@ -41,21 +48,7 @@ __all__ = [
     "separation_series",
 ]
 
-MERGE_GAP_FRAMES = 5
-"""Encounters with one obstacle separated by fewer frames than this are one encounter."""
-
-_CHUNK_POINTS = 200_000  # points per signed-distance call: bounds memory at N = 1000
 _MAX_EXAMPLES = 10
-
-
-class SignedDistanceField(Protocol):
-    """The part of `world.obstacles.ObstacleField` the metrics use."""
-
-    def __len__(self) -> int: ...
-
-    def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """(M, 3) points -> (M, n_obstacles) signed distances in metres, negative inside."""
-        ...
 
 
 # --------------------------------------------------------------------------- per-frame series
@@ -117,102 +110,7 @@ def separation_series(rec: Recording) -> np.ndarray:
     return _separation_pass(rec, 0.0).series_m
 
 
-@dataclass(frozen=True)
-class _ObstaclePass:
-    clearance_m: np.ndarray  # (F,) min signed distance over alive agents and obstacles
-    near: np.ndarray  # (F, n_obs) bool: some alive agent within the risk radius
-    first_penetration: np.ndarray  # (N, n_obs) int: first frame with sd < 0, -1 if never
-    penetration_depth_m: np.ndarray  # (N, n_obs) signed distance at that first frame
-
-
-def _obstacle_pass(
-    rec: Recording, field: SignedDistanceField, obstacle_radius_m: float
-) -> _ObstaclePass:
-    """Signed distances of every alive agent-frame to every obstacle, in chunks of frames."""
-    F, N = rec.alive.shape
-    n_obs = len(field)
-    clearance = np.full(F, np.inf if n_obs == 0 else np.nan)
-    near = np.zeros((F, n_obs), dtype=bool)
-    first = np.full((N, n_obs), -1, dtype=np.int64)
-    depth = np.full((N, n_obs), np.nan)
-    if n_obs == 0:
-        clearance[~rec.alive.any(axis=1)] = np.nan
-        return _ObstaclePass(clearance, near, first, depth)
-    step = max(1, _CHUNK_POINTS // max(N, 1))
-    for k0 in range(0, F, step):
-        k1 = min(F, k0 + step)
-        alive = rec.alive[k0:k1].astype(bool)
-        sd = field.signed_distance(rec.positions_m[k0:k1].reshape(-1, 3))
-        sd = np.where(alive[:, :, None], sd.reshape(k1 - k0, N, n_obs), np.inf)
-        per_frame = sd.min(axis=(1, 2))
-        clearance[k0:k1] = np.where(alive.any(axis=1), per_frame, np.nan)
-        near[k0:k1] = (sd <= obstacle_radius_m).any(axis=1)
-        inside = sd < 0.0
-        hit = inside.any(axis=0) & (first < 0)
-        if hit.any():
-            k_first = inside.argmax(axis=0)  # (N, n_obs) first True within the chunk
-            first[hit] = k0 + k_first[hit]
-            agent, obs = np.nonzero(hit)
-            depth[hit] = sd[k_first[hit], agent, obs]
-    return _ObstaclePass(clearance, near, first, depth)
-
-
-def clearance_series(rec: Recording, field: SignedDistanceField) -> np.ndarray:
-    """(F,): min over alive agents and obstacles of the signed distance (m, negative inside).
-
-    +inf on every frame when there are no obstacles; NaN on frames with no agent alive.
-    """
-    return _obstacle_pass(rec, field, 0.0).clearance_m
-
-
-# --------------------------------------------------------------------------- encounters
-
-
-def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
-    """Maximal runs of True in a 1-D bool array as (start, end) with end exclusive."""
-    padded = np.concatenate(([False], flags.astype(bool), [False]))
-    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
-    return [(int(s), int(e)) for s, e in zip(edges[0::2], edges[1::2], strict=True)]
-
-
-def _encounters_from_near(
-    near: np.ndarray,
-    merge_gap_frames: int = MERGE_GAP_FRAMES,
-    complete: np.ndarray | None = None,
-) -> list[tuple[int, int, int]]:
-    out: list[tuple[int, int, int]] = []
-    for j in range(near.shape[1]):
-        merged: list[list[int]] = []
-        for start, end in _runs(near[:, j]):
-            gap = start - merged[-1][1] if merged else 0
-            unrecovered = (
-                complete is not None and merged and not complete[merged[-1][1] : start].any()
-            )
-            if merged and (gap < merge_gap_frames or unrecovered):
-                merged[-1][1] = end
-            else:
-                merged.append([start, end])
-        out.extend((j, s, e) for s, e in merged)
-    out.sort(key=lambda t: (t[1], t[0]))
-    return out
-
-
-def obstacle_encounters(
-    rec: Recording,
-    field: SignedDistanceField,
-    obstacle_radius_m: float,
-    *,
-    merge_gap_frames: int = MERGE_GAP_FRAMES,
-) -> list[tuple[int, int, int]]:
-    """Encounters as (obstacle index, start frame, end frame), sorted by start.
-
-    An encounter is a maximal run of frames in which at least one alive agent has signed distance
-    <= obstacle_radius_m to the obstacle; `end` is the first frame after the run (equal to the
-    number of recorded frames if the run lasts to the end). Runs with the same obstacle whose gap
-    (next start - previous end) is below merge_gap_frames are merged.
-    """
-    near = _obstacle_pass(rec, field, obstacle_radius_m).near
-    return _encounters_from_near(near, merge_gap_frames)
+# --------------------------------------------------------------------------- scalar helpers
 
 
 def _next_true(flags: np.ndarray) -> np.ndarray:
@@ -305,24 +203,23 @@ def _mode_counts(rec: Recording) -> tuple[int, int]:
 
 
 def _arrived(
-    rec: Recording,
-    destination_m: np.ndarray | None,
-    arrive_radius_m: float,
-    complete_final: bool,
+    rec: Recording, destination_m: np.ndarray | None, arrive_radius_m: float, tolerance_m: float
 ) -> bool | None:
     if destination_m is None:
         return None
-    alive = rec.alive[-1].astype(bool)
-    if not alive.any():
-        return False
-    centre = rec.centre_m[-1, alive].mean(axis=0)
-    close = (
-        float(np.linalg.norm(centre - np.asarray(destination_m, dtype=float))) <= arrive_radius_m
+    return arrived(
+        rec.positions_m[-1],
+        rec.ideal_m[-1],
+        rec.centre_m[-1],
+        rec.route_done[-1],
+        rec.alive[-1],
+        end_m=destination_m,
+        arrive_radius_m=arrive_radius_m,
+        tolerance_m=tolerance_m,
     )
-    return bool(close and complete_final)
 
 
-def _collisions(sep: _SeparationPass, obs: _ObstaclePass) -> dict[str, Any]:
+def _collisions(sep: _SeparationPass, obs: ObstaclePass) -> dict[str, Any]:
     pairs = sorted(sep.pairs.items(), key=lambda kv: (kv[1][0], kv[0]))
     first_pairs = [[i, j, k, d] for (i, j), (k, d) in pairs[:_MAX_EXAMPLES]]
     agent, ob = np.nonzero(obs.first_penetration >= 0)
@@ -377,10 +274,10 @@ def compute_metrics(
     formation_frames = int(next_complete[0]) if next_complete[0] >= 0 else None
 
     sep = _separation_pass(rec, collision_distance_m)
-    obs = _obstacle_pass(rec, field, obstacle_radius_m)
+    obs = obstacle_pass(rec, field, obstacle_radius_m)
 
     recovery: list[dict[str, Any]] = []
-    for j, start, end in _encounters_from_near(obs.near, complete=complete):
+    for j, start, end in encounters_from_near(obs.near, complete=complete):
         done = int(next_complete[end])
         frames = done - end if done >= 0 else None
         recovery.append(
@@ -411,7 +308,7 @@ def compute_metrics(
         ),
         "min_obstacle_clearance_m": None if len(field) == 0 else _nanmin(obs.clearance_m),
         "collisions": _collisions(sep, obs),
-        "arrived": _arrived(rec, destination_m, arrive_radius_m, complete_final),
+        "arrived": _arrived(rec, destination_m, arrive_radius_m, formation_tolerance_m),
         "final_formation_error_m": _num(err[-1, 0]),
         "centre_spread_m": _centre_spread(rec, formation_frames or 0),
         "jitter": _jitter(rec, formation_frames, complete),

@@ -5,35 +5,35 @@ applies each vehicle's latest velocity command (a vehicle whose command is older
 `vehicle.command_timeout_s` holds: its setpoint becomes zero velocity, a hover), integrates the
 kinematics, obstacles and wind, and records the frame.
 
-Clocks: `lockstep` publishes tick k and advances when every live agent has answered tick k, or
-after `lockstep_timeout_s`; it runs faster than real time and reproducibly. `realtime` advances
-at the control rate on the wall clock, whatever has arrived. Membership is the agents' liveliness
-tokens: a vehicle whose agent has left keeps hovering and is recorded as not alive.
+The vehicles, their sensing, the frame record and the stop rules are `world.world.World`, the
+same the in-process runner drives; this node only carries them over the bus.
+
+Pacing (`clock.pacing`): `lockstep` publishes tick k and advances when every live agent has
+answered tick k, or after `lockstep_timeout_s`; it runs faster than real time and reproducibly.
+`realtime` advances at the control rate on `clock`, whatever has arrived. Every reading of time
+and every wait goes through the `Clock`. Membership is the agents' liveliness tokens: a vehicle
+whose agent has left keeps hovering and is recorded as not alive.
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from protocol.bus import Bus
+from protocol.clock import Clock, Pacing
 from protocol.errors import PeerMessageError, SkyflockError
 from protocol.keys import Keys
 from protocol.messages import RunControl, VehicleState, VelocityCommand, decode, encode
 from protocol.scenario import Scenario
 from world.autopilot import Fleet, fleet_for
-from world.kinematics import VehicleLimits, ground_velocity, step_vehicles
-from world.obstacles import ObstacleField
-from world.recording import Recorder, Recording
-from world.sensor import horizontal_scan, sense
-from world.spawn import spawn
-from world.wind import Wind
+from world.kinematics import VehicleLimits, step_vehicles
+from world.sensor import horizontal_scan
+from world.world import RunResult, World
 
-__all__ = ["WorldError", "WorldNode", "WorldResult"]
+__all__ = ["WorldError", "WorldNode"]
 
 log = logging.getLogger(__name__)
 
@@ -45,26 +45,16 @@ class WorldError(SkyflockError):
     """The world cannot fly (no agent came up)."""
 
 
-@dataclass
-class WorldResult:
-    recording: Recording
-    field: ObstacleField
-    arrived: bool
-    drops: dict[str, int]
-    wall_s: float  # wall time of the tick loop (real-time factor = frames * dt / wall_s)
-
-
 class WorldNode:
     def __init__(
         self,
         scenario: Scenario,
         bus: Bus,
         *,
+        clock: Clock,
         swarm: str = "default",
-        clock: str = "lockstep",
         lockstep_timeout_s: float = 2.0,
         start_timeout_s: float = 60.0,
-        now: Callable[[], float] = time.monotonic,
         progress: Callable[[int, int], None] | None = None,
         mavlink_ports: Sequence[int] | None = None,
         mavlink_reject: dict[int, frozenset[int]] | None = None,
@@ -76,31 +66,30 @@ class WorldNode:
         self.clock = clock
         self.lockstep_timeout_s = lockstep_timeout_s
         self.start_timeout_s = start_timeout_s
-        self.now = now
-        self.progress = progress
         self.n = s.agents.count
-        rng = np.random.default_rng(s.seed)
         self.fleet: Fleet | None = None
-        if mavlink_ports is None:
-            self.pos, self.vel = spawn(s.agents, rng)
-        else:
+        home: np.ndarray | None = None
+        if mavlink_ports is not None:
             if len(mavlink_ports) != self.n:
                 raise WorldError(f"{self.n} vehicles need {self.n} MAVLink ports")
             self.fleet = fleet_for(s, mavlink_ports, reject=mavlink_reject)
-            self.pos = np.array([ap.home_enu_m for ap in self.fleet.autopilots])
-            self.vel = np.zeros_like(self.pos)
+            home = np.array([ap.home_enu_m for ap in self.fleet.autopilots])
+        meta = {
+            "scenario": s.name,
+            "seed": s.seed,
+            "backend": "processes",
+            "clock": clock.pacing.value,
+        }
+        self.world = World(s, meta, start_pos_m=home, progress=progress)
         self.flying = np.ones(self.n, dtype=np.bool_)  # vehicles in the flight (MAVLink: ready)
         self.boot0_s = 0.0  # vehicle time at frame 0 (MAVLink: the preflight's length)
-        self.wind = Wind.from_config(s.wind, np.random.default_rng([s.seed, 1]))
-        self.field = ObstacleField.from_configs(s.obstacles)
-        self.sensed_field = self.field.convex_parts()
-        self.limits = VehicleLimits.from_config(s.vehicle)
+        self.grounded = np.zeros(self.n, dtype=np.bool_)  # MAVLink: vehicles on the ground
         self.cmd = np.zeros((self.n, 3))
         self.cmd_tick = np.full(self.n, -(10**9))
         self.cmd_time = np.full(self.n, -np.inf)
         self.mode = np.zeros(self.n, dtype=np.int8)
-        self.ideal = self.pos.copy()
-        self.centre = self.pos.copy()
+        self.ideal = self.world.pos.copy()
+        self.centre = self.world.pos.copy()
         self.heading = np.zeros(self.n)
         self.route_done = np.zeros(self.n, dtype=np.bool_)
         self.alive = np.zeros(self.n, dtype=np.bool_)
@@ -113,7 +102,6 @@ class WorldNode:
         self._control = bus.publisher(self.keys.control())
         self._seq = 0
         self._tick = 0
-        self.w = self.wind.velocity_m_s(0.0, self.pos)  # the wind of the last integration
 
     # Receiving ------------------------------------------------------------------------------
     def _drop(self, reason: str) -> None:
@@ -150,7 +138,7 @@ class WorldNode:
                 continue
             if msg.tick < self.cmd_tick[i]:
                 continue
-            self.cmd_tick[i], self.cmd_time[i] = msg.tick, self.now()
+            self.cmd_tick[i], self.cmd_time[i] = msg.tick, self.clock.monotonic()
             self.misses[i] = 0
             self.cmd[i] = msg.vel_m_s
             self.mode[i] = msg.mode
@@ -163,8 +151,9 @@ class WorldNode:
         if self.fleet is not None:
             self._telemetry(self.boot0_s + stamp_s)
             return
-        points, mask = sense(self.sensed_field, self.pos, self.s.sensor.range_m)
-        ground = ground_velocity(self.vel, self.w)
+        pos = self.world.pos
+        points, mask = self.world.sense()
+        ground = self.world.ground_velocity()
         self._seq += 1
         for i in range(self.n):
             obs = tuple((int(p), *map(float, points[i, p])) for p in np.flatnonzero(mask[i]))
@@ -173,7 +162,7 @@ class WorldNode:
                 seq=self._seq,
                 tick=tick,
                 stamp_s=stamp_s,
-                pos_m=tuple(map(float, self.pos[i])),  # type: ignore[arg-type]
+                pos_m=tuple(map(float, pos[i])),  # type: ignore[arg-type]
                 vel_m_s=tuple(map(float, ground[i])),  # type: ignore[arg-type]
                 obstacles=obs,  # type: ignore[arg-type]
             )
@@ -183,67 +172,74 @@ class WorldNode:
     def _telemetry(self, boot_s: float) -> None:
         """Each autopilot's telemetry due at vehicle time `boot_s`, with the sensor's reading."""
         assert self.fleet is not None
-        rng = self.s.sensor.range_m
-        points, mask = sense(self.sensed_field, self.pos, rng)
+        w, rng = self.world, self.s.sensor.range_m
+        points, mask = w.sense()
         self.fleet.telemetry(
             boot_s,
-            self.pos,
-            ground_velocity(self.vel, self.w),
+            w.pos,
+            w.ground_velocity(),
             points,
             mask,
-            lambda i: horizontal_scan(self.sensed_field, self.pos[i], rng),
+            lambda i: horizontal_scan(w.sensed_field, w.pos[i], rng),
         )
 
-    def _unscored_tick(self, boot_s: float, dt: float) -> None:
+    def _unscored_tick(self, boot_s: float) -> None:
         """One tick outside the scored flight (preflight, landing): the autopilots fly what they
         were told, the world integrates and answers with telemetry."""
         assert self.fleet is not None
-        self.fleet.pump(boot_s, self.pos)
-        cmd, grounded = self.fleet.control(boot_s, self.pos)
-        self.w = self.wind.velocity_m_s(max(0.0, boot_s - self.boot0_s), self.pos)
-        self._integrate(cmd, grounded, dt)
+        self.fleet.pump(boot_s, self.world.pos)
+        cmd, self.grounded = self.fleet.control(boot_s, self.world.pos)
+        self._step(cmd, wind_time_s=boot_s - self.boot0_s)
         self._telemetry(boot_s)
         self._membership()
 
-    def _integrate(self, cmd: np.ndarray, grounded: np.ndarray, dt: float) -> None:
+    def _step(self, cmd: np.ndarray, wind_time_s: float | None = None) -> None:
         if self.fleet is None:
-            self.pos, self.vel = step_vehicles(self.pos, self.vel, cmd, self.w, self.limits, dt)
-        else:
-            self.pos, self.vel = self.fleet.integrate(
-                self.pos, self.vel, cmd, grounded, self.w, self.limits, dt
-            )
+            self.world.step(cmd, wind_time_s=wind_time_s, integrate=step_vehicles)
+            return
+        fleet, grounded = self.fleet, self.grounded
+
+        def integrate(
+            pos: np.ndarray,
+            vel: np.ndarray,
+            c: np.ndarray,
+            w: np.ndarray,
+            limits: VehicleLimits,
+            dt: float,
+        ) -> tuple[np.ndarray, np.ndarray]:
+            return fleet.integrate(pos, vel, c, grounded, w, limits, dt)
+
+        self.world.step(cmd, wind_time_s=wind_time_s, integrate=integrate)
 
     def _preflight(self) -> None:
         """Real time, from the moment the world starts (the autopilots answer while agents come
         up), until every vehicle hovers under its agent, or the timeout: then those that do."""
         assert self.fleet is not None
         dt = self.s.dt_s
-        t0 = self.now()
+        t0 = self.clock.monotonic()
         timeout = self.s.mavlink.preflight_timeout_s
         j = 0
         while True:
             boot = j * dt
-            self._unscored_tick(boot, dt)
+            self._unscored_tick(boot)
             self._commands()
             # Airborne under its agent, told to hold (done climbing) and no longer climbing.
-            settled = np.abs(self.vel[:, 2]) < 0.3
+            settled = np.abs(self.world.vel[:, 2]) < 0.3
             ready = settled & np.array([ap.ready(boot) for ap in self.fleet.autopilots])
             if (ready | (self.seen & ~self.alive)).all():  # a crashed agent is not waited for
                 break
-            if self.now() - t0 > timeout:
+            if self.clock.monotonic() - t0 > timeout:
                 for ap in self.fleet.autopilots:
                     if not ap.ready(boot):
                         log.warning("world: not ready after %.0f s: %s", timeout, ap.describe())
                 break
             j += 1
-            pause = t0 + j * dt - self.now()
-            if pause > 0:
-                time.sleep(pause)
+            self.clock.sleep(t0 + j * dt - self.clock.monotonic())
         self.flying = ready & self.alive
         self.boot0_s = (j + 1) * dt
         log.info(
             "world: preflight took %.1f s; %d of %d vehicles flying",
-            self.now() - t0,
+            self.clock.monotonic() - t0,
             self.flying.sum(),
             self.n,
         )
@@ -265,39 +261,40 @@ class WorldNode:
         settle = int(2.0 / dt)
         for _ in range(int(90.0 / dt)):
             boot += dt
-            self._unscored_tick(boot, dt)
+            self._unscored_tick(boot)
             if all(ap.landed for ap in self.fleet.autopilots) or not self.alive.any():
                 settle -= 1  # a few seconds more, so that the agents hear they are down
                 if settle == 0:
                     break
-            time.sleep(0.001)
+            self.clock.sleep(0.001)
         return sum(ap.landed and not ap.armed for ap in self.fleet.autopilots)
 
     def _wait_for_agents(self) -> None:
-        deadline = self.now() + self.start_timeout_s
-        while self.now() < deadline:
+        deadline = self.clock.monotonic() + self.start_timeout_s
+        while self.clock.monotonic() < deadline:
             self._membership()
             if self.alive.all():
                 return
-            time.sleep(0.01)
+            self.clock.sleep(0.01)
         log.warning("world: only %d of %d agents came up; flying those", self.alive.sum(), self.n)
 
     def _wait_for_answers(self, tick: int) -> None:
-        deadline = self.now() + self.lockstep_timeout_s
-        boot_ms = int(round((self.boot0_s + tick * self.s.dt_s) * 1000))
+        deadline = self.clock.monotonic() + self.lockstep_timeout_s
+        boot_s = self.boot0_s + tick * self.s.dt_s
+        boot_ms = int(round(boot_s * 1000))
         while True:
             self._commands()
             self._membership()
             answered = self.cmd_tick >= tick
             if self.fleet is not None:
-                self.fleet.pump(self.boot0_s + tick * self.s.dt_s, self.pos)
+                self.fleet.pump(boot_s, self.world.pos)
                 sp = np.array([ap.setpoint_boot_ms for ap in self.fleet.autopilots])
                 answered = answered & (sp >= boot_ms)
             # An agent that missed several ticks in a row is not waited for until it answers.
             waiting = self.alive & self.flying & ~answered & (self.misses < MAX_MISSES)
             if not waiting.any():
                 return
-            if self.now() > deadline:
+            if self.clock.monotonic() > deadline:
                 self.misses[waiting] += 1
                 log.warning(
                     "world: tick %d: no answer from agents %s",
@@ -305,32 +302,32 @@ class WorldNode:
                     np.flatnonzero(waiting).tolist(),
                 )
                 return
-            time.sleep(0.0002)
+            self.clock.sleep(0.0002)
 
-    def _arrived(self) -> bool:
-        live = self.alive
-        if not live.any() or not self.route_done[live].all():
-            return False
-        tol = self.s.algorithm.formation_tolerance_m
-        err = np.linalg.norm(self.ideal[live] - self.pos[live], axis=-1)
-        end = np.asarray(self.s.route.end_m)
-        near = np.linalg.norm(self.centre[live].mean(axis=0) - end) <= self.s.route.arrive_radius_m
-        return bool(near and err.max() <= tol)
+    def _tick_commands(self, k: int, t0: float) -> np.ndarray:
+        """Tick k's commands, once they are in: lockstep waits for the answers to tick k;
+        realtime waits until the tick's time on the clock and takes what has arrived."""
+        lockstep = self.clock.pacing is Pacing.LOCKSTEP
+        if lockstep:
+            self._wait_for_answers(k)
+        else:
+            # Commands wait in their queue until the tick.
+            self.clock.sleep(t0 + (k + 1) * self.s.dt_s - self.clock.monotonic())
+            self._commands()
+            self._membership()
+        if self.fleet is not None:
+            boot = self.boot0_s + k * self.s.dt_s
+            self.fleet.pump(boot, self.world.pos)
+            cmd, self.grounded = self.fleet.control(boot, self.world.pos)
+            return cmd
+        if lockstep:
+            fresh = self.cmd_tick >= k
+        else:  # an old command holds: the vehicle hovers
+            age = self.clock.monotonic() - self.cmd_time
+            fresh = age <= self.s.vehicle.command_timeout_s
+        return np.where((fresh & self.alive)[:, None], self.cmd, 0.0)
 
-    def run(self) -> WorldResult:
-        s, dt = self.s, self.s.dt_s
-        frames = int(round(s.run.max_duration_s / dt))
-        rec = Recorder(
-            dt,
-            {
-                "scenario": s.name,
-                "seed": s.seed,
-                "backend": "processes",
-                "clock": self.clock,
-                "route_end_m": list(self.s.route.end_m),
-            },
-        )
-        arrived = False
+    def run(self) -> RunResult:
         if self.fleet is None:
             self._wait_for_agents()
             if not self.alive.any():
@@ -338,59 +335,34 @@ class WorldNode:
         else:
             self._preflight()
             self._announce_start()
-        t0 = self.now()
+        t0 = self.clock.monotonic()
         announce_s = t0 + 1.0
-        grounded = np.zeros(self.n, dtype=np.bool_)
-        for k in range(frames + 1):
-            stamp = k * dt
-            self._tick = k
-            self._publish_states(k, stamp)
-            if self.clock == "lockstep":
-                self._wait_for_answers(k)
-            else:
-                target = t0 + (k + 1) * dt
-                pause = target - self.now()
-                if pause > 0:
-                    time.sleep(pause)  # commands wait in their queue until the tick
-                self._commands()
-                self._membership()
-            if self.fleet is not None:
-                self.fleet.pump(self.boot0_s + stamp, self.pos)
-                cmd, grounded = self.fleet.control(self.boot0_s + stamp, self.pos)
-                if self.now() > announce_s:  # for an agent that missed the first one
-                    announce_s = self.now() + 1.0
-                    self._announce_start()
-            else:
-                fresh = (self.now() - self.cmd_time) <= s.vehicle.command_timeout_s
-                if self.clock == "lockstep":
-                    fresh = self.cmd_tick >= k
-                cmd = np.where((fresh & self.alive)[:, None], self.cmd, 0.0)
-            rec.append(
-                positions_m=self.pos,
-                velocities_m_s=ground_velocity(self.vel, self.w),
+        world = self.world
+        while True:
+            k = self._tick = world.tick + 1
+            self._publish_states(k, k * self.s.dt_s)
+            cmd = self._tick_commands(k, t0)
+            if self.fleet is not None and self.clock.monotonic() > announce_s:
+                announce_s = self.clock.monotonic() + 1.0  # for an agent that missed the first
+                self._announce_start()
+            ended = world.record(
                 commands_m_s=cmd,
                 modes=self.mode,
                 ideal_m=self.ideal,
                 centre_m=self.centre,
                 heading_rad=self.heading,
-                wind_m_s=self.w,
+                route_done=self.route_done,
                 alive=self.alive & self.flying,
             )
-            if self.progress is not None:
-                self.progress(k, frames)
-            if s.run.stop_on_arrival and self._arrived():
-                arrived = True
+            if ended:
                 break
-            if k == frames or (self.seen.any() and not self.alive.any()):
-                break
-            self.w = self.wind.velocity_m_s(stamp, self.pos)
-            self._integrate(cmd, grounded, dt)
-        wall_s = self.now() - t0
-        self._control.put(encode(RunControl(seq=2, state="done", tick=k, stamp_s=k * dt)))
+            self._step(cmd)
+        wall_s = self.clock.monotonic() - t0
+        self._control.put(encode(RunControl(seq=2, state="done", tick=k, stamp_s=k * self.s.dt_s)))
         if self.fleet is not None:
             landed = self._landing()
             log.info("world: %d of %d vehicles landed and disarmed", landed, self.n)
-        return WorldResult(rec.finish(), self.field, arrived, dict(self.drops), wall_s)
+        return world.result(drops=self.drops, wall_s=wall_s)
 
     def close(self) -> None:
         if self.fleet is not None:

@@ -14,6 +14,7 @@ Arrays (F = number of frames recorded, N = agents), all float64 unless stated:
 | heading_rad        | (F, N)     | the agent's own estimate of the structure's heading (ENU yaw)|
 | wind_m_s           | (F, N, 3)  | wind velocity acting on each vehicle                         |
 | alive              | (F, N) b1  | the agent was flying (False after it was killed or left)     |
+| route_done         | (F, N) b1  | the agent reported its route done (formed, carrot at the end)|
 
 `trajectories.npz` (numpy's zip of .npy files, readable without skyflock) holds these keys plus
 `dt_s` (scalar) and `meta_json` (a JSON string: scenario name, seed, backend, skyflock version).
@@ -40,6 +41,7 @@ ARRAY_KEYS = (
     "heading_rad",
     "wind_m_s",
     "alive",
+    "route_done",
 )
 
 
@@ -55,6 +57,7 @@ class Recording:
     heading_rad: np.ndarray
     wind_m_s: np.ndarray
     alive: np.ndarray
+    route_done: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -100,7 +103,7 @@ class Recorder:
             self._rows[k].append(np.array(row[k], copy=True))
 
     def finish(self) -> Recording:
-        dtypes = {"modes": np.int8, "alive": np.bool_}
+        dtypes = {"modes": np.int8, "alive": np.bool_, "route_done": np.bool_}
         stacked: dict[str, np.ndarray] = {
             k: np.stack(v).astype(dtypes.get(k, np.float64)) for k, v in self._rows.items()
         }
