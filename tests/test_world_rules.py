@@ -1,0 +1,144 @@
+"""world.rules: the one arrival rule and formation test; world.world.World's stop rules."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from protocol.scenario import AgentsConfig, RouteConfig, RunConfig
+from protocol.scenario_file import load_scenario
+from world.rules import Outcome, arrived, formation_complete
+from world.world import World
+
+END = np.array([30.0, 0.0, 20.0])
+TOL = 1.0
+RADIUS = 2.0
+
+
+def frame(n: int = 3) -> dict[str, np.ndarray]:
+    """A formed line of `n` agents whose centre estimates sit at the route's end."""
+    pos = END + np.array([[0.0, 6.0 * (i - (n - 1) / 2), 0.0] for i in range(n)])
+    return {
+        "pos_m": pos,
+        "ideal_m": pos + [0.5, 0.0, 0.0],
+        "centre_m": np.repeat(END[None], n, axis=0),
+        "route_done": np.ones(n, dtype=bool),
+        "alive": np.ones(n, dtype=bool),
+    }
+
+
+def arr(f: dict[str, np.ndarray]) -> bool:
+    return arrived(**f, end_m=END, arrive_radius_m=RADIUS, tolerance_m=TOL)
+
+
+def test_a_formed_swarm_at_the_end_with_its_route_done_has_arrived() -> None:
+    assert arr(frame()) is True
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        lambda f: f["route_done"].__setitem__(1, False),  # one agent's route is not done
+        lambda f: f["ideal_m"].__setitem__((2, 0), f["pos_m"][2, 0] + 1.01),  # out of formation
+        lambda f: f["centre_m"].__iadd__([RADIUS + 0.01, 0.0, 0.0]),  # centre short of the end
+        lambda f: f["alive"].__setitem__(slice(None), False),  # nobody alive
+    ],
+    ids=["route_not_done", "out_of_formation", "centre_far", "nobody_alive"],
+)
+def test_any_missing_condition_means_not_arrived(change) -> None:
+    f = frame()
+    change(f)
+    assert arr(f) is False
+
+
+def test_only_alive_agents_count() -> None:
+    f = frame()
+    f["alive"][1] = False
+    f["route_done"][1] = False
+    f["ideal_m"][1] += 50.0
+    f["centre_m"][1] += 50.0
+    assert arr(f) is True
+
+
+def test_the_centre_is_the_mean_of_the_estimates_and_the_bounds_are_inclusive() -> None:
+    f = frame()
+    f["centre_m"] = f["centre_m"] + np.array([[RADIUS + 1, 0, 0], [-(RADIUS + 1), 0, 0], [0, 0, 0]])
+    assert arr(f) is True  # each estimate far, the mean on the end
+    f = frame()
+    f["ideal_m"] = f["pos_m"] + [TOL, 0.0, 0.0]
+    assert formation_complete(f["pos_m"], f["ideal_m"], f["alive"], TOL)
+    assert arr(f) is True
+
+
+def world(run: RunConfig) -> World:
+    s = load_scenario("formation")
+    s = replace(
+        s,
+        agents=AgentsConfig(count=3, start_extent_m=(8.0, 8.0, 2.0)),
+        route=RouteConfig(destination_m=tuple(END)),  # type: ignore[arg-type]
+        run=run,
+    )
+    return World(s, {})
+
+
+def record(w: World, f: dict[str, np.ndarray]) -> bool:
+    n = w.n
+    return w.record(
+        commands_m_s=np.zeros((n, 3)),
+        modes=np.zeros(n, np.int8),
+        ideal_m=f["ideal_m"],
+        centre_m=f["centre_m"],
+        heading_rad=np.zeros(n),
+        route_done=f["route_done"],
+        alive=f["alive"],
+    )
+
+
+def at_end(w: World) -> dict[str, np.ndarray]:
+    """What the agents would report, with the world's vehicles placed on the formed frame."""
+    f = frame(w.n)
+    w.pos = f["pos_m"].copy()
+    return f
+
+
+def test_the_world_stops_on_arrival_and_says_so() -> None:
+    w = world(RunConfig(max_duration_s=1.0))
+    f = at_end(w)
+    f["route_done"][0] = False
+    assert record(w, f) is False
+    f["route_done"][0] = True
+    assert record(w, f) is True
+    result = w.result()
+    assert result.outcome is Outcome.ARRIVED and result.arrived
+    assert result.recording.frames == 1
+    assert result.recording.route_done[:, 0].tolist() == [False, True]
+
+
+def test_without_stop_on_arrival_the_run_times_out_arrived() -> None:
+    w = world(RunConfig(max_duration_s=0.1, stop_on_arrival=False))  # 5 ticks at 50 Hz
+    f = at_end(w)
+    ends = [record(w, f) for _ in range(6)]
+    assert ends == [False] * 5 + [True]
+    assert w.outcome is Outcome.ARRIVED
+    with pytest.raises(RuntimeError):
+        record(w, f)
+
+
+def test_stop_on_formation_stops_on_the_first_complete_frame() -> None:
+    w = world(RunConfig(max_duration_s=1.0, stop_on_formation=True))
+    f = at_end(w)
+    f["route_done"][:] = False
+    assert record(w, {**f, "ideal_m": f["ideal_m"] + [2.0, 0.0, 0.0]}) is False
+    assert record(w, f) is True
+    assert w.outcome is Outcome.STOPPED and not w.arrived
+
+
+def test_the_run_ends_when_every_agent_has_left() -> None:
+    w = world(RunConfig(max_duration_s=1.0))
+    f = at_end(w)
+    f["route_done"][:] = False
+    assert record(w, f) is False
+    assert record(w, {**f, "alive": np.zeros(3, bool)}) is True
+    assert w.outcome is Outcome.AGENTS_LOST
