@@ -11,6 +11,8 @@ drives, with the same stop rules). Deterministic for a given scenario and seed.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -87,6 +89,7 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResul
     )
     alive = np.ones(n, dtype=np.bool_)
     outbox: TickOutput | None = None
+    t0 = time.perf_counter()
     while True:
         out = _tick(brains, (world.tick + 1) * s.dt_s, world, world.sense(), outbox)
         st = brains.structure
@@ -100,6 +103,6 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResul
             alive=alive,
         )
         if ended:
-            return world.result()
+            return world.result(wall_s=time.perf_counter() - t0)
         world.step(out.command_m_s)
         outbox = out

@@ -1,8 +1,8 @@
 """Fly a scenario on a backend and write everything a user looks at afterwards.
 
 Writes, in the output folder: `scenario.json` (the resolved scenario, every value used),
-`metrics.json` (world.metrics plus run facts), `trajectories.npz` (world.recording's format) and
-the PNG plots of deploy.plots.
+`metrics.json` (world.metrics plus run facts, among them the world's `arrived` and `outcome`),
+`trajectories.npz` (world.recording's format) and the PNG plots of deploy.plots.
 """
 
 from __future__ import annotations
