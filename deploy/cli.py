@@ -11,11 +11,11 @@ import json
 import logging
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from protocol.errors import ConfigError, SkyflockError
-from protocol.scenario import Shape
+from protocol.scenario import Scenario, Shape
 
 __all__ = ["main"]
 
@@ -212,6 +212,69 @@ def run_scenarios() -> int:
     return 0
 
 
+# The impairment flags of `skyflock run`, by the scenario field each one sets.
+IMPAIRMENT_FLAGS = {
+    "latency_ms": "--latency-ms",
+    "jitter_ms": "--jitter-ms",
+    "dropout": "--dropout",
+    "burst": "--burst",
+}
+
+
+def check_inproc_options(
+    scenario: Scenario, *, clock: str, impairment: Mapping[str, float]
+) -> None:
+    """Refuse what the in-process runner would otherwise ignore: it steps in lockstep and does
+    not apply link impairment, so a realtime or impaired run would silently fly clean."""
+    if clock != "lockstep":
+        raise ConfigError(
+            "--clock",
+            "lockstep with --backend inproc (it always steps in lockstep; "
+            "realtime needs --backend processes)",
+            clock,
+        )
+    for name, value in impairment.items():
+        raise ConfigError(  # the first one given: the message names it
+            IMPAIRMENT_FLAGS[name],
+            "no impairment with --backend inproc (it does not apply link impairment; "
+            "use --backend processes)",
+            value,
+        )
+    for name in IMPAIRMENT_FLAGS:
+        value = getattr(scenario.comms, name)
+        if value:
+            raise ConfigError(
+                f"scenario.comms.{name}",
+                "0 with --backend inproc (it does not apply link impairment; "
+                "use --backend processes)",
+                value,
+            )
+
+
+def rounded(value: object, digits: int = 3) -> object:
+    """`value` with every float rounded to `digits` decimals, for printing (not for files)."""
+    if isinstance(value, float):
+        return round(value, digits)
+    if isinstance(value, dict):
+        return {k: rounded(v, digits) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [rounded(v, digits) for v in value]
+    return value
+
+
+SUMMARY_KEYS = (
+    "agents",
+    "formation",
+    "frames",
+    "formation_frames",
+    "recovery_frames",
+    "min_separation_m",
+    "min_obstacle_clearance_m",
+    "arrived",
+    "final_formation_error_m",
+)
+
+
 def run_run(
     scenario_ref: str,
     *,
@@ -223,7 +286,7 @@ def run_run(
     plots: bool,
     quiet: bool,
     clock: str = "lockstep",
-    impairment: dict[str, float] | None = None,
+    impairment: Mapping[str, float] | None = None,
     vehicles: str = "bus",
 ) -> int:
     from dataclasses import replace
@@ -231,37 +294,28 @@ def run_run(
     from deploy.outputs import fly_and_report
     from protocol.scenario_file import load_scenario, validate_scenario, with_overrides
 
+    impairment = dict(impairment or {})
     scenario = with_overrides(
         load_scenario(scenario_ref), agents=agents, shape=formation, seed=seed
     )
-    if impairment:
-        comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
-        scenario = validate_scenario(replace(scenario, comms=comms))
-    out_dir = out if out is not None else Path("out") / scenario.name
     if vehicles == "mavlink" and backend != "processes":
         raise ConfigError(
             "--vehicles", "bus with --backend inproc (mavlink needs processes)", vehicles
         )
+    if backend == "inproc":
+        check_inproc_options(scenario, clock=clock, impairment=impairment)
+    if impairment:
+        comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
+        scenario = validate_scenario(replace(scenario, comms=comms))
+    out_dir = out if out is not None else Path("out") / scenario.name
     metrics = fly_and_report(
         scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles
     )
-    summary = {
-        k: metrics[k]
-        for k in (
-            "agents",
-            "formation",
-            "frames",
-            "formation_frames",
-            "recovery_frames",
-            "min_separation_m",
-            "min_obstacle_clearance_m",
-            "arrived",
-            "final_formation_error_m",
-        )
-    }
+    summary = {k: metrics[k] for k in SUMMARY_KEYS}
     summary["collisions"] = metrics["collisions"]["total"]
-    print(json.dumps(summary, indent=2))
-    print(f"wrote {out_dir}/metrics.json, trajectories.npz and plots", file=sys.stderr)
+    print(json.dumps(rounded(summary), indent=2))
+    written = "metrics.json, trajectories.npz" + (" and plots" if plots else "")
+    print(f"wrote {out_dir}/{written}", file=sys.stderr)
     return 0
 
 
@@ -294,6 +348,7 @@ def _run_process(args: argparse.Namespace) -> int:
             out=args.out,
             quiet=args.quiet,
             mavlink_base_port=args.mavlink,
+            zenoh_config=args.zenoh_config,
         )
     if args.command == "agent":
         return nodes.run_agent(
@@ -313,7 +368,11 @@ def _run_process(args: argparse.Namespace) -> int:
         if not (math.isfinite(args.interval) and args.interval > 0):
             raise ConfigError("--interval", "a number of seconds > 0", args.interval)
         return run_monitor(
-            connect=connect, swarm=args.swarm, interval_s=args.interval, duration_s=args.duration
+            connect=connect,
+            swarm=args.swarm,
+            interval_s=args.interval,
+            duration_s=args.duration,
+            zenoh_config=args.zenoh_config,
         )
     if args.spacing is not None and not (math.isfinite(args.spacing) and args.spacing > 0):
         raise ConfigError("--spacing", "a number > 0", args.spacing)
@@ -325,6 +384,7 @@ def _run_process(args: argparse.Namespace) -> int:
         spacing_m=args.spacing,
         destination_m=_destination(args.destination),
         run_state={"start": "running", "resume": "running"}.get(run_state or "", run_state),
+        zenoh_config=args.zenoh_config,
     )
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from protocol.errors import PeerMessageError
 from protocol.keys import Keys
@@ -38,10 +39,15 @@ def render(latest: dict[int, tuple[AgentStatus, float]], now_s: float) -> str:
 
 
 def run_monitor(
-    *, connect: Sequence[str], swarm: str, interval_s: float, duration_s: float | None
+    *,
+    connect: Sequence[str],
+    swarm: str,
+    interval_s: float,
+    duration_s: float | None,
+    zenoh_config: Path | None = None,
 ) -> int:
     keys = Keys(swarm)
-    bus = ZenohBus(connect)
+    bus = ZenohBus(connect, config_file=zenoh_config)
     latest: dict[int, tuple[AgentStatus, float]] = {}
     bad = 0
     sub = bus.subscribe(keys.monitor(), capacity=4096)

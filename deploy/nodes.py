@@ -62,6 +62,7 @@ def run_world(
     out: Path,
     quiet: bool,
     mavlink_base_port: int | None = None,
+    zenoh_config: Path | None = None,
 ) -> int:
     """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
     `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i)."""
@@ -72,7 +73,7 @@ def run_world(
     if mavlink_base_port is not None:
         ports = _mavlink_ports("--mavlink", mavlink_base_port, scenario.agents.count)
     out.mkdir(parents=True, exist_ok=True)
-    bus = ZenohBus(connect)
+    bus = ZenohBus(connect, config_file=zenoh_config)
     progress_file = out / "progress.json"
     last = [0.0]
 
@@ -200,6 +201,7 @@ def run_mission(
     spacing_m: float | None,
     destination_m: tuple[float, float, float] | None,
     run_state: str | None = None,
+    zenoh_config: Path | None = None,
 ) -> int:
     """Publish one mission message (and, with `run_state`, a run control) to a swarm."""
     if (formation, spacing_m, destination_m, run_state) == (None, None, None, None):
@@ -209,7 +211,7 @@ def run_mission(
             "--resume, --land",
             "none",
         )
-    bus = ZenohBus(connect)
+    bus = ZenohBus(connect, config_file=zenoh_config)
     seq = int(time.time() * 1000)
     sent: list[object] = []
     try:
