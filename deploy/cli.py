@@ -428,8 +428,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"skyflock: {exc}", file=sys.stderr)
         return 2
     except SkyflockError as exc:
+        signum = getattr(exc, "signum", None)  # deploy.launcher.StopSignalError
         print(f"skyflock: {exc}", file=sys.stderr)
-        return 1
+        return 128 + signum if isinstance(signum, int) else 1
     except KeyboardInterrupt:
         print("skyflock: interrupted", file=sys.stderr)
         return 130

@@ -1,13 +1,18 @@
 """The one-host launcher: a Zenoh router, the world and N agents, each its own OS process.
 
-Every process it starts it stops, by its PID: on completion, on Ctrl-C and on failure (SIGTERM,
-then SIGKILL after a grace period). The router listens on a free loopback port; every process
-logs to `OUT/logs/NAME.log`. The run's scenario is the resolved `OUT/scenario.json`, so that the
-world and every agent fly exactly the same settings.
+Every process it starts it stops, by its PID: on completion (agents get a grace period to leave
+on the world's "done"), on failure, and when the launcher is told to stop by SIGTERM, SIGINT or
+SIGHUP: then every process gets SIGTERM at once, SIGKILL after the grace period, and
+`StopSignalError` names the signal. On Linux each child also gets SIGTERM from the kernel if the
+launcher dies without cleaning up (SIGKILL; PR_SET_PDEATHSIG). The router listens on a free
+loopback port outside the kernel's ephemeral range (deploy.ports) and is started again on another
+one if it cannot listen. Every process logs to `OUT/logs/NAME.log`. The run's scenario is the
+resolved `OUT/scenario.json`, so that the world and every agent fly exactly the same settings.
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -15,51 +20,66 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable
-from contextlib import suppress
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
+from deploy.ports import free_port, free_udp_ports
 from protocol.errors import SkyflockError
 
-__all__ = ["Launcher", "LaunchError", "free_port", "free_udp_ports"]
+__all__ = [
+    "STOP_SIGNALS",
+    "StopSignalError",
+    "LaunchError",
+    "Launcher",
+    "RouterExitedError",
+    "free_port",
+    "free_udp_ports",
+]
 
 log = logging.getLogger(__name__)
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+ROUTER_STARTS = 3  # a router whose port was taken meanwhile is started again on another one
 
 
 class LaunchError(SkyflockError):
     """A process of the swarm failed to start or died unexpectedly."""
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+class RouterExitedError(LaunchError):
+    """The router process exited before it listened (its port may have been taken meanwhile)."""
 
 
-def free_udp_ports(count: int, tries: int = 50) -> int:
-    """A base port B such that UDP ports B .. B + count - 1 on 127.0.0.1 are free now."""
-    for _ in range(tries):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = int(s.getsockname()[1])
-        if base + count >= 65536:
-            continue
-        socks = []
-        try:
-            for p in range(base, base + count):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise LaunchError(f"no {count} consecutive free UDP ports on 127.0.0.1")
+class StopSignalError(SkyflockError):
+    """The launcher was told to stop by signal `signum` and stopped everything it started."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        name = signal.Signals(signum).name
+        super().__init__(f"stopped by {name}: every process of the run was stopped")
+
+
+def _child_setup(nice: int, parent: int) -> Callable[[], None]:
+    """What a child runs before exec: its niceness, and SIGTERM when its parent dies."""
+    prctl: Any = None
+    with suppress(OSError, AttributeError):
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # Linux (glibc, musl)
+
+    def setup() -> None:
+        if nice:
+            os.nice(nice)
+        if prctl is not None:
+            prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+            if os.getppid() != parent:  # the parent died before that took effect
+                os._exit(1)
+
+    return setup
 
 
 # Zenoh's thread pools per process. An agent moves a few kilobytes per tick, so one worker per
@@ -74,14 +94,21 @@ HUB_RUNTIME = "(app: (worker_threads: 2))"
 
 
 def wait_listening(
-    router: subprocess.Popen[bytes], port: int, timeout_s: float = 20.0, log: Path | None = None
+    router: subprocess.Popen[bytes],
+    port: int,
+    timeout_s: float = 20.0,
+    log: Path | None = None,
+    cancelled: Callable[[], bool] = lambda: False,
 ) -> None:
-    """Return once the router process `router` accepts TCP connections on 127.0.0.1:`port`."""
+    """Return once the router process `router` accepts TCP connections on 127.0.0.1:`port`, or
+    as soon as `cancelled()` is true."""
     see = f"; see {log}" if log else ""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        if cancelled():
+            return
         if router.poll() is not None:
-            raise LaunchError(f"the router exited with code {router.returncode}{see}")
+            raise RouterExitedError(f"the router exited with code {router.returncode}{see}")
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             if s.connect_ex(("127.0.0.1", port)) == 0:
                 return
@@ -95,7 +122,9 @@ def _cli(*args: str) -> list[str]:
 
 @dataclass
 class Launcher:
-    """Start and stop a swarm on this host; `run()` waits for the world to finish."""
+    """Start and stop a swarm on this host. As a context manager it also takes over SIGTERM,
+    SIGINT and SIGHUP while the swarm runs (from the main thread): the first one makes
+    `wait_world` raise `StopSignalError` and the exit stop everything at once."""
 
     scenario_path: Path
     agents: int
@@ -111,6 +140,8 @@ class Launcher:
     grace_s: float = 5.0
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     killed: set[str] = field(default_factory=set)
+    signalled: int | None = None  # the first stop signal received, if any
+    _signals: ExitStack = field(default_factory=ExitStack, repr=False)
 
     @property
     def endpoint(self) -> str:
@@ -133,28 +164,66 @@ class Launcher:
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
                 env=env,
-                preexec_fn=(lambda: os.nice(nice)) if nice else None,
+                preexec_fn=_child_setup(nice, os.getpid()),
             )
         self.procs[name] = p
         log.debug("started %s pid %d", name, p.pid)
         return p
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        if self.signalled is None:
+            self.signalled = signum
+            log.warning("%s: stopping every process of the run", signal.Signals(signum).name)
+
+    def _check_signal(self) -> None:
+        if self.signalled is not None:
+            raise StopSignalError(self.signalled)
+
+    @contextmanager
+    def signals(self) -> Iterator[None]:
+        """Within: SIGTERM, SIGINT and SIGHUP only record themselves in `signalled` (the
+        launcher's loops act on it); the previous handlers come back afterwards."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        old = {sig: signal.signal(sig, self._on_signal) for sig in STOP_SIGNALS}
+        try:
+            yield
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
 
     def start(self) -> None:
         """Start router, world and agents; if any start fails, stop what was started."""
         try:
             self._start()
         except BaseException:
-            self.stop()
+            self.stop(at_once=True)
             raise
 
-    def _wait_router(self, timeout_s: float = 20.0) -> None:
-        wait_listening(self.procs["router"], self.port, timeout_s, self.out_dir / "logs/router.log")
+    def _start_router(self) -> None:
+        chosen = bool(self.port)
+        for attempt in range(1, ROUTER_STARTS + 1):
+            if not chosen:
+                self.port = free_port()
+            router = self._spawn("router", _cli("router", "--listen", self.endpoint))
+            try:
+                wait_listening(
+                    router,
+                    self.port,
+                    20.0,
+                    self.out_dir / "logs/router.log",
+                    cancelled=lambda: self.signalled is not None,
+                )
+                return
+            except RouterExitedError:
+                if chosen or attempt == ROUTER_STARTS:
+                    raise
+                log.warning("the router could not listen on port %d; another port", self.port)
 
     def _start(self) -> None:
-        if not self.port:
-            self.port = free_port()
-        self._spawn("router", _cli("router", "--listen", self.endpoint))
-        self._wait_router()
+        self._start_router()
+        self._check_signal()
         common = ["--connect", self.endpoint, "--swarm", self.swarm, "--clock", self.clock]
         world = ["--out", str(self.out_dir), "--quiet"]
         if self.vehicles == "mavlink":
@@ -169,6 +238,7 @@ class Launcher:
 
             takeoff = takeoff_altitudes(load_scenario(str(self.scenario_path)))
         for i in range(self.agents):
+            self._check_signal()
             vehicle = []
             if takeoff is not None:
                 vehicle = [
@@ -183,6 +253,7 @@ class Launcher:
                 nice=self.agent_nice,
                 runtime=AGENT_RUNTIME,
             )
+        self._check_signal()
 
     def kill(self, name: str) -> None:
         """SIGKILL one process (the robustness test's crash)."""
@@ -195,10 +266,12 @@ class Launcher:
     def wait_world(
         self, timeout_s: float, progress: Callable[[int, int], None] | None = None
     ) -> int:
+        """Wait for the world to finish; `StopSignalError` as soon as a stop signal came."""
         world = self.procs["world"]
         deadline = time.monotonic() + timeout_s
         status = self.out_dir / "progress.json"
         while world.poll() is None:
+            self._check_signal()
             if time.monotonic() > deadline:
                 raise LaunchError(f"the world did not finish within {timeout_s:.0f} s")
             dead = [
@@ -216,35 +289,41 @@ class Launcher:
                     p = json.loads(status.read_text())
                     progress(int(p["frame"]), int(p["frames"]))
             time.sleep(0.2)
+        self._check_signal()
         if world.returncode != 0:
             raise LaunchError(
                 f"the world exited with {world.returncode}; see {self.out_dir}/logs/world.log"
             )
         return world.returncode
 
-    def stop(self) -> None:
-        """Stop every process this launcher started: agents first get the grace period to leave
-        on their own (the world's "done"), then SIGTERM, then SIGKILL; the router last."""
-        deadline = time.monotonic() + self.grace_s
-        for name, p in self.procs.items():
-            if name not in ("router", "world"):
+    def _wait(self, names: list[str], deadline: float, *, until_signal: bool = False) -> None:
+        """Wait for the processes `names` to exit, until `deadline` (monotonic seconds) or, with
+        `until_signal`, until a stop signal comes."""
+        for name in names:
+            p = self.procs[name]
+            while p.poll() is None and time.monotonic() < deadline:
+                if until_signal and self.signalled is not None:
+                    return
                 with suppress(subprocess.TimeoutExpired):
-                    p.wait(max(0.0, deadline - time.monotonic()))
+                    p.wait(min(0.05, max(0.0, deadline - time.monotonic())))
+
+    def stop(self, at_once: bool = False) -> None:
+        """Stop every process this launcher started. After a normal run the agents first get
+        the grace period to leave on their own (the world's "done"); `at_once` (or a stop signal)
+        skips that. Then SIGTERM, and SIGKILL after the grace period; the router last."""
+        others = [n for n in self.procs if n not in ("router", "world")]
+        if not at_once and self.signalled is None:
+            self._wait(others, time.monotonic() + self.grace_s, until_signal=True)
         for name, p in self.procs.items():
             if p.poll() is None and name != "router":
                 with suppress(ProcessLookupError):
                     p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + self.grace_s
-        for name, p in self.procs.items():
-            if name == "router":
-                continue
-            with suppress(subprocess.TimeoutExpired):
-                p.wait(max(0.0, deadline - time.monotonic()))
+        self._wait([n for n in self.procs if n != "router"], time.monotonic() + self.grace_s)
         router = self.procs.get("router")
         if router is not None and router.poll() is None:
-            router.send_signal(signal.SIGTERM)
-            with suppress(subprocess.TimeoutExpired):
-                router.wait(self.grace_s)
+            with suppress(ProcessLookupError):
+                router.send_signal(signal.SIGTERM)
+            self._wait(["router"], time.monotonic() + self.grace_s)
         for p in self.procs.values():
             if p.poll() is None:
                 with suppress(ProcessLookupError):
@@ -255,8 +334,19 @@ class Launcher:
         return [n for n, p in self.procs.items() if p.poll() is None]
 
     def __enter__(self) -> Launcher:
-        self.start()
+        self._signals = ExitStack()
+        self._signals.enter_context(self.signals())
+        try:
+            self.start()
+        except BaseException:
+            self._signals.close()
+            raise
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        try:
+            self.stop(at_once=exc_type is not None)
+        finally:
+            self._signals.close()
+        if exc_type is None:
+            self._check_signal()  # a signal during the normal stop: still not a clean run
