@@ -1,8 +1,13 @@
-"""The dependency rules of docs/architecture.md, checked on the source with `ast`."""
+"""The dependency rules of docs/architecture.md: the layers as import-linter contracts
+(pyproject.toml, run here and by CI), the rest checked on the source with `ast`: what agent and
+world may import, pure kernels, one module per adapter library, the agent process's imports."""
 
 from __future__ import annotations
 
 import ast
+import os
+import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -72,14 +77,39 @@ def test_agent_and_world_import_only_allowed_modules(path: Path) -> None:
     assert imported(path) - allowed == set()
 
 
-@pytest.mark.parametrize("path", modules("agent"), ids=rel)
-def test_agent_never_imports_world_or_deploy(path: Path) -> None:
-    assert imported(path) & {"world", "deploy"} == set()
+def _lint_imports(root: Path) -> subprocess.CompletedProcess[str]:
+    code = "import sys, importlinter.cli as c; sys.exit(c.lint_imports(no_cache=True))"
+    env = {**os.environ, "PYTHONPATH": str(root)}  # the tree under test, not an installed one
+    return subprocess.run(
+        [sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=120
+    )
 
 
-@pytest.mark.parametrize("path", modules("world"), ids=rel)
-def test_world_never_imports_agent_or_deploy(path: Path) -> None:
-    assert imported(path) & {"agent", "deploy"} == set()
+def test_layer_contracts_hold() -> None:
+    """deploy -> agent | world -> protocol: agent and world never import each other or deploy;
+    protocol imports none of the three (pyproject.toml's [tool.importlinter])."""
+    out = _lint_imports(ROOT)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "1 kept, 0 broken" in out.stdout
+
+
+@pytest.mark.parametrize(
+    ("module", "line"),
+    [
+        ("agent/zz_probe.py", "import world.kinematics\n"),
+        ("world/zz_probe.py", "def f():\n    from agent import brain\n"),
+        ("protocol/zz_probe.py", "import deploy.cli\n"),
+        ("agent/zz_probe.py", "from deploy import nodes\n"),
+    ],
+)
+def test_layer_contracts_catch_a_wrong_import(tmp_path: Path, module: str, line: str) -> None:
+    for package in PACKAGES:
+        shutil.copytree(ROOT / package, tmp_path / package, ignore=shutil.ignore_patterns("*.pyc"))
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    (tmp_path / module).write_text(line, encoding="utf-8")
+    out = _lint_imports(tmp_path)
+    assert out.returncode != 0
+    assert "BROKEN" in out.stdout and module.replace("/", ".").removesuffix(".py") in out.stdout
 
 
 @pytest.mark.parametrize("path", modules("protocol"), ids=rel)
@@ -124,8 +154,6 @@ def test_cli_names_every_paper_experiment() -> None:
 
 def test_agent_process_imports_no_world_plotting_or_scipy() -> None:
     """An agent process is a hundred copies of itself: what it imports, it pays for in memory."""
-    import subprocess
-
     code = (
         "import sys; import deploy.cli as c; c.build_parser(); "
         "import deploy.nodes, agent.node, agent.route, agent.mavlink_vehicle; "
