@@ -9,7 +9,7 @@ runner has B = N. Nothing here knows about transports, processes or files.
 Virtual structure (section 3, readings in docs/algorithm.md):
 - Eq 3: the centre starts at the mean of the positions the agent knows (its own and its
   positions table) once it knows every member or `init_wait_s` has passed.
-- Eq 18, sign and 1/N mended (paper-notes 7): V_c = clamp(V_dest - W_restore * mean(D_j)), with
+- Eq 18 mended (docs/algorithm.md, note 7): V_c = clamp(V_dest - W_restore * mean(D_j)), with
   V_dest = W_destination (target - centre): the structure is pulled toward its target and waits
   for agents that lag.
 - Leaderless consistency: each agent nudges its centre and heading toward the mean of its

@@ -2,7 +2,7 @@
 
 Pure numpy, batch-first: `slot` and `count` are arrays (B,), the result is (B, 3). Offsets are in
 the structure's local frame (x forward, y left, z up) and are turned into the world frame (ENU) by
-`to_world`. Formations are horizontal (paper-notes 1: the paper's Unity y axis is up).
+`to_world`. Formations are horizontal (docs/algorithm.md, note 1: the paper's Unity y axis is up).
 
 Readings of the printed equations (docs/algorithm.md):
 - Eq 4 (line) adds a scalar to a vector; the axis is a named option (`LineAxis`).

@@ -91,7 +91,7 @@ def obstacle_repulsion(
     weight: float,
     mode: ObstacleRepulsion,
 ) -> np.ndarray:
-    """Eqs 19-21 with the direction Eq 21 omits (paper-notes 8): (B, 3).
+    """Eqs 19-21 with the direction Eq 21 omits (docs/algorithm.md, note 8): (B, 3).
 
     `mean`: f = W (R - |P_av - P|) unit(P_av - P), P_av the mean of the points (Eq 19).
     `sum`: f = sum_k W (R - |p_k - P|) unit(p_k - P) (no cancelling between two obstacles).
@@ -236,7 +236,7 @@ def avoidance_velocity(
     """Eqs 22-23: V_new = (1 - W_adj) V_i + W_adj (F_avoid + F_sep + F_coh + F_ali).
 
     `momentum` (as printed): F_avoid = f_oc + V_i, so V_new = V_i + W_adj (sum of the forces):
-    the agent keeps its momentum and turns away. `damped` (paper-notes 9, V_i counted once):
+    the agent keeps its momentum and turns away. `damped` (docs/algorithm.md, note 9: V_i once):
     F_avoid = f_oc, so the velocity relaxes toward the forces. The escape term joins the forces.
     """
     forces = f_obstacle + f_separation + f_cohesion + f_alignment + f_escape

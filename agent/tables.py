@@ -276,7 +276,7 @@ def classify(
 
     An obstacle inside the exclusion boundary is inside the obstacle boundary too (the exclusion
     boundary is the smaller one), so the collision-risk obstacles are those of the obstacle
-    boundary (paper-notes 11).
+    boundary (docs/algorithm.md, note 11).
     """
     dp = peers.entries.pos_m - pos_m[:, None, :]
     d2_peer = np.einsum("bki,bki->bk", dp, dp)

@@ -2,7 +2,7 @@
 
 Each experiment writes `OUT/EXPERIMENT.json` (settings, one row per run, the summary table) and
 PNG plots in the style of the paper's figures, and prints its table beside the paper's stated
-results (paper-notes.md). Runs are spread over the machine's cores, one process per run.
+results (docs/results.md). Runs are spread over the machine's cores, one process per run.
 
 | experiment    | paper          | what is varied                                                |
 |---------------|----------------|---------------------------------------------------------------|

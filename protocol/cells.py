@@ -1,6 +1,6 @@
 """Spatial cells for radius-limited delivery: which cell a position is in, and which to listen to.
 
-This module owns the cell geometry of the broadcast radius R (architecture.md, "Broadcast
+This module owns the cell geometry of the broadcast radius R (docs/architecture.md, "Broadcast
 radius"): an agent publishes on the key of the cell it is in and subscribes to the 27 cells
 around its own; the receiver then applies the exact distance check `within_radius`. With cells
 of size `cell_size_for(R)` >= R, every peer within R of the receiver is in one of those 27

@@ -4,7 +4,7 @@ This module owns the rules that decide whether a received message is dropped and
 held back, and the delay heap that releases it when due. It is pure: stdlib only, no transport, no
 clock (every call takes `now_s`, seconds on the caller's clock), no logging. It must not import
 zenoh, `agent`, `world` or `deploy`. Zenoh has no loss or delay injection and netem is unavailable,
-so the same code runs on the simulated and on the real links (architecture.md, "Impairment").
+so the same code runs on the simulated and on the real links (docs/architecture.md, "Impairment").
 
 Reproducibility: every decision is a pure function of (seed, sender, receiver, seq), whatever the
 arrival order, gaps or duplicates. Uniforms in [0, 1) come from splitmix64 (Steele, Lea, Flood

@@ -158,7 +158,7 @@ def parse_url(url: str, field: str = "--vehicle") -> LinkUrl:
 class Link:
     """One MAVLink connection. `send` is `link.mav` (pymavlink's `*_send` methods); `drain`
     returns what arrived without blocking; `latest` keeps the newest message per (system,
-    component, type), because a queue of old telemetry is worse than none (architecture.md)."""
+    component, type), because a queue of old telemetry is worse than none (docs/architecture.md)."""
 
     def __init__(self, url: str, *, system: int, component: int, field: str = "--vehicle") -> None:
         parsed = parse_url(url, field)

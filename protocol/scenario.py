@@ -65,7 +65,7 @@ class LineAxis(enum.StrEnum):
 
 
 class FormationLaw(enum.StrEnum):
-    """Reading of Eqs 15-17 (paper-notes 5).
+    """Reading of Eqs 15-17 (docs/algorithm.md, note 5).
 
     `paper`: V_new = V_i + (1 - W_vector) W_from D_i + W_destination D_dest (as printed; undamped).
     `structure`: the V_i of Eq 15 is the virtual structure's velocity, the V_i term of Eq 17 is the
@@ -77,7 +77,7 @@ class FormationLaw(enum.StrEnum):
 
 
 class AvoidanceLaw(enum.StrEnum):
-    """Reading of Eqs 22-23 (paper-notes 9).
+    """Reading of Eqs 22-23 (docs/algorithm.md, note 9).
 
     `momentum`: F_avoid = f_oc + V_i as printed, so V_new = V_i + W_adjust * (forces).
     `damped`: V_i counted once, V_new = (1 - W_adjust) V_i + W_adjust * (forces).

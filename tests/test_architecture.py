@@ -167,3 +167,21 @@ def test_agent_process_imports_no_world_plotting_or_scipy() -> None:
     heavy = {m for m in loaded if m.split(".")[0] in {"scipy", "matplotlib", "world", "tqdm"}}
     heavy |= loaded & {"deploy.paper", "deploy.outputs", "deploy.inproc", "deploy.launcher"}
     assert not heavy, sorted(heavy)
+
+
+def test_every_cited_doc_and_section_exists() -> None:
+    """A docstring that cites `docs/NAME.md` (or `docs/NAME.md, "Section"`) points at a page
+    (and a heading) in the repository; `NAME.md` alone must not be cited."""
+    import re
+
+    cited = re.compile(r'(docs/)?([\w-]+\.md)(?:, "([^"]+)")?')
+    for pkg in PACKAGES:
+        for path in modules(pkg):
+            text = " ".join(path.read_text(encoding="utf-8").split())
+            for docs, name, section in cited.findall(text):
+                assert docs, f"{rel(path)} cites {name} without its folder"
+                page = ROOT / "docs" / name
+                assert page.is_file(), f"{rel(path)} cites docs/{name}"
+                if section:
+                    headings = [h.lstrip("#").strip() for h in page.read_text().splitlines()]
+                    assert any(h.startswith(section) for h in headings), (rel(path), section)

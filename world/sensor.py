@@ -2,7 +2,7 @@
 
 This module owns what a vehicle may know of the obstacles: for each vehicle and each obstacle, the
 obstacle's closest surface point, valid only where that point is within `range_m` (a whole obstacle
-is one reading: its closest point, paper-notes "how an obstacle's position is taken"). Entries out
+is one reading: its closest point, docs/algorithm.md, notes). Entries out
 of range are masked and zero-filled, so nothing beyond the sensor's reach leaks to an agent.
 A pure kernel: numpy and the standard library only, no I/O, no clocks; it must not import `agent`
 or `deploy`.
