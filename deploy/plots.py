@@ -1,14 +1,13 @@
 """PNG plots of one run: trajectories (3-D and top view), separation, clearance, error, modes.
 
-This module owns how a `world.recording.Recording` is drawn; the numbers it plots come from
-`world.metrics` (the same series the run report states), never from a second computation. It
-uses matplotlib's Agg backend (no display) and closes every figure it opens. It may import
-`world` and `protocol`; it must not import `agent`.
+This module owns how a `world.recording.Recording` is drawn (deploy.plot_obstacles draws the
+obstacles); the numbers it plots come from `world.metrics` (the same series the run report
+states), never from a second computation. It uses matplotlib's Agg backend (no display) and
+closes every figure it opens. It may import `world` and `protocol`; it must not import `agent`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 from typing import cast
 
@@ -22,19 +21,26 @@ from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
-from matplotlib.patches import Circle, Patch, Polygon
+from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 from mpl_toolkits.mplot3d import Axes3D
-from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+from mpl_toolkits.mplot3d.art3d import Line3DCollection
 from numpy.typing import ArrayLike
 
+from deploy.plot_obstacles import (
+    OBSTACLE_COLOUR,
+    draw_obstacle_3d,
+    footprint_patches,
+    obstacle_points,
+    set_3d_limits,
+)
 from protocol.types import Mode
 from world.metrics import (
     clearance_series,
     formation_error_series,
     separation_series,
 )
-from world.obstacles import Box, Cylinder, Obstacle, ObstacleField, Sphere, Union
+from world.obstacles import ObstacleField
 from world.recording import Recording
 
 __all__ = [
@@ -53,7 +59,6 @@ SNAPSHOT_EVERY_FRAMES = 60
 
 _DPI = 120
 _MAX_LINE_POINTS = 1500  # trajectory points per agent drawn; longer runs are strided
-_OBSTACLE_COLOUR = "tab:gray"
 _FORMATION_COLOUR = "tab:blue"
 _AVOIDANCE_COLOUR = "tab:orange"
 _DEAD_COLOUR = "lightgray"
@@ -95,96 +100,6 @@ def _last_alive_frame(rec: Recording) -> np.ndarray:
     alive = rec.alive.astype(bool)
     F = alive.shape[0]
     return np.where(alive.any(axis=0), F - 1 - np.argmax(alive[::-1], axis=0), 0)
-
-
-def _flat_parts(obstacle: Obstacle) -> Iterator[Obstacle]:
-    """The primitives of an obstacle (a union's parts, recursively)."""
-    if isinstance(obstacle, Union):
-        for part in obstacle.parts:
-            yield from _flat_parts(part)
-    else:
-        yield obstacle
-
-
-def _box_corners(box: Box) -> np.ndarray:
-    """(8, 3) world corners; bit b of the corner index is the sign (0 -, 1 +) along axis b."""
-    half = np.asarray(box.size_m) / 2.0
-    signs = ((np.arange(8)[:, None] >> np.arange(3)) & 1) * 2 - 1
-    yaw = np.radians(box.yaw_deg)
-    rot = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0, 0, 1]])
-    return (signs * half) @ rot.T + np.asarray(box.centre_m)
-
-
-_BOX_FACES = ((0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5))
-
-
-def _draw_obstacle_3d(ax: Axes3D, obstacle: Obstacle) -> None:
-    for part in _flat_parts(obstacle):
-        if isinstance(part, Box):
-            corners = _box_corners(part)
-            faces = [corners[list(f)] for f in _BOX_FACES]
-            ax.add_collection3d(
-                Poly3DCollection(
-                    faces, facecolor=_OBSTACLE_COLOUR, edgecolor="dimgray", alpha=0.25, lw=0.5
-                )
-            )
-        elif isinstance(part, Sphere):
-            u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 25), np.linspace(0, np.pi, 13))
-            c, r = np.asarray(part.centre_m), part.radius_m
-            ax.plot_wireframe(
-                c[0] + r * np.cos(u) * np.sin(v),
-                c[1] + r * np.sin(u) * np.sin(v),
-                c[2] + r * np.cos(v),
-                color="dimgray",
-                lw=0.4,
-                alpha=0.6,
-            )
-        elif isinstance(part, Cylinder):
-            u, h = np.meshgrid(np.linspace(0, 2 * np.pi, 25), np.linspace(0, part.height_m, 5))
-            c, r = np.asarray(part.centre_m), part.radius_m
-            ax.plot_wireframe(
-                c[0] + r * np.cos(u),
-                c[1] + r * np.sin(u),
-                c[2] + h,
-                color="dimgray",
-                lw=0.4,
-                alpha=0.6,
-            )
-
-
-def _footprint_patches(obstacle: Obstacle) -> list[Patch]:
-    """Top-view (x-y) outlines of an obstacle's primitives."""
-    style = {"facecolor": _OBSTACLE_COLOUR, "edgecolor": "dimgray", "alpha": 0.35, "lw": 0.8}
-    out: list[Patch] = []
-    for part in _flat_parts(obstacle):
-        if isinstance(part, Box):
-            xy = _box_corners(part)[[0, 1, 3, 2], :2]
-            out.append(Polygon(xy, closed=True, **style))
-        elif isinstance(part, Sphere | Cylinder):
-            out.append(Circle(part.centre_m[:2], part.radius_m, **style))
-    return out
-
-
-def _set_3d_limits(ax: Axes3D, points: np.ndarray) -> None:
-    """Equal scale on x and y; z stretched to at least a quarter of the larger horizontal span
-    so that flat flights still show their height."""
-    lo, hi = np.nanmin(points, axis=0), np.nanmax(points, axis=0)
-    span = np.maximum(hi - lo, 1.0)
-    mid = (lo + hi) / 2.0
-    horiz = max(span[0], span[1]) * 1.05
-    z_span = max(span[2] * 1.1, 0.25 * horiz)
-    ax.set_xlim(mid[0] - horiz / 2, mid[0] + horiz / 2)
-    ax.set_ylim(mid[1] - horiz / 2, mid[1] + horiz / 2)
-    ax.set_zlim(mid[2] - z_span / 2, mid[2] + z_span / 2)
-    ax.set_box_aspect((1.0, 1.0, z_span / horiz))
-
-
-def _obstacle_points(field: ObstacleField) -> np.ndarray:
-    """(k, 3) bounding-box corners of the obstacles, for axis limits."""
-    if len(field) == 0:
-        return np.empty((0, 3))
-    lo, hi = field.bounds()
-    return np.stack([lo, hi])
 
 
 def _frames_axis(ax: Axes, dt_s: float) -> None:
@@ -240,8 +155,8 @@ def plot_trajectories_3d(rec: Recording, field: ObstacleField, path: Path, title
     final = pos[-1]
     ax.plot(final[:, 0], final[:, 1], final[:, 2], color="k", lw=1.6, label="final formation")
     for obstacle in field.obstacles:
-        _draw_obstacle_3d(ax, obstacle)
-    _set_3d_limits(ax, np.concatenate([pos.reshape(-1, 3), _obstacle_points(field)]))
+        draw_obstacle_3d(ax, obstacle)
+    set_3d_limits(ax, np.concatenate([pos.reshape(-1, 3), obstacle_points(field)]))
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     ax.set_zlabel("z up (m)")
@@ -258,7 +173,7 @@ def plot_trajectories_top(rec: Recording, field: ObstacleField, path: Path, titl
     scale, edge = _marker_style(rec.agents)
     fig, ax = plt.subplots(figsize=(10, 7))
     for obstacle in field.obstacles:
-        for patch in _footprint_patches(obstacle):
+        for patch in footprint_patches(obstacle):
             ax.add_patch(patch)
     for i in range(rec.agents):
         ax.plot(pos[::stride, i, 0], pos[::stride, i, 1], color=colours[i], lw=0.6, alpha=0.6)
@@ -290,7 +205,7 @@ def plot_trajectories_top(rec: Recording, field: ObstacleField, path: Path, titl
         plt.Line2D([], [], color="k", marker="^", lw=1.5, mfc="w", label="final formation"),
     ]
     if len(field):
-        handles.append(Patch(facecolor=_OBSTACLE_COLOUR, alpha=0.35, label="obstacle footprint"))
+        handles.append(Patch(facecolor=OBSTACLE_COLOUR, alpha=0.35, label="obstacle footprint"))
     ax.legend(handles=handles, loc="best", fontsize=8)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x east (m)")
