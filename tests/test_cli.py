@@ -339,3 +339,37 @@ def test_run_summary_is_rounded_and_no_plots_says_so(
     assert not list(out.glob("*.png"))
     metrics = json.loads((out / "metrics.json").read_text())
     assert summary["min_separation_m"] == round(metrics["min_separation_m"], 3)
+
+
+# --- the README's command list -----------------------------------------------------------------
+
+
+def _readme_commands() -> dict[str, set[str]]:
+    """The long options the README's "Commands" block shows, per subcommand."""
+    import re
+
+    text = (Path(cli.__file__).resolve().parent.parent / "README.md").read_text()
+    block = text.split("## Commands", 1)[1].split("```bash", 1)[1].split("```", 1)[0]
+    shown: dict[str, set[str]] = {}
+    command = None
+    for line in block.splitlines():
+        if line.startswith("skyflock "):
+            command = line.split()[1]
+            if command.startswith(("-", "[")):
+                command = None
+        elif not line.startswith(" "):
+            command = None
+        if command is not None:
+            shown.setdefault(command, set()).update(re.findall(r"--[a-z][a-z-]*", line))
+    return shown
+
+
+def test_the_readme_lists_every_command_and_option() -> None:
+    shown = _readme_commands()
+    subs = _subparsers(cli.build_parser())
+    assert set(shown) == set(subs)
+    for command, parser in subs.items():
+        options = {s for a in parser._actions for s in a.option_strings if s.startswith("--")} - {
+            "--help"
+        }
+        assert shown[command] == options, command

@@ -139,6 +139,26 @@ def test_the_chooser_skips_a_port_in_use(kind: socket.SocketKind) -> None:
             assert base == port + 1  # the only block of three in the span without it
 
 
+class _StartAt(random.Random):
+    def __init__(self, offset: int) -> None:
+        super().__init__(0)
+        self.offset = offset
+
+    def randrange(self, *args: object, **kwargs: object) -> int:
+        return self.offset
+
+
+def test_a_port_taken_in_the_default_range_is_skipped() -> None:
+    """A MAVLink block whose second port is in use: the launcher's chooser moves past it."""
+    lo, _ = default_span(4)
+    base = free_udp_ports(4)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", base + 1))
+        got = free_ports(4, rng=_StartAt(base - lo))
+        assert got >= base + 2  # the first block that leaves the taken port out
+        assert base + 1 not in range(got, got + 4)
+
+
 def test_the_chooser_says_when_nothing_is_free() -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind(("127.0.0.1", 0))
