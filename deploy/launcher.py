@@ -66,7 +66,9 @@ class StopSignalError(SkyflockError):
 
 
 def _child_setup(nice: int, parent: int) -> Callable[[], None]:
-    """What a child runs before exec: its niceness, and SIGTERM when its parent dies."""
+    """What a child runs before exec: its niceness, and SIGTERM when its parent dies. (The kernel
+    sends that when the thread that started the child ends: a launcher must start its swarm from
+    a thread that outlives the run, as the main thread does.)"""
     prctl: Any = None
     with suppress(OSError, AttributeError):
         prctl = ctypes.CDLL(None, use_errno=True).prctl  # Linux (glibc, musl)
