@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -265,6 +268,46 @@ def test_monitor_reaches_the_router_of_its_zenoh_config(
         t.join()
         world.close()
     assert "the world says the run is done" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_world_and_agent_fly_through_the_router_of_their_zenoh_config(
+    router_config: tuple[Path, str], tmp_path: Path
+) -> None:
+    """`skyflock world` and `skyflock agent` as real processes with only --zenoh-config: the
+    world must find the agent (through the config's router) and finish the flight."""
+    cfg, _ = router_config
+    scenario = tmp_path / "one.toml"
+    scenario.write_text(
+        'name = "one"\n[agents]\ncount = 1\n[run]\nmax_duration_s = 1.0\nstop_on_arrival = false\n'
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(cli.__file__).resolve().parent.parent)}
+    base = [sys.executable, "-m", "deploy.cli", "-v"]
+    net = ["--zenoh-config", str(cfg), "--swarm", "cfgrun"]
+    out = tmp_path / "world"
+    with open(tmp_path / "world.log", "wb") as wlog, open(tmp_path / "agent.log", "wb") as alog:
+        world = subprocess.Popen(
+            [*base, "world", str(scenario), *net, "--out", str(out), "--quiet"],
+            stdout=wlog,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+        agent = subprocess.Popen(
+            [*base, "agent", "--id", "0", str(scenario), *net],
+            stdout=alog,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+        try:
+            assert world.wait(120) == 0, (tmp_path / "world.log").read_text()
+            assert agent.wait(60) == 0, (tmp_path / "agent.log").read_text()
+        finally:
+            for p in (world, agent):
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+    result = json.loads((out / "world_result.json").read_text())
+    assert result["frames"] >= 50  # the whole second at 50 Hz was flown
 
 
 # --- the in-process backend refuses what it would ignore ---------------------------------------
