@@ -1,21 +1,21 @@
-"""The `skyflock` command: parsing here, typed `run_*` functions do the work.
+"""The `skyflock` command: parsing here; typed `run_*` functions do the work (deploy.commands for
+`scenarios`, `run` and `paper`; deploy.nodes and deploy.monitor for the swarm's processes).
 
-Exit codes: 0 ok, 2 bad usage or configuration, 1 runtime failure. Only this module configures
-logging handlers.
+Exit codes: 0 ok, 2 bad usage or configuration, 1 runtime failure, 128 + N when a run was
+stopped by signal N. Only this module configures logging handlers.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 from protocol.errors import ConfigError, SkyflockError
-from protocol.scenario import Scenario, Shape
+from protocol.scenario import Shape
 
 __all__ = ["main"]
 
@@ -202,130 +202,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def run_scenarios() -> int:
-    from protocol.scenario_file import describe_scenarios
-
-    rows = describe_scenarios()
-    width = max(len(name) for name, _ in rows)
-    for name, description in rows:
-        print(f"{name:<{width}}  {description}")
-    return 0
-
-
-# The impairment flags of `skyflock run`, by the scenario field each one sets.
-IMPAIRMENT_FLAGS = {
-    "latency_ms": "--latency-ms",
-    "jitter_ms": "--jitter-ms",
-    "dropout": "--dropout",
-    "burst": "--burst",
-}
-
-
-def check_inproc_options(
-    scenario: Scenario, *, clock: str, impairment: Mapping[str, float]
-) -> None:
-    """Refuse what the in-process runner would otherwise ignore: it steps in lockstep and does
-    not apply link impairment, so a realtime or impaired run would silently fly clean."""
-    if clock != "lockstep":
-        raise ConfigError(
-            "--clock",
-            "lockstep with --backend inproc (it always steps in lockstep; "
-            "realtime needs --backend processes)",
-            clock,
-        )
-    for name, value in impairment.items():
-        raise ConfigError(  # the first one given: the message names it
-            IMPAIRMENT_FLAGS[name],
-            "no impairment with --backend inproc (it does not apply link impairment; "
-            "use --backend processes)",
-            value,
-        )
-    for name in IMPAIRMENT_FLAGS:
-        value = getattr(scenario.comms, name)
-        if value:
-            raise ConfigError(
-                f"scenario.comms.{name}",
-                "0 with --backend inproc (it does not apply link impairment; "
-                "use --backend processes)",
-                value,
-            )
-
-
-def rounded(value: object, digits: int = 3) -> object:
-    """`value` with every float rounded to `digits` decimals, for printing (not for files)."""
-    if isinstance(value, float):
-        return round(value, digits)
-    if isinstance(value, dict):
-        return {k: rounded(v, digits) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [rounded(v, digits) for v in value]
-    return value
-
-
-SUMMARY_KEYS = (
-    "agents",
-    "formation",
-    "frames",
-    "formation_frames",
-    "recovery_frames",
-    "min_separation_m",
-    "min_obstacle_clearance_m",
-    "arrived",
-    "final_formation_error_m",
-)
-
-
-def run_run(
-    scenario_ref: str,
-    *,
-    backend: str,
-    agents: int | None,
-    formation: str | None,
-    seed: int | None,
-    out: Path | None,
-    plots: bool,
-    quiet: bool,
-    clock: str = "lockstep",
-    impairment: Mapping[str, float] | None = None,
-    vehicles: str = "bus",
-) -> int:
-    from dataclasses import replace
-
-    from deploy.outputs import fly_and_report
-    from protocol.scenario_file import load_scenario, validate_scenario, with_overrides
-
-    impairment = dict(impairment or {})
-    scenario = with_overrides(
-        load_scenario(scenario_ref), agents=agents, shape=formation, seed=seed
-    )
-    if vehicles == "mavlink" and backend != "processes":
-        raise ConfigError(
-            "--vehicles", "bus with --backend inproc (mavlink needs processes)", vehicles
-        )
-    if backend == "inproc":
-        check_inproc_options(scenario, clock=clock, impairment=impairment)
-    if impairment:
-        comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
-        scenario = validate_scenario(replace(scenario, comms=comms))
-    out_dir = out if out is not None else Path("out") / scenario.name
-    metrics = fly_and_report(
-        scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles
-    )
-    summary = {k: metrics[k] for k in SUMMARY_KEYS}
-    summary["collisions"] = metrics["collisions"]["total"]
-    print(json.dumps(rounded(summary), indent=2))
-    written = "metrics.json, trajectories.npz" + (" and plots" if plots else "")
-    print(f"wrote {out_dir}/{written}", file=sys.stderr)
-    return 0
-
-
-def run_paper(experiment: str, *, out: Path, seeds: int | None, quiet: bool) -> int:
-    from deploy.paper import run_experiments
-
-    run_experiments(experiment, out, seeds=seeds, quiet=quiet)
-    return 0
-
-
 def _run_process(args: argparse.Namespace) -> int:
     from deploy import nodes
     from protocol.zenoh_bus import DEFAULT_ENDPOINT
@@ -394,8 +270,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
+        from deploy import commands
+
         if args.command == "scenarios":
-            return run_scenarios()
+            return commands.run_scenarios()
         if args.command == "run":
             imp = {
                 k: v
@@ -407,7 +285,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 )
                 if v is not None
             }
-            return run_run(
+            return commands.run_run(
                 args.scenario,
                 backend=args.backend,
                 agents=args.agents,
@@ -423,7 +301,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command in ("router", "world", "agent", "mission", "monitor", "autopilots"):
             return _run_process(args)
         if args.command == "paper":
-            return run_paper(args.experiment, out=args.out, seeds=args.seeds, quiet=args.quiet)
+            return commands.run_paper(
+                args.experiment, out=args.out, seeds=args.seeds, quiet=args.quiet
+            )
     except ConfigError as exc:
         print(f"skyflock: {exc}", file=sys.stderr)
         return 2

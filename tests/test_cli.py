@@ -18,8 +18,9 @@ from typing import Any
 
 import pytest
 
-from deploy import cli, monitor, nodes
+from deploy import cli, commands, monitor, nodes
 from deploy.launcher import free_port
+from protocol.errors import ConfigError
 from protocol.keys import Keys
 from protocol.messages import Mission, RunControl, decode, encode
 from protocol.scenario_file import load_scenario
@@ -108,8 +109,8 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
 }
 # Which function each command calls: (module, name).
 TARGETS = {
-    "run": (cli, "run_run"),
-    "paper": (cli, "run_paper"),
+    "run": (commands, "run_run"),
+    "paper": (commands, "run_paper"),
     "router": (nodes, "run_router"),
     "world": (nodes, "run_world"),
     "autopilots": (nodes, "run_autopilots"),
@@ -352,9 +353,9 @@ def test_inproc_refuses_a_scenario_files_impairment(
 
 def test_check_inproc_options_accepts_a_clean_lockstep_run() -> None:
     s = load_scenario("formation")
-    cli.check_inproc_options(s, clock="lockstep", impairment={})
-    with pytest.raises(cli.ConfigError):
-        cli.check_inproc_options(
+    commands.check_inproc_options(s, clock="lockstep", impairment={})
+    with pytest.raises(ConfigError):
+        commands.check_inproc_options(
             replace(s, comms=replace(s.comms, dropout=0.1)), clock="lockstep", impairment={}
         )
 
@@ -364,7 +365,7 @@ def test_check_inproc_options_accepts_a_clean_lockstep_run() -> None:
 
 def test_rounded_rounds_floats_only() -> None:
     summary = {"a": 0.9400000000000001, "b": 3, "c": True, "d": [1.23456, "x"], "e": None}
-    assert cli.rounded(summary) == {"a": 0.94, "b": 3, "c": True, "d": [1.235, "x"], "e": None}
+    assert commands.rounded(summary) == {"a": 0.94, "b": 3, "c": True, "d": [1.235, "x"], "e": None}
 
 
 def test_run_summary_is_rounded_and_no_plots_says_so(

@@ -1,0 +1,149 @@
+"""The typed functions behind `skyflock scenarios`, `skyflock run` and `skyflock paper`.
+
+deploy.cli parses the command line and calls these; they import the runners (and numpy, scipy,
+matplotlib with them) only when called, so that parsing stays light for every agent process.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+from protocol.errors import ConfigError
+from protocol.scenario import Scenario
+
+__all__ = [
+    "IMPAIRMENT_FLAGS",
+    "SUMMARY_KEYS",
+    "check_inproc_options",
+    "rounded",
+    "run_paper",
+    "run_run",
+    "run_scenarios",
+]
+
+
+def run_scenarios() -> int:
+    from protocol.scenario_file import describe_scenarios
+
+    rows = describe_scenarios()
+    width = max(len(name) for name, _ in rows)
+    for name, description in rows:
+        print(f"{name:<{width}}  {description}")
+    return 0
+
+
+# The impairment flags of `skyflock run`, by the scenario field each one sets.
+IMPAIRMENT_FLAGS = {
+    "latency_ms": "--latency-ms",
+    "jitter_ms": "--jitter-ms",
+    "dropout": "--dropout",
+    "burst": "--burst",
+}
+
+
+def check_inproc_options(
+    scenario: Scenario, *, clock: str, impairment: Mapping[str, float]
+) -> None:
+    """Refuse what the in-process runner would otherwise ignore: it steps in lockstep and does
+    not apply link impairment, so a realtime or impaired run would silently fly clean."""
+    if clock != "lockstep":
+        raise ConfigError(
+            "--clock",
+            "lockstep with --backend inproc (it always steps in lockstep; "
+            "realtime needs --backend processes)",
+            clock,
+        )
+    for name, value in impairment.items():
+        raise ConfigError(  # the first one given: the message names it
+            IMPAIRMENT_FLAGS[name],
+            "no impairment with --backend inproc (it does not apply link impairment; "
+            "use --backend processes)",
+            value,
+        )
+    for name in IMPAIRMENT_FLAGS:
+        value = getattr(scenario.comms, name)
+        if value:
+            raise ConfigError(
+                f"scenario.comms.{name}",
+                "0 with --backend inproc (it does not apply link impairment; "
+                "use --backend processes)",
+                value,
+            )
+
+
+def rounded(value: object, digits: int = 3) -> object:
+    """`value` with every float rounded to `digits` decimals, for printing (not for files)."""
+    if isinstance(value, float):
+        return round(value, digits)
+    if isinstance(value, dict):
+        return {k: rounded(v, digits) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [rounded(v, digits) for v in value]
+    return value
+
+
+SUMMARY_KEYS = (
+    "agents",
+    "formation",
+    "frames",
+    "formation_frames",
+    "recovery_frames",
+    "min_separation_m",
+    "min_obstacle_clearance_m",
+    "arrived",
+    "final_formation_error_m",
+)
+
+
+def run_run(
+    scenario_ref: str,
+    *,
+    backend: str,
+    agents: int | None,
+    formation: str | None,
+    seed: int | None,
+    out: Path | None,
+    plots: bool,
+    quiet: bool,
+    clock: str = "lockstep",
+    impairment: Mapping[str, float] | None = None,
+    vehicles: str = "bus",
+) -> int:
+    from dataclasses import replace
+
+    from deploy.outputs import fly_and_report
+    from protocol.scenario_file import load_scenario, validate_scenario, with_overrides
+
+    impairment = dict(impairment or {})
+    scenario = with_overrides(
+        load_scenario(scenario_ref), agents=agents, shape=formation, seed=seed
+    )
+    if vehicles == "mavlink" and backend != "processes":
+        raise ConfigError(
+            "--vehicles", "bus with --backend inproc (mavlink needs processes)", vehicles
+        )
+    if backend == "inproc":
+        check_inproc_options(scenario, clock=clock, impairment=impairment)
+    if impairment:
+        comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
+        scenario = validate_scenario(replace(scenario, comms=comms))
+    out_dir = out if out is not None else Path("out") / scenario.name
+    metrics = fly_and_report(
+        scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles
+    )
+    summary = {k: metrics[k] for k in SUMMARY_KEYS}
+    summary["collisions"] = metrics["collisions"]["total"]
+    print(json.dumps(rounded(summary), indent=2))
+    written = "metrics.json, trajectories.npz" + (" and plots" if plots else "")
+    print(f"wrote {out_dir}/{written}", file=sys.stderr)
+    return 0
+
+
+def run_paper(experiment: str, *, out: Path, seeds: int | None, quiet: bool) -> int:
+    from deploy.paper import run_experiments
+
+    run_experiments(experiment, out, seeds=seeds, quiet=quiet)
+    return 0
