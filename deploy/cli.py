@@ -1,13 +1,13 @@
-"""The `skyflock` command: parsing here, typed `run_*` functions do the work.
+"""The `skyflock` command: parsing here; typed `run_*` functions do the work (deploy.commands for
+`scenarios`, `run` and `paper`; deploy.nodes and deploy.monitor for the swarm's processes).
 
-Exit codes: 0 ok, 2 bad usage or configuration, 1 runtime failure. Only this module configures
-logging handlers.
+Exit codes: 0 ok, 2 bad usage or configuration, 1 runtime failure, 128 + N when a run was
+stopped by signal N. Only this module configures logging handlers.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import sys
@@ -202,76 +202,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def run_scenarios() -> int:
-    from protocol.scenario_file import describe_scenarios
-
-    rows = describe_scenarios()
-    width = max(len(name) for name, _ in rows)
-    for name, description in rows:
-        print(f"{name:<{width}}  {description}")
-    return 0
-
-
-def run_run(
-    scenario_ref: str,
-    *,
-    backend: str,
-    agents: int | None,
-    formation: str | None,
-    seed: int | None,
-    out: Path | None,
-    plots: bool,
-    quiet: bool,
-    clock: str = "lockstep",
-    impairment: dict[str, float] | None = None,
-    vehicles: str = "bus",
-) -> int:
-    from dataclasses import replace
-
-    from deploy.outputs import fly_and_report
-    from protocol.scenario_file import load_scenario, validate_scenario, with_overrides
-
-    scenario = with_overrides(
-        load_scenario(scenario_ref), agents=agents, shape=formation, seed=seed
-    )
-    if impairment:
-        comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
-        scenario = validate_scenario(replace(scenario, comms=comms))
-    out_dir = out if out is not None else Path("out") / scenario.name
-    if vehicles == "mavlink" and backend != "processes":
-        raise ConfigError(
-            "--vehicles", "bus with --backend inproc (mavlink needs processes)", vehicles
-        )
-    metrics = fly_and_report(
-        scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles
-    )
-    summary = {
-        k: metrics[k]
-        for k in (
-            "agents",
-            "formation",
-            "frames",
-            "formation_frames",
-            "recovery_frames",
-            "min_separation_m",
-            "min_obstacle_clearance_m",
-            "arrived",
-            "final_formation_error_m",
-        )
-    }
-    summary["collisions"] = metrics["collisions"]["total"]
-    print(json.dumps(summary, indent=2))
-    print(f"wrote {out_dir}/metrics.json, trajectories.npz and plots", file=sys.stderr)
-    return 0
-
-
-def run_paper(experiment: str, *, out: Path, seeds: int | None, quiet: bool) -> int:
-    from deploy.paper import run_experiments
-
-    run_experiments(experiment, out, seeds=seeds, quiet=quiet)
-    return 0
-
-
 def _run_process(args: argparse.Namespace) -> int:
     from deploy import nodes
     from protocol.zenoh_bus import DEFAULT_ENDPOINT
@@ -294,6 +224,7 @@ def _run_process(args: argparse.Namespace) -> int:
             out=args.out,
             quiet=args.quiet,
             mavlink_base_port=args.mavlink,
+            zenoh_config=args.zenoh_config,
         )
     if args.command == "agent":
         return nodes.run_agent(
@@ -313,7 +244,11 @@ def _run_process(args: argparse.Namespace) -> int:
         if not (math.isfinite(args.interval) and args.interval > 0):
             raise ConfigError("--interval", "a number of seconds > 0", args.interval)
         return run_monitor(
-            connect=connect, swarm=args.swarm, interval_s=args.interval, duration_s=args.duration
+            connect=connect,
+            swarm=args.swarm,
+            interval_s=args.interval,
+            duration_s=args.duration,
+            zenoh_config=args.zenoh_config,
         )
     if args.spacing is not None and not (math.isfinite(args.spacing) and args.spacing > 0):
         raise ConfigError("--spacing", "a number > 0", args.spacing)
@@ -325,6 +260,7 @@ def _run_process(args: argparse.Namespace) -> int:
         spacing_m=args.spacing,
         destination_m=_destination(args.destination),
         run_state={"start": "running", "resume": "running"}.get(run_state or "", run_state),
+        zenoh_config=args.zenoh_config,
     )
 
 
@@ -334,8 +270,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
+        from deploy import commands
+
         if args.command == "scenarios":
-            return run_scenarios()
+            return commands.run_scenarios()
         if args.command == "run":
             imp = {
                 k: v
@@ -347,7 +285,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 )
                 if v is not None
             }
-            return run_run(
+            return commands.run_run(
                 args.scenario,
                 backend=args.backend,
                 agents=args.agents,
@@ -363,13 +301,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command in ("router", "world", "agent", "mission", "monitor", "autopilots"):
             return _run_process(args)
         if args.command == "paper":
-            return run_paper(args.experiment, out=args.out, seeds=args.seeds, quiet=args.quiet)
+            return commands.run_paper(
+                args.experiment, out=args.out, seeds=args.seeds, quiet=args.quiet
+            )
     except ConfigError as exc:
         print(f"skyflock: {exc}", file=sys.stderr)
         return 2
     except SkyflockError as exc:
+        signum = getattr(exc, "signum", None)  # deploy.launcher.StopSignalError
         print(f"skyflock: {exc}", file=sys.stderr)
-        return 1
+        return 128 + signum if isinstance(signum, int) else 1
     except KeyboardInterrupt:
         print("skyflock: interrupted", file=sys.stderr)
         return 130
