@@ -63,15 +63,9 @@ def check_inproc_options(
             "use --backend processes)",
             value,
         )
-    for name in IMPAIRMENT_FLAGS:
-        value = getattr(scenario.comms, name)
-        if value:
-            raise ConfigError(
-                f"scenario.comms.{name}",
-                "0 with --backend inproc (it does not apply link impairment; "
-                "use --backend processes)",
-                value,
-            )
+    from deploy.inproc import refuse_impairment  # scipy and the algorithm: not at CLI import
+
+    refuse_impairment(scenario)
 
 
 def rounded(value: object, digits: int = 3) -> object:

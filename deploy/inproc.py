@@ -18,10 +18,28 @@ from scipy.spatial import cKDTree
 
 from agent.brain import Brains, TickInput, TickOutput
 from agent.tables import PeerState
+from protocol.errors import ConfigError
 from protocol.scenario import Scenario
 from world.world import Progress, RunResult, World
 
-__all__ = ["radius_pairs", "run_inproc"]
+__all__ = ["IMPAIRMENT_FIELDS", "radius_pairs", "refuse_impairment", "run_inproc"]
+
+# The `[comms]` fields of link impairment, which this runner does not apply (yet).
+IMPAIRMENT_FIELDS = ("latency_ms", "jitter_ms", "dropout", "burst")
+
+
+def refuse_impairment(scenario: Scenario) -> None:
+    """Raise a ConfigError naming the first `[comms]` impairment field that is set: this runner
+    delivers every in-radius broadcast one tick later, so an impaired run would fly clean."""
+    for name in IMPAIRMENT_FIELDS:
+        value = getattr(scenario.comms, name)
+        if value:
+            raise ConfigError(
+                f"scenario.comms.{name}",
+                "0 with --backend inproc (it does not apply link impairment; "
+                "use --backend processes)",
+                value,
+            )
 
 
 def radius_pairs(
@@ -76,7 +94,8 @@ def _tick(
 
 
 def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResult:
-    """Fly `scenario` with every agent in this process."""
+    """Fly `scenario` with every agent in this process (refused if it asks for impairment)."""
+    refuse_impairment(scenario)
     s = scenario
     world = World(s, {"scenario": s.name, "seed": s.seed, "backend": "inproc"}, progress=progress)
     n = s.agents.count
