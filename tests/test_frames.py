@@ -72,3 +72,23 @@ def test_two_homes_share_one_frame() -> None:
 def test_bad_origin_names_the_field(lat: float, lon: float, alt: float, field: str) -> None:
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         GeodeticOrigin(lat, lon, alt)
+
+
+def test_geodetic_values_match_the_closed_form_to_a_micrometre() -> None:
+    """pymap3d against values of Heikkinen's closed-form inverse (WGS84), kept as numbers."""
+    o = GeodeticOrigin(-33.9, 151.2, 20.0)
+    lat, lon, alt = o.to_geodetic(np.array([350.0, -120.0, 30.0]))
+    assert float(lat) == pytest.approx(-33.90108178840873, abs=1e-11)  # 1e-11 deg: 1 um
+    assert float(lon) == pytest.approx(151.20378409227996, abs=1e-11)
+    assert float(alt) == pytest.approx(50.01072594400128, abs=1e-6)
+    enu = o.to_enu(-33.89, 151.21, 100.0)
+    assert np.allclose(enu, [925.05147152, 1109.17733194, 79.83619857], atol=1e-6)
+
+
+def test_geodetic_conversion_is_batch_first() -> None:
+    o = GeodeticOrigin(47.397742, 8.545594, 488.0)
+    pts = np.array([[0.0, 0.0, 0.0], [100.0, -50.0, 10.0], [-3.0, 4.0, 5.0]])
+    lat, lon, alt = o.to_geodetic(pts)
+    assert lat.shape == lon.shape == alt.shape == (3,)
+    assert o.to_enu(lat, lon, alt).shape == (3, 3)
+    assert np.allclose(o.to_enu(lat, lon, alt), pts, atol=1e-6)
