@@ -244,6 +244,7 @@ def run_autopilots(
 ) -> int:
     """The scenario's vehicles as MAVLink autopilots only (no bus, no agents), in real time
     until Ctrl-C: for any MAVLink client (MAVSDK, QGroundControl, a companion under test)."""
+    from protocol.clock import Pacing, SystemClock
     from world.autopilot import fleet_for, serve
     from world.kinematics import VehicleLimits
     from world.obstacles import ObstacleField
@@ -276,6 +277,7 @@ def run_autopilots(
             VehicleLimits.from_config(scenario.vehicle),
             scenario.dt_s,
             stop,
+            clock=SystemClock(Pacing.REALTIME),
             field=ObstacleField.from_configs(scenario.obstacles),
             sensor_range_m=scenario.sensor.range_m,
         )

@@ -19,9 +19,10 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from collections import deque  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
-from typing import Any, Final  # noqa: E402
+from typing import Any, Final, Protocol  # noqa: E402
 
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402, N812
@@ -34,6 +35,8 @@ __all__ = [
     "COPTER_MODES",
     "FLAVOURS",
     "Link",
+    "MavlinkLink",
+    "MemoryLink",
     "M",
     "MavlinkError",
     "PX4",
@@ -41,14 +44,19 @@ __all__ = [
     "PX4_AUTO_LOITER",
     "PX4_AUTO_TAKEOFF",
     "PX4_OFFBOARD",
+    "PX4_MODES",
     "PX4_POSCTL",
     "VELOCITY_TYPE_MASK",
     "command_name",
+    "custom_mode_of",
     "flavour_of",
+    "memory_pair",
     "mode_name",
     "parse_url",
+    "px4_main_sub",
     "px4_mode",
     "result_name",
+    "set_mode_params",
 ]
 
 ARDUPILOT: Final = "ardupilot"
@@ -56,17 +64,8 @@ PX4: Final = "px4"
 FLAVOURS: Final = (ARDUPILOT, PX4)
 AUTOPILOT_TYPES: Final = {ARDUPILOT: M.MAV_AUTOPILOT_ARDUPILOTMEGA, PX4: M.MAV_AUTOPILOT_PX4}
 
-# ArduCopter's custom modes (the `custom_mode` of its heartbeat).
-COPTER_MODES: Final = {
-    "STABILIZE": 0,
-    "ALT_HOLD": 2,
-    "AUTO": 3,
-    "GUIDED": 4,
-    "LOITER": 5,
-    "RTL": 6,
-    "LAND": 9,
-    "BRAKE": 17,
-}
+# ArduCopter's custom modes (the `custom_mode` of its heartbeat), by name: pymavlink's table.
+COPTER_MODES: Final = {name: number for number, name in mavutil.mode_mapping_acm.items()}
 
 
 def px4_mode(main: int, sub: int = 0) -> int:
@@ -74,18 +73,29 @@ def px4_mode(main: int, sub: int = 0) -> int:
     return (main << 16) | (sub << 24)
 
 
-PX4_POSCTL: Final = px4_mode(3)
-PX4_OFFBOARD: Final = px4_mode(6)
-PX4_AUTO_TAKEOFF: Final = px4_mode(4, 2)
-PX4_AUTO_LOITER: Final = px4_mode(4, 3)
-PX4_AUTO_LAND: Final = px4_mode(4, 6)
-_PX4_NAMES: Final = {
-    PX4_POSCTL: "POSCTL",
-    PX4_OFFBOARD: "OFFBOARD",
-    PX4_AUTO_TAKEOFF: "AUTO.TAKEOFF",
-    PX4_AUTO_LOITER: "AUTO.LOITER",
-    PX4_AUTO_LAND: "AUTO.LAND",
+def px4_main_sub(custom_mode: int) -> tuple[int, int]:
+    """The (main, sub) modes of PX4's custom mode word: `px4_mode`'s inverse."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+# PX4's modes skyflock uses, by PX4's own names, from pymavlink's table (`mavutil.px4_map`:
+# name -> (base mode, main mode, sub mode)).
+_PX4_FROM_PYMAVLINK: Final = {
+    "POSCTL": "POSCTL",
+    "OFFBOARD": "OFFBOARD",
+    "AUTO.TAKEOFF": "TAKEOFF",
+    "AUTO.LOITER": "LOITER",
+    "AUTO.LAND": "LAND",
 }
+PX4_MODES: Final = {
+    ours: px4_mode(*mavutil.px4_map[theirs][1:]) for ours, theirs in _PX4_FROM_PYMAVLINK.items()
+}
+PX4_POSCTL: Final = PX4_MODES["POSCTL"]
+PX4_OFFBOARD: Final = PX4_MODES["OFFBOARD"]
+PX4_AUTO_TAKEOFF: Final = PX4_MODES["AUTO.TAKEOFF"]
+PX4_AUTO_LOITER: Final = PX4_MODES["AUTO.LOITER"]
+PX4_AUTO_LAND: Final = PX4_MODES["AUTO.LAND"]
+_PX4_NAMES: Final = {value: name for name, value in PX4_MODES.items()}
 
 # SET_POSITION_TARGET_LOCAL_NED: use vx, vy, vz only (ignore position, acceleration, yaw, yaw
 # rate). The value ArduPilot's and PX4's documentation give for velocity control.
@@ -112,6 +122,23 @@ def mode_name(flavour: str, custom_mode: int) -> str:
     elif custom_mode in _PX4_NAMES:
         return _PX4_NAMES[custom_mode]
     return f"custom mode {custom_mode}"
+
+
+def set_mode_params(flavour: str, custom_mode: int) -> tuple[float, ...]:
+    """MAV_CMD_DO_SET_MODE's parameters for `custom_mode`: the custom-mode flag, then ArduPilot's
+    mode number, or PX4's main and sub modes."""
+    flag = float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+    if flavour == ARDUPILOT:
+        return (flag, float(custom_mode))
+    main, sub = px4_main_sub(custom_mode)
+    return (flag, float(main), float(sub))
+
+
+def custom_mode_of(flavour: str, param2: float, param3: float) -> int:
+    """The custom mode MAV_CMD_DO_SET_MODE's parameters 2 and 3 name: `set_mode_params`' inverse."""
+    if flavour == ARDUPILOT:
+        return int(param2)
+    return px4_mode(int(param2), int(param3))
 
 
 def command_name(command: int) -> str:
@@ -155,12 +182,59 @@ def parse_url(url: str, field: str = "--vehicle") -> LinkUrl:
     raise ConfigError(field, expected, url)
 
 
-class Link:
+class MavlinkLink(Protocol):
+    """What both sides need of a link: `mav` (pymavlink's MAVLink object: `send(msg)` and the
+    `*_send` methods), `drain`, `latest` (see `Link`), `bad_data` and `close`."""
+
+    url: str
+    mav: Any
+    latest: dict[tuple[int, int, str], Any]
+    bad_data: int
+
+    def drain(self, limit: int = 10_000) -> Iterator[Any]: ...
+
+    def close(self) -> None: ...
+
+
+def _parse_datagram(mav: Any, data: bytes) -> tuple[list[Any], int]:
+    """The messages of one datagram, parsed on their own, and how many bad frames it held."""
+    bad = 0
+    mav.buf, mav.buf_index = bytearray(), 0
+    try:
+        msgs = mav.parse_buffer(data) or []
+    except (ValueError, TypeError):
+        msgs = []
+        bad += 1
+    if mav.buf_len() > 0:  # a truncated frame at the end of the datagram
+        bad += 1
+        mav.buf, mav.buf_index = bytearray(), 0
+    return msgs, bad
+
+
+class _Latest:
+    """Drops BAD_DATA (counted) and keeps the newest message per (system, component, type)."""
+
+    def __init__(self) -> None:
+        self.latest: dict[tuple[int, int, str], Any] = {}
+        self.bad_data = 0
+
+    def _keep(self, msgs: Iterator[Any]) -> Iterator[Any]:
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self.bad_data += 1
+                continue
+            self.latest[(msg.get_srcSystem(), msg.get_srcComponent(), kind)] = msg
+            yield msg
+
+
+class Link(_Latest):
     """One MAVLink connection. `send` is `link.mav` (pymavlink's `*_send` methods); `drain`
     returns what arrived without blocking; `latest` keeps the newest message per (system,
     component, type), because a queue of old telemetry is worse than none (architecture.md)."""
 
     def __init__(self, url: str, *, system: int, component: int, field: str = "--vehicle") -> None:
+        super().__init__()
         parsed = parse_url(url, field)
         if not 1 <= system <= 255:
             raise ConfigError("system id", "an int in 1..255", system)
@@ -178,20 +252,12 @@ class Link:
             raise MavlinkError(f"{field}: cannot open MAVLink link {url}: {exc}") from exc
         self.mav: Any = self.conn.mav
         self._udp = url.startswith(("udpin:", "udpout:"))
-        self.latest: dict[tuple[int, int, str], Any] = {}
-        self.bad_data = 0
 
     def drain(self, limit: int = 10_000) -> Iterator[Any]:
         """Every message that has arrived, oldest first, without blocking. Bytes that are not
         MAVLink (a bad CRC, a truncated frame) are counted in `bad_data` and dropped. Over UDP
         each datagram is parsed on its own: a truncated frame in one never swallows the next."""
-        for msg in self._datagrams(limit) if self._udp else self._stream(limit):
-            kind = msg.get_type()
-            if kind == "BAD_DATA":
-                self.bad_data += 1
-                continue
-            self.latest[(msg.get_srcSystem(), msg.get_srcComponent(), kind)] = msg
-            yield msg
+        yield from self._keep(self._datagrams(limit) if self._udp else self._stream(limit))
 
     def _stream(self, limit: int) -> Iterator[Any]:
         for _ in range(limit):
@@ -213,15 +279,8 @@ class Link:
                 return
             if not data:
                 return
-            mav.buf, mav.buf_index = bytearray(), 0
-            try:
-                msgs = mav.parse_buffer(data) or []
-            except (ValueError, TypeError):
-                msgs = []
-                self.bad_data += 1
-            if mav.buf_len() > 0:  # a truncated frame at the end of the datagram
-                self.bad_data += 1
-                mav.buf, mav.buf_index = bytearray(), 0
+            msgs, bad = _parse_datagram(mav, data)
+            self.bad_data += bad
             for msg in msgs:
                 if msg.get_type() != "BAD_DATA":
                     self.conn.post_message(msg)
@@ -229,3 +288,58 @@ class Link:
 
     def close(self) -> None:
         self.conn.close()
+
+
+class _Queue:
+    """The write end of a memory link: one datagram per write, dropped while `lost` is set."""
+
+    def __init__(self, datagrams: deque[bytes]) -> None:
+        self.datagrams = datagrams
+        self.lost = False
+
+    def write(self, data: bytes) -> None:
+        if not self.lost:
+            self.datagrams.append(bytes(data))
+
+
+class MemoryLink(_Latest):
+    """`Link`'s twin without a socket (for tests): what one end of a `memory_pair` sends, the
+    other drains, one datagram per message, in order, at once. `lost = True` drops what this end
+    sends, as a radio link out of range does."""
+
+    def __init__(self, system: int, component: int, inbox: deque[bytes], outbox: deque[bytes]):
+        super().__init__()
+        self.url = f"memory:{system}"
+        self._out = _Queue(outbox)
+        self._inbox = inbox
+        self.mav: Any = M.MAVLink(self._out, srcSystem=system, srcComponent=component)
+        self._parser: Any = M.MAVLink(None)
+
+    @property
+    def lost(self) -> bool:
+        return self._out.lost
+
+    @lost.setter
+    def lost(self, value: bool) -> None:
+        self._out.lost = value
+
+    def drain(self, limit: int = 10_000) -> Iterator[Any]:
+        def datagrams() -> Iterator[Any]:
+            for _ in range(limit):
+                if not self._inbox:
+                    return
+                msgs, bad = _parse_datagram(self._parser, self._inbox.popleft())
+                self.bad_data += bad
+                yield from msgs
+
+        yield from self._keep(datagrams())
+
+    def close(self) -> None:
+        self._inbox.clear()
+
+
+def memory_pair(a: tuple[int, int], b: tuple[int, int]) -> tuple[MemoryLink, MemoryLink]:
+    """Two connected memory links, with (system, component) ids `a` and `b`."""
+    a_to_b: deque[bytes] = deque()
+    b_to_a: deque[bytes] = deque()
+    return MemoryLink(*a, inbox=b_to_a, outbox=a_to_b), MemoryLink(*b, inbox=a_to_b, outbox=b_to_a)

@@ -2,9 +2,11 @@
 (world.autopilot) against a plain pymavlink client, and the agent's MAVLink vehicle
 (agent.mavlink_vehicle) against the simulated autopilots.
 
-The autopilots fly in real time in a thread (`world.autopilot.serve`), so the flavours' timing
-rules (ArduPilot's 3 s setpoint timeout, PX4's 1 s offboard loss and its 1 s stream before
-OFFBOARD) are checked on the wall clock. Every wait is bounded.
+The autopilots fly in real time in a thread (`world.autopilot.serve`), so these tests check the
+wire and the sequences end to end; the flavours' timing rules (ArduPilot's 3 s setpoint timeout,
+PX4's 1 s offboard loss and its 1 s stream before OFFBOARD) and the telemetry rates are checked
+exactly on a fake clock in test_mavlink_rules.py and test_mavlink_vehicle.py. Every wait is
+bounded.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from pymavlink import mavutil  # noqa: E402  (the test's own, independent client
 
 from agent.mavlink_vehicle import MavlinkVehicle, VehicleCommandError  # noqa: E402
 from deploy.launcher import free_udp_ports  # noqa: E402
+from protocol.clock import Pacing, SystemClock  # noqa: E402
 from protocol.frames import GeodeticOrigin  # noqa: E402
 from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, PX4_OFFBOARD, M  # noqa: E402
 from protocol.messages import VelocityCommand  # noqa: E402
@@ -62,7 +65,7 @@ def autopilots(
     base = free_udp_ports(n)
     ports = [base] * n if one_port else [base + i for i in range(n)]
     h = np.array(homes if homes is not None else [[10.0 * i, 0.0, 0.0] for i in range(n)])
-    fleet = Fleet(flavours, ports, ORIGIN, h, sensor_range_m=15.0, reject=reject)
+    fleet = Fleet.udp(flavours, ports, ORIGIN, h, sensor_range_m=15.0, reject=reject)
     stop, down = threading.Event(), threading.Event()
     sim = Sim(fleet, ports, down, h.copy())
 
@@ -73,7 +76,12 @@ def autopilots(
     th = threading.Thread(
         target=serve,
         args=(fleet, limits, 0.02, stop),
-        kwargs={"link_down": down, "on_step": on_step, "field": obstacles},
+        kwargs={
+            "clock": SystemClock(Pacing.REALTIME),
+            "link_down": down,
+            "on_step": on_step,
+            "field": obstacles,
+        },
         daemon=True,
     )
     th.start()
@@ -252,13 +260,8 @@ def test_every_command_is_acknowledged_and_intervals_are_kept(
         c.wait("HEARTBEAT")
         assert c.command(M.MAV_CMD_DO_FLIGHTTERMINATION, 1) == M.MAV_RESULT_UNSUPPORTED
         assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 999, 1e5) == M.MAV_RESULT_DENIED
+        # The rate kept is checked exactly on a fake clock (test_mavlink_rules.py).
         assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 50_000) == M.MAV_RESULT_ACCEPTED
-        c.pump()
-        before = c.counts.get("LOCAL_POSITION_NED", 0)
-        time.sleep(1.0)
-        c.pump()
-        rate = c.counts["LOCAL_POSITION_NED"] - before
-        assert 15 <= rate <= 25  # 20 Hz asked
         assert c.command(M.MAV_CMD_REQUEST_MESSAGE, 242) == M.MAV_RESULT_ACCEPTED
         home = c.wait("HOME_POSITION")
         assert home.latitude == pytest.approx(473977420, abs=2)
@@ -324,7 +327,7 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
 
             def run(i: int) -> None:
                 prepare(vs[i])
-                in_flight_mode[i] = sim.ap(i)._flight_mode()  # PX4 leaves OFFBOARD 1 s later
+                in_flight_mode[i] = sim.ap(i).in_flight_mode()  # PX4 leaves OFFBOARD 1 s later
 
             threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
             for t in threads:
@@ -411,10 +414,10 @@ def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
             sim.link_down.clear()
             deadline = time.monotonic() + 8.0
             while time.monotonic() < deadline and not (
-                v.status == "ok" and sim.ap()._flight_mode() and v._recover_from_s is None
+                v.status == "ok" and sim.ap().in_flight_mode() and v._recover_from_s is None
             ):
                 fly(0.1)
-            assert v.status == "ok" and sim.ap()._flight_mode()
+            assert v.status == "ok" and sim.ap().in_flight_mode()
             x0 = sim.pos[0, 0]
             fly(1.0)
             assert sim.pos[0, 0] - x0 > 0.5  # flying the agent's commands again

@@ -22,6 +22,7 @@ from mavsdk.plugins.offboard import Offboard, VelocityNedYaw  # noqa: E402
 from mavsdk.plugins.telemetry import Telemetry  # noqa: E402
 
 from deploy.launcher import free_udp_ports  # noqa: E402
+from protocol.clock import Pacing, SystemClock  # noqa: E402
 from protocol.frames import GeodeticOrigin  # noqa: E402
 from protocol.scenario import VehicleConfig  # noqa: E402
 from world.autopilot import Fleet, serve  # noqa: E402
@@ -41,10 +42,15 @@ def until(ok: Callable[[], bool], timeout_s: float) -> bool:
 def test_mavsdk_finds_arms_takes_off_and_flies_offboard_velocity(flavour: str) -> None:
     port = free_udp_ports(1)
     origin = GeodeticOrigin(47.397742, 8.545594, 488.0)
-    fleet = Fleet([flavour], [port], origin, np.zeros((1, 3)), sensor_range_m=15.0)
+    fleet = Fleet.udp([flavour], [port], origin, np.zeros((1, 3)), sensor_range_m=15.0)
     stop = threading.Event()
     limits = VehicleLimits.from_config(VehicleConfig())
-    sim = threading.Thread(target=serve, args=(fleet, limits, 0.02, stop), daemon=True)
+    sim = threading.Thread(
+        target=serve,
+        args=(fleet, limits, 0.02, stop),
+        kwargs={"clock": SystemClock(Pacing.REALTIME)},
+        daemon=True,
+    )
     sim.start()
     ap = fleet.autopilots[0]
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
