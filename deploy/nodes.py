@@ -141,12 +141,13 @@ def run_agent(
     try:
         if vehicle.startswith("mavlink:"):
             from agent.mavlink_vehicle import MavlinkVehicle
+            from protocol.clock import SystemClock
 
             mav = MavlinkVehicle(
                 vehicle.removeprefix("mavlink:"),
                 agent_id,
                 scenario,
-                clock=clock,
+                clock=SystemClock(clock),
                 report=bus.publisher(Keys(swarm).vehicle_cmd(agent_id)),
                 system=system,
                 takeoff_z_m=takeoff_alt_m,

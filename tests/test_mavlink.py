@@ -26,12 +26,12 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402  (the test's own, independent client)
 
-from agent.mavlink_vehicle import MavlinkVehicle, VehicleCommandError  # noqa: E402
+from agent.mavlink_vehicle import MavlinkVehicle, Phase, VehicleCommandError  # noqa: E402
 from deploy.launcher import free_udp_ports  # noqa: E402
 from protocol.clock import Pacing, SystemClock  # noqa: E402
 from protocol.frames import GeodeticOrigin  # noqa: E402
 from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, PX4_OFFBOARD, M  # noqa: E402
-from protocol.messages import VelocityCommand  # noqa: E402
+from protocol.messages import VehicleState, VelocityCommand  # noqa: E402
 from protocol.scenario import ObstacleConfig, ObstacleKind, Scenario, VehicleConfig  # noqa: E402
 from world.autopilot import Fleet, serve  # noqa: E402
 from world.kinematics import VehicleLimits  # noqa: E402
@@ -39,6 +39,7 @@ from world.obstacles import ObstacleField  # noqa: E402
 
 ORIGIN = GeodeticOrigin(47.397742, 8.545594, 488.0)
 GUIDED, LAND, LOITER = COPTER_MODES["GUIDED"], COPTER_MODES["LAND"], COPTER_MODES["LOITER"]
+REALTIME = SystemClock(Pacing.REALTIME)
 
 
 @dataclass
@@ -310,6 +311,17 @@ def _set() -> threading.Event:
     return e
 
 
+def first_state(v: MavlinkVehicle, timeout_s: float = 5.0) -> VehicleState:
+    """The vehicle's first state, waited for `timeout_s` at most."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        state = v.poll()
+        if state is not None:
+            return state
+        time.sleep(0.002)
+    raise AssertionError(f"no vehicle state within {timeout_s} s")
+
+
 def cmd(i: int, v: tuple[float, float, float]) -> VelocityCommand:
     return VelocityCommand(i, 1, 0, 0.0, v, 0, (0.0,) * 3, (0.0,) * 3, 0.0)  # type: ignore[arg-type]
 
@@ -319,7 +331,7 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
     homes = [[-30.0, 12.0, 0.0], [45.0, -20.0, 0.0]]
     with autopilots([flavour, flavour], homes) as sim:
         vs = [
-            MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[i]}", i, scenario(), clock="realtime")
+            MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[i]}", i, scenario(), clock=REALTIME)
             for i in range(2)
         ]
         try:
@@ -336,14 +348,10 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
                 t.join(30.0)
             assert in_flight_mode == {0: True, 1: True}
             for i, v in enumerate(vs):
-                assert v.flying and v.flavour == flavour and v.status == "ok"
+                assert v.phase is Phase.FLYING and v.flavour == flavour and v.status == "ok"
                 ap = sim.ap(i)
                 assert ap.armed and not ap.landed
-                state = None
-                deadline = time.monotonic() + 2.0
-                while state is None and time.monotonic() < deadline:
-                    state = v.poll()
-                assert state is not None
+                state = first_state(v, timeout_s=2.0)
                 # World frame, from different homes: centimetres (the home's 1e-7 degrees).
                 assert np.allclose(state.pos_m, sim.pos[i], atol=0.03)
                 assert state.pos_m[2] == pytest.approx(6.0, abs=0.35)
@@ -354,7 +362,7 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
 
 def test_a_refused_command_is_a_clear_error_and_the_agent_is_degraded() -> None:
     with autopilots(["ardupilot"], reject={0: frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM})}) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
         try:
             with pytest.raises(VehicleCommandError) as err:
                 prepare(v)
@@ -371,7 +379,7 @@ def test_a_refused_command_is_a_clear_error_and_the_agent_is_degraded() -> None:
 
 def test_an_unanswered_command_times_out_with_its_name() -> None:
     with autopilots(["px4"]) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
         try:
             v._wait("heartbeat", lambda: v.heartbeat is not None, 5.0, lambda: None)
             sim.link_down.set()
@@ -387,7 +395,7 @@ def test_an_unanswered_command_times_out_with_its_name() -> None:
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
     with autopilots([flavour]) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
         try:
             prepare(v)
 
@@ -403,9 +411,9 @@ def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
             sim.link_down.set()
             fly(3.0)
             assert v.status == "lost"
-            sent = v.link.conn.mav.seq
+            sent = v.link.mav.seq
             fly(0.5)
-            assert (v.link.conn.mav.seq - sent) % 256 <= 2  # heartbeats only: no setpoints
+            assert (v.link.mav.seq - sent) % 256 <= 2  # heartbeats only: no setpoints
             # The autopilot's own failsafe has acted meanwhile.
             want = GUIDED if flavour == "ardupilot" else PX4_AUTO_LOITER
             assert sim.ap().custom_mode == want
@@ -414,7 +422,7 @@ def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
             sim.link_down.clear()
             deadline = time.monotonic() + 8.0
             while time.monotonic() < deadline and not (
-                v.status == "ok" and sim.ap().in_flight_mode() and v._recover_from_s is None
+                v.phase is Phase.FLYING and sim.ap().in_flight_mode()
             ):
                 fly(0.1)
             assert v.status == "ok" and sim.ap().in_flight_mode()
@@ -427,16 +435,14 @@ def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
 
 def test_several_vehicles_on_one_port_are_told_apart_by_system_id() -> None:
     with autopilots(["ardupilot", "px4", "ardupilot"], one_port=True) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 1, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 1, scenario(), clock=REALTIME)
         try:
             assert v.target == 2
             prepare(v)
             assert v.flavour == "px4"  # system 2's, not its neighbours'
             assert v.other_systems > 0  # it heard systems 1 and 3, and ignored them
             assert [ap.armed for ap in sim.fleet.autopilots] == [False, True, False]
-            state = None
-            while state is None:
-                state = v.poll()
+            state = first_state(v)
             assert np.allclose(state.pos_m, sim.pos[1], atol=0.03)
         finally:
             v.close()
@@ -447,14 +453,14 @@ def test_a_bad_url_is_a_config_error_naming_the_flag() -> None:
 
     for url in ("udp:1.2.3.4", "udpin:127.0.0.1:notaport", "http://x", "/dev/ttyUSB0,fast"):
         with pytest.raises(ConfigError, match="--vehicle"):
-            MavlinkVehicle(url, 0, scenario(), clock="realtime")
+            MavlinkVehicle(url, 0, scenario(), clock=REALTIME)
 
 
 def test_a_missing_serial_device_is_a_clear_error() -> None:
     from protocol.mavlink import MavlinkError
 
     with pytest.raises(MavlinkError, match=r"--vehicle: cannot open MAVLink link /dev/ttyNONE0"):
-        MavlinkVehicle("/dev/ttyNONE0,57600", 0, scenario(), clock="realtime")
+        MavlinkVehicle("/dev/ttyNONE0,57600", 0, scenario(), clock=REALTIME)
 
 
 def test_a_control_rate_too_slow_for_px4_is_a_config_error() -> None:
@@ -465,7 +471,7 @@ def test_a_control_rate_too_slow_for_px4_is_a_config_error() -> None:
     s = scenario()
     slow = replace(s, run=replace(s.run, control_rate_hz=5.0))
     with pytest.raises(ConfigError, match="scenario.run.control_rate_hz"):
-        MavlinkVehicle("udpin:127.0.0.1:1", 0, slow, clock="realtime")
+        MavlinkVehicle("udpin:127.0.0.1:1", 0, slow, clock=REALTIME)
 
 
 def test_free_udp_base_is_free() -> None:
@@ -496,12 +502,10 @@ def test_garbage_and_malformed_commands_never_stop_an_autopilot(
 
 def test_home_from_global_position_when_home_position_is_refused() -> None:
     with autopilots(["ardupilot"], [[25.0, -40.0, 0.0]], reject={0: frozenset({512})}) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
         try:
             prepare(v)
-            state = None
-            while state is None:
-                state = v.poll()
+            state = first_state(v)
             assert np.allclose(state.pos_m, sim.pos[0], atol=0.05)
         finally:
             v.close()
@@ -518,7 +522,7 @@ def test_a_degraded_agent_tells_its_peers_and_commands_nothing() -> None:
     reject = {0: frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM})}
     with autopilots(["px4"], [[0.0, 0.0, 0.0]], reject=reject) as sim:
         s = scenario()
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, s, clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, s, clock=REALTIME)
         node = AgentNode(0, s, hub.client(), swarm="t", clock="realtime", vehicle=v)
         runner = threading.Thread(target=node.run, kwargs={"idle_timeout_s": 5.0}, daemon=True)
         runner.start()
