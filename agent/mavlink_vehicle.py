@@ -10,9 +10,8 @@ link pymavlink opens (`udpin:`, `udpout:`, `tcp:`, a serial device with its baud
   of its system), so several vehicles can share one port;
 - every command carries the target system and component and waits for its COMMAND_ACK; a
   refusal or three unanswered tries raise `VehicleCommandError`, naming command and result;
-- ArduPilot: GUIDED, arm, NAV_TAKEOFF, then velocity setpoints (SET_POSITION_TARGET_LOCAL_NED,
-  type mask 3527) every tick, far within its 3 s timeout. PX4: a setpoint stream for 1.2 s first,
-  then OFFBOARD, then arm, then climb with velocity setpoints, streaming at the control rate;
+- the takeoff (`agent.mavlink_preflight`), then velocity setpoints (SET_POSITION_TARGET_LOCAL_NED,
+  type mask 3527) every tick, far within ArduPilot's 3 s timeout and PX4's 1 s;
 - positions: LOCAL_POSITION_NED is relative to the autopilot's home, and HOME_POSITION's
   latitude, longitude and altitude place that home in the swarm's shared frame
   (`protocol.frames`), so vehicles from different homes agree on one ENU frame;
@@ -23,9 +22,10 @@ link pymavlink opens (`udpin:`, `udpout:`, `tcp:`, a serial device with its baud
 - hold and land on the operator's order or at the end of the flight.
 
 Where the vehicle stands is one `Phase` (`agent.mavlink_phase`: the states, and the one
-transition function that changes them); what it knows of the autopilot is an `AutopilotView`
-(`agent.autopilot_view`). Time and every wait go through the `Clock` it is given, so its timing
-(the link timeout, the stream before OFFBOARD, the retries) is tested on a fake clock.
+transition function that changes them); what it knows of the autopilot, and what it sends it,
+is an `AutopilotChannel` (`agent.autopilot_channel`). Time and every wait go through the `Clock`
+it is given, so its timing (the link timeout, the stream before OFFBOARD, the retries) is tested
+on a fake clock.
 
 Lockstep pacing: the world stamps each tick's telemetry with `time_boot_ms = start + tick * dt`,
 and this vehicle answers with the same `time_boot_ms` in its setpoint, so simulated flights over
@@ -57,6 +57,12 @@ from agent.mavlink_phase import (
     status_of,
     transition,
 )
+from agent.mavlink_preflight import (
+    STREAM_BEFORE_OFFBOARD_S,
+    enter_flight_mode,
+    set_up_telemetry,
+    take_off,
+)
 from agent.vehicle import VehicleError
 from protocol.bus import Publisher
 from protocol.clock import Clock, Pacing
@@ -79,12 +85,9 @@ log = logging.getLogger(__name__)
 
 MIN_RATE_HZ: Final = 10.0  # setpoints go out once per tick
 LINK_TIMEOUT_S: Final = 2.5  # no message from the autopilot for this long: the link is lost
-STREAM_BEFORE_OFFBOARD_S: Final = 1.2
 RECOVER_ANSWER_S: Final = ACK_TRIES * ACK_TIMEOUT_S  # a recovery's mode change, or try again
 STREAM_PERIOD_S: Final = 0.05  # the vehicle's own setpoint stream: 20 Hz
 HEARTBEAT_PERIOD_S: Final = 1.0
-CLIMB_M_S: Final = 2.5
-ALTITUDE_TOLERANCE_M: Final = 0.3
 MAX_OBSTACLES: Final = 64
 
 
@@ -134,7 +137,7 @@ class MavlinkVehicle:
         self.status = status_of(self.phase)  # the seam's "ok", "lost" or "degraded"; set by _on
         self._beneath = Phase.GROUND  # the flight phase under a lost link (see mavlink_phase)
         self._recover_from_s = -math.inf  # when the current recovery began
-        self._climb_vel: np.ndarray | None = None  # what TAKING_OFF streams (ENU m/s), if any
+        self.climb_vel: np.ndarray | None = None  # what TAKING_OFF streams (ENU m/s), if any
         self._heartbeat_due_s = -math.inf
         self._stream_due_s = -math.inf
         self._start_ms: int | None = None
@@ -173,7 +176,7 @@ class MavlinkVehicle:
         phase = self._flight_phase()
         if phase not in STREAMING:
             return None
-        return self._climb_vel if phase is Phase.TAKING_OFF else np.zeros(3)
+        return self.climb_vel if phase is Phase.TAKING_OFF else np.zeros(3)
 
     # The pump ------------------------------------------------------------------------------
     def _pump(self) -> None:
@@ -236,13 +239,13 @@ class MavlinkVehicle:
             return
         if not asked and (self.flavour == ARDUPILOT or waited >= STREAM_BEFORE_OFFBOARD_S):
             self.ap.acks.pop(M.MAV_CMD_DO_SET_MODE, None)
-            self.ap.send_command(M.MAV_CMD_DO_SET_MODE, self._mode_params(self.ap.flight_mode()), 0)
+            self.ap.send_command(M.MAV_CMD_DO_SET_MODE, self.mode_params(self.ap.flight_mode()), 0)
             self._on(Event.MODE_SENT, now)
         elif asked and waited > STREAM_BEFORE_OFFBOARD_S + RECOVER_ANSWER_S:
             self._on(Event.RETRY, now)  # no answer, or no mode change: try again
 
     # Commands ------------------------------------------------------------------------------
-    def _mode_params(self, custom_mode: int) -> tuple[float, ...]:
+    def mode_params(self, custom_mode: int) -> tuple[float, ...]:
         return set_mode_params(self.flavour or "", custom_mode)
 
     def command_ack(
@@ -251,10 +254,7 @@ class MavlinkVehicle:
         """Send `command` and wait for its ACCEPTED; anything else is a VehicleCommandError."""
         self.ap.command_ack(command, params, self._tick(service))
 
-    def _interval(self, msg_id: int, interval_s: float, service: Callable[[], None]) -> None:
-        self.command_ack(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_s * 1e6, service=service)
-
-    def _wait(
+    def wait(
         self, what: str, ok: Callable[[], bool], timeout_s: float, service: Callable[[], None]
     ) -> None:
         self.ap.wait(what, ok, timeout_s, self._tick(service))
@@ -274,7 +274,7 @@ class MavlinkVehicle:
     # The seam ------------------------------------------------------------------------------
     def prepare(self, service: Callable[[], None], started: Callable[[], bool]) -> None:
         """Connect, set up telemetry, arm and take off; hold until `started()`."""
-        self._wait(
+        self.wait(
             "no heartbeat from the autopilot",
             lambda: self.ap.heartbeat is not None,
             self.heartbeat_timeout_s,
@@ -292,19 +292,8 @@ class MavlinkVehicle:
             self.target,
             self.ap.mode_name(),
         )
-        self._interval(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.dt_s, service)
-        try:  # skyflock's simulated autopilots send it; real ones may refuse (DENIED)
-            self._interval(M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D, self.dt_s, service)
-        except VehicleCommandError as exc:
-            log.warning("agent %d: %s; no obstacle readings from the autopilot", self.id, exc)
-        self._interval(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1.0, service)
-        try:
-            self.command_ack(
-                M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION, service=service
-            )
-        except VehicleCommandError as exc:  # older autopilots: GLOBAL_POSITION_INT will do
-            log.warning("agent %d: %s; placing home from GLOBAL_POSITION_INT", self.id, exc)
-        self._wait(
+        set_up_telemetry(self, service)
+        self.wait(
             "no HOME_POSITION (or GLOBAL_POSITION_INT) and LOCAL_POSITION_NED",
             lambda: self.position_enu_m() is not None,
             5.0,
@@ -317,9 +306,9 @@ class MavlinkVehicle:
         self._on(Event.TAKEOFF, self.now())
         if self.ap.armed() and pos is not None and float(pos[2]) > home_z + 1.0:
             log.info("agent %d: the vehicle is airborne already; taking it over", self.id)
-            self._enter_flight_mode(service)
+            enter_flight_mode(self, service)
         else:
-            self._take_off(home_z, service)
+            take_off(self, home_z, service)
         self._on(Event.AIRBORNE, self.now())
         log.info(
             "agent %d: airborne at %.1f m in %s; waiting for the start",
@@ -332,53 +321,6 @@ class MavlinkVehicle:
             service()
             self.clock.sleep(POLL_S)
         self._on(Event.START, self.now())
-
-    def _take_off(self, home_z: float, service: Callable[[], None]) -> None:
-        """ArduPilot: GUIDED, arm, NAV_TAKEOFF. PX4: stream, OFFBOARD, arm, climb."""
-        if self.takeoff_z_m <= home_z + 1.0:
-            raise VehicleError(
-                f"system {self.target}: takeoff altitude {self.takeoff_z_m:.1f} m is not above "
-                f"home ({home_z:.1f} m)"
-            )
-        self._enter_flight_mode(service)
-        self.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, service=service)
-        if self.flavour == ARDUPILOT:
-            self.command_ack(
-                M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.takeoff_z_m - home_z, service=service
-            )
-            self._wait(
-                "no climb to takeoff altitude", self._at_altitude, self.climb_timeout_s, service
-            )
-            return
-
-        def climbed() -> bool:
-            pos = self.position_enu_m()
-            if pos is not None:
-                up = min(CLIMB_M_S, max(0.3, self.takeoff_z_m - float(pos[2])))
-                self._climb_vel = np.array([0.0, 0.0, up])
-            return self._at_altitude()
-
-        self._wait("no climb to takeoff altitude", climbed, self.climb_timeout_s, service)
-
-    def _enter_flight_mode(self, service: Callable[[], None]) -> None:
-        """PX4: stream hold setpoints for 1.2 s, then OFFBOARD. ArduPilot: GUIDED (no stream:
-        on ArduPilot a velocity setpoint would cancel a takeoff)."""
-        if self.flavour != ARDUPILOT:
-            self._climb_vel = np.zeros(3)
-            t0 = self.now()
-            self._wait(
-                "(streaming setpoints)",
-                lambda: self.now() - t0 >= STREAM_BEFORE_OFFBOARD_S,
-                10.0,
-                service,
-            )
-        self.command_ack(
-            M.MAV_CMD_DO_SET_MODE, *self._mode_params(self.ap.flight_mode()), service=service
-        )
-
-    def _at_altitude(self) -> bool:
-        pos = self.position_enu_m()
-        return pos is not None and float(pos[2]) >= self.takeoff_z_m - ALTITUDE_TOLERANCE_M
 
     def start(self, stamp_s: float) -> None:
         """The flight's tick 0 is at vehicle time `stamp_s` (lockstep counts ticks from it)."""
@@ -431,7 +373,7 @@ class MavlinkVehicle:
             return
         self._on(Event.HOLD, self.now())
         try:
-            self.command_ack(M.MAV_CMD_DO_SET_MODE, *self._mode_params(self.ap.hold_mode()))
+            self.command_ack(M.MAV_CMD_DO_SET_MODE, *self.mode_params(self.ap.hold_mode()))
         except VehicleError as exc:
             log.error("agent %d: hold: %s", self.id, exc)
 
@@ -453,7 +395,7 @@ class MavlinkVehicle:
                     self.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
                 return
             self.command_ack(M.MAV_CMD_NAV_LAND)
-            self._wait(
+            self.wait(
                 "no landing",
                 lambda: self.ap.landed() or self.phase is Phase.LOST,
                 60.0,

@@ -381,7 +381,7 @@ def test_an_unanswered_command_times_out_with_its_name() -> None:
     with autopilots(["px4"]) as sim:
         v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
         try:
-            v._wait("heartbeat", lambda: v.heartbeat is not None, 5.0, lambda: None)
+            v.wait("heartbeat", lambda: v.heartbeat is not None, 5.0, lambda: None)
             sim.link_down.set()
             with pytest.raises(
                 VehicleCommandError,
