@@ -31,6 +31,7 @@ from protocol.frames import GeodeticOrigin, enu_to_ned, ned_to_enu
 from protocol.mavlink import (
     ARDUPILOT,
     COPTER_MODES,
+    PX4,
     PX4_AUTO_LOITER,
     PX4_OFFBOARD,
     VELOCITY_TYPE_MASK,
@@ -51,6 +52,8 @@ NO_OBSTACLE_ID: Final = 65535  # OBSTACLE_DISTANCE_3D: an id out of range
 ACK_TIMEOUT_S: Final = 1.0
 ACK_TRIES: Final = 3
 POLL_S: Final = 0.002  # how long a wait sleeps between two looks at the link
+_FLIGHT_MODES: Final = {ARDUPILOT: COPTER_MODES["GUIDED"], PX4: PX4_OFFBOARD}
+_HOLD_MODES: Final = {ARDUPILOT: COPTER_MODES["LOITER"], PX4: PX4_AUTO_LOITER}
 
 
 class VehicleCommandError(VehicleError):
@@ -177,11 +180,11 @@ class AutopilotChannel:
 
     def flight_mode(self) -> int:
         """The custom mode velocity setpoints fly in: GUIDED (ArduPilot) or OFFBOARD (PX4)."""
-        return COPTER_MODES["GUIDED"] if self.flavour == ARDUPILOT else PX4_OFFBOARD
+        return _FLIGHT_MODES.get(self.flavour or PX4, PX4_OFFBOARD)
 
     def hold_mode(self) -> int:
         """The custom mode that holds position: LOITER (ArduPilot) or AUTO.LOITER (PX4)."""
-        return COPTER_MODES["LOITER"] if self.flavour == ARDUPILOT else PX4_AUTO_LOITER
+        return _HOLD_MODES.get(self.flavour or PX4, PX4_AUTO_LOITER)
 
     def in_flight_mode(self) -> bool:
         hb = self.heartbeat

@@ -98,8 +98,17 @@ PX4_AUTO_LAND: Final = PX4_MODES["AUTO.LAND"]
 _PX4_NAMES: Final = {value: name for name, value in PX4_MODES.items()}
 
 # SET_POSITION_TARGET_LOCAL_NED: use vx, vy, vz only (ignore position, acceleration, yaw, yaw
-# rate). The value ArduPilot's and PX4's documentation give for velocity control.
-VELOCITY_TYPE_MASK: Final = 3527
+# rate): 3527, the value ArduPilot's and PX4's documentation give for velocity control.
+VELOCITY_TYPE_MASK: Final = (
+    M.POSITION_TARGET_TYPEMASK_X_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_Z_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+)
 
 
 class MavlinkError(SkyflockError):

@@ -55,6 +55,16 @@ DEFAULT_INTERVALS_US: Final = {
     VERSION: -1,
 }
 
+# SYS_STATUS: the sensors present, enabled and healthy.
+_SENSORS: Final = (
+    M.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_GPS
+    | M.MAV_SYS_STATUS_SENSOR_OPTICAL_FLOW
+)
 # Builds messages without sending them (pymavlink's `*_encode` methods).
 _ENC: Final[Any] = M.MAVLink(None)
 
@@ -137,7 +147,7 @@ def encode(ap: Autopilot, msg_id: int, boot_s: float, sample: Sample) -> list[An
             _ENC.heartbeat_encode(kind, ap.profile.autopilot_type, base, ap.custom_mode, status)
         ]
     if msg_id == SYS_STATUS:
-        sensors = 0b1111111  # gyro, accel, mag, baro, diff-pressure, gps, optical flow
+        sensors = _SENSORS
         return [
             _ENC.sys_status_encode(sensors, sensors, sensors, 0, 12600, -1, 100, 0, 0, 0, 0, 0, 0)
         ]
