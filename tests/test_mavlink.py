@@ -179,7 +179,7 @@ def test_heartbeat_names_the_flavour_and_state(client_for: Callable[..., Client]
         assert a.wait("EXTENDED_SYS_STATE").landed_state == M.MAV_LANDED_STATE_ON_GROUND
 
 
-def test_ardupilot_guided_arm_takeoff_velocity_and_the_3_s_stop(
+def test_ardupilot_guided_arm_takeoff_velocity_and_the_stop(
     client_for: Callable[..., Client],
 ) -> None:
     with autopilots(["ardupilot"]) as sim:
@@ -202,13 +202,8 @@ def test_ardupilot_guided_arm_takeoff_velocity_and_the_3_s_stop(
         c.stream(1.0, (2.0, 0.0, 0.0))  # 2 m/s north
         moving = c.wait("LOCAL_POSITION_NED")
         assert moving.vx == pytest.approx(2.0, abs=0.2) and moving.x > 1.0
-        # Silence: it keeps flying for 3 s, then stops and holds.
-        t_last = time.monotonic()
-        time.sleep(2.0)
-        c.pump()
-        assert c.seen["LOCAL_POSITION_NED"].vx > 1.5
-        c.wait("LOCAL_POSITION_NED", lambda m: abs(m.vx) < 0.2, timeout=3.0)
-        assert time.monotonic() - t_last > 3.0
+        # Silence: it stops and holds after 3 s (exact times: test_mavlink_rules.py), in GUIDED.
+        c.wait("LOCAL_POSITION_NED", lambda m: abs(m.vx) < 0.2, timeout=8.0)
         assert c.wait("HEARTBEAT").custom_mode == GUIDED  # it stops; it does not change mode
 
 
