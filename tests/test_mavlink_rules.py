@@ -194,6 +194,26 @@ def test_the_rules_never_branch_on_the_flavour() -> None:
                 assert not names & {"flavour", "ARDUPILOT", "PX4"}, (name, ast.unparse(node))
 
 
+@pytest.mark.parametrize(
+    "path",
+    [
+        "world/mavlink_rules.py",
+        "world/mavlink_profiles.py",
+        "world/mavlink_telemetry.py",
+        "agent/mavlink_phase.py",
+    ],
+)
+def test_the_rules_have_no_io_clock_logging_or_randomness(path: str) -> None:
+    tree = ast.parse((ROOT / path).read_text(encoding="utf-8"))
+    names = {
+        a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
+    }
+    names |= {
+        n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module
+    }
+    assert names & {"logging", "time", "socket", "random", "threading"} == set()
+
+
 # The fleet over memory links, on a fake clock ----------------------------------------------
 
 

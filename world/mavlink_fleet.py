@@ -114,7 +114,12 @@ class Fleet:
 
     def control(self, now_s: float, pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(velocity setpoints (N, 3) ENU m/s, on the ground (N,) bool)."""
-        out = [ap.control(now_s, pos_m[i]) for i, ap in enumerate(self.autopilots)]
+        out = []
+        for i, ap in enumerate(self.autopilots):
+            losses = ap.counts.get("offboard_loss", 0)
+            out.append(ap.control(now_s, pos_m[i]))
+            if ap.counts.get("offboard_loss", 0) > losses:
+                log.warning("vehicle %d: setpoints lost; falling back to %s", i, ap.mode)
         return np.array([v for v, _ in out]).reshape(-1, 3), np.array(
             [g for _, g in out], dtype=np.bool_
         )

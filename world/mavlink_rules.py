@@ -26,7 +26,6 @@ defaults:
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -45,8 +44,6 @@ from world.mavlink_profiles import (
 from world.mavlink_telemetry import Schedule
 
 __all__ = ["Autopilot"]
-
-log = logging.getLogger(__name__)
 
 CLIMB_M_S: Final = 2.5
 LAND_M_S: Final = 1.5
@@ -105,7 +102,7 @@ class Autopilot:
     reject: frozenset[int] = frozenset()
     armed: bool = False
     landed: bool = True
-    custom_mode: int = -1  # -1: the profile's initial mode
+    custom_mode: int = field(init=False)  # the profile's initial mode at boot
     takeoff_target_z_m: float | None = None
     hold_enu_m: np.ndarray | None = None
     setpoint_enu: np.ndarray | None = None  # velocity (kind "vel") or position (kind "pos")
@@ -121,8 +118,7 @@ class Autopilot:
     def __post_init__(self) -> None:
         self.system = self.index + 1
         self.home_enu_m = np.asarray(self.home_enu_m, dtype=np.float64)
-        if self.custom_mode == -1:
-            self.custom_mode = self.profile.initial_mode
+        self.custom_mode = self.profile.initial_mode
 
     # State -------------------------------------------------------------------------------
     @property
@@ -355,11 +351,6 @@ class Autopilot:
                     return _toward(self.setpoint_enu, pos_m), False
                 return self.setpoint_enu.copy(), False
             if p.loss_mode is not None:
-                log.warning(
-                    "vehicle %d: setpoints lost; falling back to %s",
-                    self.index,
-                    mode_name(self.flavour, p.loss_mode),
-                )
                 self.custom_mode = p.loss_mode
                 self.count("offboard_loss")
         return self._hold(pos_m), False
