@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.clock import system_clock
+from protocol.clock import Pacing, system_clock
 from protocol.errors import ConfigError
 from protocol.keys import Keys
 from protocol.messages import Mission, RunControl, encode
@@ -67,7 +67,6 @@ def run_world(
 ) -> int:
     """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
     `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i)."""
-    from protocol.clock import system_clock
     from world.node import WorldNode
 
     scenario = load_scenario(scenario_ref)
@@ -137,6 +136,7 @@ def run_agent(
         raise ConfigError("--system", "a MAVLink system id in 1..255", system)
     bus = ZenohBus(connect, config_file=zenoh_config)
     mav = None
+    node_clock = system_clock(clock)  # one clock for the node and its vehicle
     try:
         if vehicle.startswith("mavlink:"):
             from agent.mavlink_vehicle import MavlinkVehicle
@@ -145,7 +145,7 @@ def run_agent(
                 vehicle.removeprefix("mavlink:"),
                 agent_id,
                 scenario,
-                clock=clock,
+                clock=node_clock,
                 report=bus.publisher(Keys(swarm).vehicle_cmd(agent_id)),
                 system=system,
                 takeoff_z_m=takeoff_alt_m,
@@ -155,7 +155,7 @@ def run_agent(
             scenario,
             bus,
             swarm=swarm,
-            clock=system_clock(clock),
+            clock=node_clock,
             obstacle_capacity=max(1, scenario.obstacle_parts),
             vehicle=mav,
         )
@@ -276,6 +276,7 @@ def run_autopilots(
             VehicleLimits.from_config(scenario.vehicle),
             scenario.dt_s,
             stop,
+            clock=system_clock(Pacing.REALTIME),
             field=ObstacleField.from_configs(scenario.obstacles),
             sensor_range_m=scenario.sensor.range_m,
         )

@@ -2,9 +2,11 @@
 (world.autopilot) against a plain pymavlink client, and the agent's MAVLink vehicle
 (agent.mavlink_vehicle) against the simulated autopilots.
 
-The autopilots fly in real time in a thread (`world.autopilot.serve`), so the flavours' timing
-rules (ArduPilot's 3 s setpoint timeout, PX4's 1 s offboard loss and its 1 s stream before
-OFFBOARD) are checked on the wall clock. Every wait is bounded.
+The autopilots fly in real time in a thread (`world.autopilot.serve`), so these tests check the
+wire and the sequences end to end; the flavours' timing rules (ArduPilot's 3 s setpoint timeout,
+PX4's 1 s offboard loss and its 1 s stream before OFFBOARD) and the telemetry rates are checked
+exactly on a fake clock in test_mavlink_rules.py and test_mavlink_vehicle.py. Every wait is
+bounded.
 """
 
 from __future__ import annotations
@@ -24,11 +26,12 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402  (the test's own, independent client)
 
-from agent.mavlink_vehicle import MavlinkVehicle, VehicleCommandError  # noqa: E402
+from agent.mavlink_vehicle import MavlinkVehicle, Phase, VehicleCommandError  # noqa: E402
 from deploy.launcher import free_udp_ports  # noqa: E402
+from protocol.clock import Pacing, SystemClock  # noqa: E402
 from protocol.frames import GeodeticOrigin  # noqa: E402
 from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, PX4_OFFBOARD, M  # noqa: E402
-from protocol.messages import VelocityCommand  # noqa: E402
+from protocol.messages import VehicleState, VelocityCommand  # noqa: E402
 from protocol.scenario import ObstacleConfig, ObstacleKind, Scenario, VehicleConfig  # noqa: E402
 from world.autopilot import Fleet, serve  # noqa: E402
 from world.kinematics import VehicleLimits  # noqa: E402
@@ -36,6 +39,7 @@ from world.obstacles import ObstacleField  # noqa: E402
 
 ORIGIN = GeodeticOrigin(47.397742, 8.545594, 488.0)
 GUIDED, LAND, LOITER = COPTER_MODES["GUIDED"], COPTER_MODES["LAND"], COPTER_MODES["LOITER"]
+REALTIME = SystemClock(Pacing.REALTIME)
 
 
 @dataclass
@@ -62,7 +66,7 @@ def autopilots(
     base = free_udp_ports(n)
     ports = [base] * n if one_port else [base + i for i in range(n)]
     h = np.array(homes if homes is not None else [[10.0 * i, 0.0, 0.0] for i in range(n)])
-    fleet = Fleet(flavours, ports, ORIGIN, h, sensor_range_m=15.0, reject=reject)
+    fleet = Fleet.udp(flavours, ports, ORIGIN, h, sensor_range_m=15.0, reject=reject)
     stop, down = threading.Event(), threading.Event()
     sim = Sim(fleet, ports, down, h.copy())
 
@@ -73,7 +77,12 @@ def autopilots(
     th = threading.Thread(
         target=serve,
         args=(fleet, limits, 0.02, stop),
-        kwargs={"link_down": down, "on_step": on_step, "field": obstacles},
+        kwargs={
+            "clock": SystemClock(Pacing.REALTIME),
+            "link_down": down,
+            "on_step": on_step,
+            "field": obstacles,
+        },
         daemon=True,
     )
     th.start()
@@ -170,7 +179,7 @@ def test_heartbeat_names_the_flavour_and_state(client_for: Callable[..., Client]
         assert a.wait("EXTENDED_SYS_STATE").landed_state == M.MAV_LANDED_STATE_ON_GROUND
 
 
-def test_ardupilot_guided_arm_takeoff_velocity_and_the_3_s_stop(
+def test_ardupilot_guided_arm_takeoff_velocity_and_the_stop(
     client_for: Callable[..., Client],
 ) -> None:
     with autopilots(["ardupilot"]) as sim:
@@ -193,13 +202,8 @@ def test_ardupilot_guided_arm_takeoff_velocity_and_the_3_s_stop(
         c.stream(1.0, (2.0, 0.0, 0.0))  # 2 m/s north
         moving = c.wait("LOCAL_POSITION_NED")
         assert moving.vx == pytest.approx(2.0, abs=0.2) and moving.x > 1.0
-        # Silence: it keeps flying for 3 s, then stops and holds.
-        t_last = time.monotonic()
-        time.sleep(2.0)
-        c.pump()
-        assert c.seen["LOCAL_POSITION_NED"].vx > 1.5
-        c.wait("LOCAL_POSITION_NED", lambda m: abs(m.vx) < 0.2, timeout=3.0)
-        assert time.monotonic() - t_last > 3.0
+        # Silence: it stops and holds after 3 s (exact times: test_mavlink_rules.py), in GUIDED.
+        c.wait("LOCAL_POSITION_NED", lambda m: abs(m.vx) < 0.2, timeout=8.0)
         assert c.wait("HEARTBEAT").custom_mode == GUIDED  # it stops; it does not change mode
 
 
@@ -252,13 +256,8 @@ def test_every_command_is_acknowledged_and_intervals_are_kept(
         c.wait("HEARTBEAT")
         assert c.command(M.MAV_CMD_DO_FLIGHTTERMINATION, 1) == M.MAV_RESULT_UNSUPPORTED
         assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 999, 1e5) == M.MAV_RESULT_DENIED
+        # The rate kept is checked exactly on a fake clock (test_mavlink_rules.py).
         assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 50_000) == M.MAV_RESULT_ACCEPTED
-        c.pump()
-        before = c.counts.get("LOCAL_POSITION_NED", 0)
-        time.sleep(1.0)
-        c.pump()
-        rate = c.counts["LOCAL_POSITION_NED"] - before
-        assert 15 <= rate <= 25  # 20 Hz asked
         assert c.command(M.MAV_CMD_REQUEST_MESSAGE, 242) == M.MAV_RESULT_ACCEPTED
         home = c.wait("HOME_POSITION")
         assert home.latitude == pytest.approx(473977420, abs=2)
@@ -307,6 +306,17 @@ def _set() -> threading.Event:
     return e
 
 
+def first_state(v: MavlinkVehicle, timeout_s: float = 5.0) -> VehicleState:
+    """The vehicle's first state, waited for `timeout_s` at most."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        state = v.poll()
+        if state is not None:
+            return state
+        time.sleep(0.002)
+    raise AssertionError(f"no vehicle state within {timeout_s} s")
+
+
 def cmd(i: int, v: tuple[float, float, float]) -> VelocityCommand:
     return VelocityCommand(i, 1, 0, 0.0, v, 0, (0.0,) * 3, (0.0,) * 3, 0.0)  # type: ignore[arg-type]
 
@@ -316,7 +326,7 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
     homes = [[-30.0, 12.0, 0.0], [45.0, -20.0, 0.0]]
     with autopilots([flavour, flavour], homes) as sim:
         vs = [
-            MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[i]}", i, scenario(), clock="realtime")
+            MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[i]}", i, scenario(), clock=REALTIME)
             for i in range(2)
         ]
         try:
@@ -324,7 +334,7 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
 
             def run(i: int) -> None:
                 prepare(vs[i])
-                in_flight_mode[i] = sim.ap(i)._flight_mode()  # PX4 leaves OFFBOARD 1 s later
+                in_flight_mode[i] = sim.ap(i).in_flight_mode()  # PX4 leaves OFFBOARD 1 s later
 
             threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
             for t in threads:
@@ -333,14 +343,10 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
                 t.join(30.0)
             assert in_flight_mode == {0: True, 1: True}
             for i, v in enumerate(vs):
-                assert v.flying and v.flavour == flavour and v.status == "ok"
+                assert v.phase is Phase.FLYING and v.flavour == flavour and v.status == "ok"
                 ap = sim.ap(i)
                 assert ap.armed and not ap.landed
-                state = None
-                deadline = time.monotonic() + 2.0
-                while state is None and time.monotonic() < deadline:
-                    state = v.poll()
-                assert state is not None
+                state = first_state(v, timeout_s=2.0)
                 # World frame, from different homes: centimetres (the home's 1e-7 degrees).
                 assert np.allclose(state.pos_m, sim.pos[i], atol=0.03)
                 assert state.pos_m[2] == pytest.approx(6.0, abs=0.35)
@@ -351,7 +357,7 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
 
 def test_a_refused_command_is_a_clear_error_and_the_agent_is_degraded() -> None:
     with autopilots(["ardupilot"], reject={0: frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM})}) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
         try:
             with pytest.raises(VehicleCommandError) as err:
                 prepare(v)
@@ -368,9 +374,9 @@ def test_a_refused_command_is_a_clear_error_and_the_agent_is_degraded() -> None:
 
 def test_an_unanswered_command_times_out_with_its_name() -> None:
     with autopilots(["px4"]) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
         try:
-            v._wait("heartbeat", lambda: v.heartbeat is not None, 5.0, lambda: None)
+            v.wait("heartbeat", lambda: v.heartbeat is not None, 5.0, lambda: None)
             sim.link_down.set()
             with pytest.raises(
                 VehicleCommandError,
@@ -384,7 +390,7 @@ def test_an_unanswered_command_times_out_with_its_name() -> None:
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
     with autopilots([flavour]) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
         try:
             prepare(v)
 
@@ -400,9 +406,9 @@ def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
             sim.link_down.set()
             fly(3.0)
             assert v.status == "lost"
-            sent = v.link.conn.mav.seq
+            sent = v.link.mav.seq
             fly(0.5)
-            assert (v.link.conn.mav.seq - sent) % 256 <= 2  # heartbeats only: no setpoints
+            assert (v.link.mav.seq - sent) % 256 <= 2  # heartbeats only: no setpoints
             # The autopilot's own failsafe has acted meanwhile.
             want = GUIDED if flavour == "ardupilot" else PX4_AUTO_LOITER
             assert sim.ap().custom_mode == want
@@ -411,10 +417,10 @@ def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
             sim.link_down.clear()
             deadline = time.monotonic() + 8.0
             while time.monotonic() < deadline and not (
-                v.status == "ok" and sim.ap()._flight_mode() and v._recover_from_s is None
+                v.phase is Phase.FLYING and sim.ap().in_flight_mode()
             ):
                 fly(0.1)
-            assert v.status == "ok" and sim.ap()._flight_mode()
+            assert v.status == "ok" and sim.ap().in_flight_mode()
             x0 = sim.pos[0, 0]
             fly(1.0)
             assert sim.pos[0, 0] - x0 > 0.5  # flying the agent's commands again
@@ -424,16 +430,14 @@ def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
 
 def test_several_vehicles_on_one_port_are_told_apart_by_system_id() -> None:
     with autopilots(["ardupilot", "px4", "ardupilot"], one_port=True) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 1, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 1, scenario(), clock=REALTIME)
         try:
             assert v.target == 2
             prepare(v)
             assert v.flavour == "px4"  # system 2's, not its neighbours'
             assert v.other_systems > 0  # it heard systems 1 and 3, and ignored them
             assert [ap.armed for ap in sim.fleet.autopilots] == [False, True, False]
-            state = None
-            while state is None:
-                state = v.poll()
+            state = first_state(v)
             assert np.allclose(state.pos_m, sim.pos[1], atol=0.03)
         finally:
             v.close()
@@ -444,14 +448,14 @@ def test_a_bad_url_is_a_config_error_naming_the_flag() -> None:
 
     for url in ("udp:1.2.3.4", "udpin:127.0.0.1:notaport", "http://x", "/dev/ttyUSB0,fast"):
         with pytest.raises(ConfigError, match="--vehicle"):
-            MavlinkVehicle(url, 0, scenario(), clock="realtime")
+            MavlinkVehicle(url, 0, scenario(), clock=REALTIME)
 
 
 def test_a_missing_serial_device_is_a_clear_error() -> None:
     from protocol.mavlink import MavlinkError
 
     with pytest.raises(MavlinkError, match=r"--vehicle: cannot open MAVLink link /dev/ttyNONE0"):
-        MavlinkVehicle("/dev/ttyNONE0,57600", 0, scenario(), clock="realtime")
+        MavlinkVehicle("/dev/ttyNONE0,57600", 0, scenario(), clock=REALTIME)
 
 
 def test_a_control_rate_too_slow_for_px4_is_a_config_error() -> None:
@@ -462,7 +466,7 @@ def test_a_control_rate_too_slow_for_px4_is_a_config_error() -> None:
     s = scenario()
     slow = replace(s, run=replace(s.run, control_rate_hz=5.0))
     with pytest.raises(ConfigError, match="scenario.run.control_rate_hz"):
-        MavlinkVehicle("udpin:127.0.0.1:1", 0, slow, clock="realtime")
+        MavlinkVehicle("udpin:127.0.0.1:1", 0, slow, clock=REALTIME)
 
 
 def test_free_udp_base_is_free() -> None:
@@ -493,12 +497,10 @@ def test_garbage_and_malformed_commands_never_stop_an_autopilot(
 
 def test_home_from_global_position_when_home_position_is_refused() -> None:
     with autopilots(["ardupilot"], [[25.0, -40.0, 0.0]], reject={0: frozenset({512})}) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock="realtime")
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
         try:
             prepare(v)
-            state = None
-            while state is None:
-                state = v.poll()
+            state = first_state(v)
             assert np.allclose(state.pos_m, sim.pos[0], atol=0.05)
         finally:
             v.close()
@@ -507,7 +509,6 @@ def test_home_from_global_position_when_home_position_is_refused() -> None:
 def test_a_degraded_agent_tells_its_peers_and_commands_nothing() -> None:
     from agent.node import AgentNode
     from protocol.bus import MemoryHub
-    from protocol.clock import SystemClock
     from protocol.keys import Keys
     from protocol.messages import AgentBroadcast, decode
 
@@ -516,8 +517,8 @@ def test_a_degraded_agent_tells_its_peers_and_commands_nothing() -> None:
     reject = {0: frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM})}
     with autopilots(["px4"], [[0.0, 0.0, 0.0]], reject=reject) as sim:
         s = scenario()
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, s, clock="realtime")
-        node = AgentNode(0, s, hub.client(), swarm="t", clock=SystemClock("realtime"), vehicle=v)
+        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, s, clock=REALTIME)
+        node = AgentNode(0, s, hub.client(), swarm="t", clock=REALTIME, vehicle=v)
         runner = threading.Thread(target=node.run, kwargs={"idle_timeout_s": 5.0}, daemon=True)
         runner.start()
         try:
