@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from protocol.errors import ConfigError
+from protocol.scenario import Altitude, Latitude, Longitude
+from protocol.scenario_check import check_value
 
 __all__ = ["GeodeticOrigin", "enu_to_ned", "ned_to_enu"]
 
@@ -91,12 +92,10 @@ class GeodeticOrigin:
     alt_m: float
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.lat_deg) and -89.0 <= self.lat_deg <= 89.0):
-            raise ConfigError("origin.lat_deg", "a latitude in [-89, 89] degrees", self.lat_deg)
-        if not (math.isfinite(self.lon_deg) and -180.0 <= self.lon_deg <= 180.0):
-            raise ConfigError("origin.lon_deg", "a longitude in [-180, 180] degrees", self.lon_deg)
-        if not (math.isfinite(self.alt_m) and -500.0 <= self.alt_m <= 10000.0):
-            raise ConfigError("origin.alt_m", "an altitude in [-500, 10000] m", self.alt_m)
+        # The bounds of the scenario's `[mavlink]` origin (`protocol.scenario`); ConfigError.
+        check_value("origin.lat_deg", self.lat_deg, Latitude)
+        check_value("origin.lon_deg", self.lon_deg, Longitude)
+        check_value("origin.alt_m", self.alt_m, Altitude)
 
     def _rotation(self) -> np.ndarray:
         lat, lon = math.radians(self.lat_deg), math.radians(self.lon_deg)

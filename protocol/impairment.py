@@ -23,7 +23,8 @@ Loss, `dropout` d, `burst` B (messages):
 - B <= 1: independent, each message lost with probability d.
 - B > 1: Gilbert-Elliott per directed link: the bad state loses every message, the good state
   none; P(bad -> good) r = 1 / B (mean burst B), P(good -> bad) p = d r / (1 - d), so the
-  long-run loss fraction is p / (p + r) = d. p <= 1 requires d <= B / (1 + B).
+  long-run loss fraction is p / (p + r) = d. p <= 1 requires d <= B / (1 + B)
+  (`protocol.limits.max_bursty_dropout`, checked by the scenario schema).
   The chain is stepped once per sequence number in order, skipped numbers included, so the
   outcome for seq n does not depend on which other messages arrived. To bound the work for a link
   first seen at a large seq, the chain restarts from its stationary law (bad with probability d)
@@ -37,11 +38,10 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import math
 from typing import Generic, TypeVar
 
-from protocol.errors import ConfigError
 from protocol.scenario import CommsConfig
+from protocol.scenario_check import check_section
 
 __all__ = [
     "ANCHOR_EVERY",
@@ -90,20 +90,6 @@ def hash_uniform(key: int, seq: int, stream: int) -> float:
     return (splitmix64(splitmix64(key ^ (seq & _M64)) ^ stream) >> 11) * _TO_UNIT
 
 
-def _check(cfg: CommsConfig) -> None:
-    """Our own bad input: a CommsConfig built in code, or a dropout/burst pair that cannot be."""
-    for name in ("latency_ms", "jitter_ms", "burst"):
-        value = getattr(cfg, name)
-        if not (math.isfinite(value) and value >= 0):
-            raise ConfigError(f"{_PATH}.{name}", "number >= 0", value)
-    if not (math.isfinite(cfg.dropout) and 0 <= cfg.dropout < 1):
-        raise ConfigError(f"{_PATH}.dropout", "number in [0, 1)", cfg.dropout)
-    if cfg.burst > 1 and cfg.dropout > cfg.burst / (1 + cfg.burst):
-        limit = cfg.burst / (1 + cfg.burst)
-        expected = f"number <= burst / (1 + burst) = {limit:.6g} for burst = {cfg.burst:g}"
-        raise ConfigError(f"{_PATH}.dropout", expected, cfg.dropout)
-
-
 class _Link:
     """Gilbert-Elliott state of one directed link: bit i of `history` is 1 if seq `last - i` was
     in the bad state (bit 0 is `last` itself); the lowest `depth` bits are known."""
@@ -133,7 +119,7 @@ class LinkImpairment:
         burst: float = 0.0,
     ) -> None:
         cfg = CommsConfig(latency_ms=latency_ms, jitter_ms=jitter_ms, dropout=dropout, burst=burst)
-        _check(cfg)
+        check_section(cfg, _PATH)  # the schema's rules (and its Gilbert-Elliott bound)
         self._seed = int(seed)
         self._latency_s = latency_ms / 1000.0
         self._jitter_s = jitter_ms / 1000.0

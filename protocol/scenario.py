@@ -1,16 +1,28 @@
-"""The scenario model: everything one run needs, as frozen dataclasses.
+"""The scenario schema: everything one run needs, as frozen dataclasses, each rule written once.
 
 A scenario crosses a file boundary (TOML files, shipped or the user's), so it lives in `protocol`:
 both `agent` (the algorithm parameters) and `world` (vehicles, obstacles, wind) read it and neither
-may import the other. Loading and validation live in `protocol.scenario_file`; this module holds
-only the types and their defaults. Every length is metres, every time seconds, the frame is ENU
-(x east, y north, z up). Defaults are the project's documented choices (docs/algorithm.md).
+may import the other. Every length is metres, every time seconds, the frame is ENU (x east, y north,
+z up). Defaults are the project's documented choices (docs/algorithm.md).
+
+This module is the one source of each field's type, bounds and default. A field's bounds are
+`msgspec.Meta` constraints on its annotation (`Positive`, `Probability`, ...); every float is
+finite (bounded by +-`FLOAT_MAX`, which NaN and infinities fail). `protocol.scenario_check`
+converts data to these types with `msgspec.convert` and adds the few rules that tie several fields
+together; `OBSTACLE_KIND_FIELDS` holds the bounds of an obstacle's fields that only its kind uses.
+Signs of the Boids weights are left free on purpose: Table 1 makes two of them negative,
+experiments may flip them.
 """
 
 from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+from msgspec import Meta
+
+from protocol.limits import FLOAT_MAX
 
 __all__ = [
     "AgentsConfig",
@@ -24,6 +36,7 @@ __all__ = [
     "InitialFormation",
     "LineAxis",
     "MetricsConfig",
+    "OBSTACLE_KIND_FIELDS",
     "ObstacleConfig",
     "ObstacleKind",
     "ObstacleRepulsion",
@@ -39,7 +52,23 @@ __all__ = [
     "WindConfig",
 ]
 
-Vec3 = tuple[float, float, float]
+# --- field types with their bounds ------------------------------------------------------------
+
+Number = Annotated[float, Meta(ge=-FLOAT_MAX, le=FLOAT_MAX)]
+Positive = Annotated[float, Meta(gt=0, le=FLOAT_MAX)]
+NonNegative = Annotated[float, Meta(ge=0, le=FLOAT_MAX)]
+Probability = Annotated[float, Meta(ge=0, le=1)]
+UnitOpenBelow = Annotated[float, Meta(gt=0, le=1)]  # (0, 1]
+UnitOpenAbove = Annotated[float, Meta(ge=0, lt=1)]  # [0, 1)
+AtLeastOne = Annotated[int, Meta(ge=1)]
+NonNegativeInt = Annotated[int, Meta(ge=0)]
+Latitude = Annotated[float, Meta(ge=-89, le=89, description="a latitude in [-89, 89]")]
+Longitude = Annotated[float, Meta(ge=-180, le=180, description="a longitude in [-180, 180]")]
+Altitude = Annotated[float, Meta(ge=-500, le=10000, description="an altitude in [-500, 10000]")]
+
+Vec3 = tuple[Number, Number, Number]
+NonNegativeVec3 = tuple[NonNegative, NonNegative, NonNegative]
+PositiveVec3 = tuple[Positive, Positive, Positive]
 
 
 class Shape(enum.StrEnum):
@@ -132,11 +161,11 @@ class AgentsConfig:
     Positions are drawn so that no two agents start closer than `min_start_separation_m`.
     """
 
-    count: int = 10
+    count: AtLeastOne = 10
     start_centre_m: Vec3 = (0.0, 0.0, 20.0)
-    start_extent_m: Vec3 = (40.0, 40.0, 10.0)
-    start_speed_max_m_s: float = 2.0
-    min_start_separation_m: float = 5.0
+    start_extent_m: NonNegativeVec3 = (40.0, 40.0, 10.0)
+    start_speed_max_m_s: Number = 2.0
+    min_start_separation_m: Number = 5.0
 
 
 @dataclass(frozen=True)
@@ -144,11 +173,11 @@ class FormationConfig:
     """Shape and spacing D of the virtual structure (Eqs 4-13), horizontal by default."""
 
     shape: Shape = Shape.LINE
-    spacing_m: float = 6.0
+    spacing_m: Positive = 6.0
     orientation: Orientation = Orientation.FIXED
-    heading_deg: float = 0.0
+    heading_deg: Number = 0.0
     line_axis: LineAxis = LineAxis.LATERAL
-    max_turn_rate_deg_s: float = 30.0
+    max_turn_rate_deg_s: Positive = 30.0
 
 
 @dataclass(frozen=True)
@@ -160,10 +189,10 @@ class RouteConfig:
     destination_m: Vec3 = (150.0, 0.0, 20.0)
     waypoints_m: tuple[Vec3, ...] = ()
     centre_m: Vec3 = (0.0, 0.0, 20.0)
-    radius_m: float = 65.0
-    laps: int = 1
-    arrive_radius_m: float = 2.0
-    waypoint_radius_m: float = 8.0
+    radius_m: Positive = 65.0
+    laps: AtLeastOne = 1
+    arrive_radius_m: Positive = 2.0
+    waypoint_radius_m: Positive = 8.0
 
     @property
     def end_m(self) -> Vec3:
@@ -186,10 +215,33 @@ class ObstacleConfig:
     name: str = ""
     centre_m: Vec3 = (0.0, 0.0, 0.0)
     size_m: Vec3 = (1.0, 1.0, 1.0)
-    yaw_deg: float = 0.0
-    radius_m: float = 1.0
-    height_m: float = 1.0
+    yaw_deg: Number = 0.0
+    radius_m: Number = 1.0
+    height_m: Number = 1.0
     parts: tuple[ObstacleConfig, ...] = ()
+
+
+_NO_PARTS = Meta(max_length=0, description="no parts (only a union has parts)")
+_SOME_PARTS = Meta(min_length=1, description="at least 1 part for kind 'union'")
+
+# The bounds of the obstacle fields a kind uses (a box has no radius: any finite radius_m is
+# ignored there). A union's parts are boxes, spheres or cylinders, checked as obstacles.
+OBSTACLE_KIND_FIELDS: dict[ObstacleKind, dict[str, Any]] = {
+    ObstacleKind.BOX: {
+        "size_m": PositiveVec3,
+        "parts": Annotated[tuple[ObstacleConfig, ...], _NO_PARTS],
+    },
+    ObstacleKind.SPHERE: {
+        "radius_m": Positive,
+        "parts": Annotated[tuple[ObstacleConfig, ...], _NO_PARTS],
+    },
+    ObstacleKind.CYLINDER: {
+        "radius_m": Positive,
+        "height_m": Positive,
+        "parts": Annotated[tuple[ObstacleConfig, ...], _NO_PARTS],
+    },
+    ObstacleKind.UNION: {"parts": Annotated[tuple[ObstacleConfig, ...], _SOME_PARTS]},
+}
 
 
 @dataclass(frozen=True)
@@ -199,9 +251,9 @@ class WindConfig:
 
     enabled: bool = False
     axis: WindAxis = WindAxis.Y
-    intensity_m_s: float = 1.0
-    turbulence: float = 0.3
-    frequency_hz: float = 0.7
+    intensity_m_s: NonNegative = 1.0
+    turbulence: Probability = 0.3
+    frequency_hz: Positive = 0.7
 
 
 @dataclass(frozen=True)
@@ -209,17 +261,17 @@ class VehicleConfig:
     """A multicopter tracking velocity setpoints: first-order lag `response_time_s`, limited by
     `max_accel_m_s2` and `max_speed_m_s`; a command older than `command_timeout_s` means hold."""
 
-    max_speed_m_s: float = 12.0
-    max_accel_m_s2: float = 10.0
-    response_time_s: float = 0.15
-    command_timeout_s: float = 0.5
+    max_speed_m_s: Positive = 12.0
+    max_accel_m_s2: Positive = 10.0
+    response_time_s: Positive = 0.15
+    command_timeout_s: Positive = 0.5
 
 
 @dataclass(frozen=True)
 class SensorConfig:
     """Range-limited obstacle sensor: the closest surface point of each obstacle in range."""
 
-    range_m: float = 15.0
+    range_m: Positive = 15.0
 
 
 @dataclass(frozen=True)
@@ -238,13 +290,13 @@ class CommsConfig:
     requires dropout <= burst / (1 + burst).
     """
 
-    broadcast_radius_m: float = 60.0
-    stale_after_s: float = 1.0
-    table_capacity: int = 64
-    latency_ms: float = 0.0
-    jitter_ms: float = 0.0
-    dropout: float = 0.0
-    burst: float = 0.0
+    broadcast_radius_m: Positive = 60.0
+    stale_after_s: Positive = 1.0
+    table_capacity: AtLeastOne = 64
+    latency_ms: NonNegative = 0.0
+    jitter_ms: NonNegative = 0.0
+    dropout: UnitOpenAbove = 0.0
+    burst: NonNegative = 0.0
 
 
 @dataclass(frozen=True)
@@ -257,35 +309,35 @@ class AlgorithmConfig:
     the paper leaves open. Gains that multiply a distance have unit 1/s.
     """
 
-    neighbour_radius_m: float = 20.0
-    exclusion_radius_m: float = 3.0
-    obstacle_radius_m: float = 6.0
-    w_obstacle: float = -1.2
-    w_separation: float = -1.0
-    w_cohesion: float = 0.15
-    w_alignment: float = 0.01
-    w_adjust: float = 0.5
-    alpha: float = 0.25
-    w_from: float = 2.0
-    w_vector: float = 0.0
-    w_destination: float = 0.5
-    w_restore: float = 0.5
-    v_min_m_s: float = 0.0
-    v_max_m_s: float = 10.0
-    structure_speed_m_s: float = 4.0
+    neighbour_radius_m: Positive = 20.0
+    exclusion_radius_m: Positive = 3.0
+    obstacle_radius_m: Positive = 6.0
+    w_obstacle: Number = -1.2
+    w_separation: Number = -1.0
+    w_cohesion: Number = 0.15
+    w_alignment: Number = 0.01
+    w_adjust: UnitOpenBelow = 0.5
+    alpha: UnitOpenBelow = 0.25
+    w_from: Number = 2.0
+    w_vector: UnitOpenAbove = 0.0
+    w_destination: Number = 0.5
+    w_restore: Number = 0.5
+    v_min_m_s: NonNegative = 0.0
+    v_max_m_s: Positive = 10.0
+    structure_speed_m_s: Positive = 4.0
     formation_law: FormationLaw = FormationLaw.STRUCTURE
     obstacle_repulsion: ObstacleRepulsion = ObstacleRepulsion.SUM
     avoidance_law: AvoidanceLaw = AvoidanceLaw.DAMPED
     initial_formation: InitialFormation = InitialFormation.VIRTUAL_TARGET
-    virtual_target_radius_m: float = 5.0
-    virtual_target_rate_rad_s: float = 0.3
-    formation_tolerance_m: float = 1.0
-    consensus_gain: float = 0.2
-    w_escape: float = 1.0
-    brake_accel_m_s2: float = 4.0
-    brake_margin_m: float = 1.5
-    brake_margin_agent_m: float = 1.5
-    init_wait_s: float = 0.5
+    virtual_target_radius_m: NonNegative = 5.0
+    virtual_target_rate_rad_s: Number = 0.3
+    formation_tolerance_m: Positive = 1.0
+    consensus_gain: NonNegative = 0.2
+    w_escape: Number = 1.0
+    brake_accel_m_s2: Number = 4.0
+    brake_margin_m: Number = 1.5
+    brake_margin_agent_m: Number = 1.5
+    init_wait_s: NonNegative = 0.5
 
 
 @dataclass(frozen=True)
@@ -297,8 +349,8 @@ class RunConfig:
     left the obstacles' boundaries (`stop_after_recovery`; the experiments use these).
     """
 
-    control_rate_hz: float = 50.0
-    max_duration_s: float = 120.0
+    control_rate_hz: Positive = 50.0
+    max_duration_s: Positive = 120.0
     stop_on_arrival: bool = True
     stop_on_formation: bool = False
     stop_after_recovery: bool = False
@@ -322,25 +374,27 @@ class MavlinkConfig:
     `preflight_timeout_s` with those that are.
     """
 
-    autopilots: tuple[AutopilotKind, ...] = (AutopilotKind.ARDUPILOT, AutopilotKind.PX4)
-    origin_lat_deg: float = 47.397742
-    origin_lon_deg: float = 8.545594
-    origin_alt_m: float = 488.0
-    preflight_timeout_s: float = 60.0
+    autopilots: Annotated[
+        tuple[AutopilotKind, ...], Meta(min_length=1, description="a non-empty array")
+    ] = (AutopilotKind.ARDUPILOT, AutopilotKind.PX4)
+    origin_lat_deg: Latitude = 47.397742
+    origin_lon_deg: Longitude = 8.545594
+    origin_alt_m: Altitude = 488.0
+    preflight_timeout_s: Positive = 60.0
 
 
 @dataclass(frozen=True)
 class MetricsConfig:
     """Agents closer than `collision_distance_m` (centre to centre) count as a collision."""
 
-    collision_distance_m: float = 1.0
+    collision_distance_m: Positive = 1.0
 
 
 @dataclass(frozen=True)
 class Scenario:
     name: str = "unnamed"
     description: str = ""
-    seed: int = 0
+    seed: NonNegativeInt = 0
     agents: AgentsConfig = field(default_factory=AgentsConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     route: RouteConfig = field(default_factory=RouteConfig)

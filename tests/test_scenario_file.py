@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from protocol.errors import ConfigError
 from protocol.scenario import (
+    OBSTACLE_KIND_FIELDS,
     AgentsConfig,
     AlgorithmConfig,
     CommsConfig,
@@ -29,8 +30,6 @@ from protocol.scenario import (
     WindConfig,
 )
 from protocol.scenario_file import (
-    _OBSTACLE_RULES,
-    _RULES,
     describe_scenarios,
     load_scenario,
     parse_scenario,
@@ -64,7 +63,7 @@ def error_of(text: str) -> str:
 
 def test_shipped_names() -> None:
     assert set(shipped_scenarios()) == SHIPPED
-    assert all(p.is_file() and p.suffix == ".toml" for p in shipped_scenarios().values())
+    assert all(p.is_file() and p.name.endswith(".toml") for p in shipped_scenarios().values())
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
@@ -368,11 +367,10 @@ def test_kind_rules_only_apply_to_the_fields_the_kind_uses() -> None:
     assert box.kind is ObstacleKind.BOX
 
 
-def test_every_rule_names_a_real_field() -> None:
-    for cls, name in _RULES:
-        assert name in {f.name for f in dataclasses.fields(cls)}, (cls, name)
+def test_every_kind_rule_names_a_real_field() -> None:
     obstacle_fields = {f.name for f in dataclasses.fields(ObstacleConfig)}
-    for rules in _OBSTACLE_RULES.values():
+    assert set(OBSTACLE_KIND_FIELDS) == set(ObstacleKind)
+    for rules in OBSTACLE_KIND_FIELDS.values():
         assert set(rules) <= obstacle_fields
 
 

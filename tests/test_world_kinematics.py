@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -39,11 +41,20 @@ def test_limits_from_config() -> None:
 
 
 @pytest.mark.parametrize(
-    ("speed", "accel", "tau"), [(0.0, 1.0, 0.1), (1.0, -1.0, 0.1), (1.0, 1.0, -0.1)]
+    ("speed", "accel", "tau", "path"),
+    [
+        (0.0, 1.0, 0.1, "scenario.vehicle.max_speed_m_s"),
+        (1.0, -1.0, 0.1, "scenario.vehicle.max_accel_m_s2"),
+        (1.0, 1.0, -0.1, "scenario.vehicle.response_time_s"),
+        (1.0, 1.0, 0.0, "scenario.vehicle.response_time_s"),  # the schema's > 0, as in a file
+        (1.0, math.inf, 0.1, "scenario.vehicle.max_accel_m_s2"),
+    ],
 )
-def test_limits_reject_bad_values(speed: float, accel: float, tau: float) -> None:
-    with pytest.raises(ConfigError):
-        VehicleLimits(speed, accel, tau)
+def test_limits_reject_bad_values(speed: float, accel: float, tau: float, path: str) -> None:
+    cfg = VehicleConfig(max_speed_m_s=speed, max_accel_m_s2=accel, response_time_s=tau)
+    with pytest.raises(ConfigError) as info:
+        VehicleLimits.from_config(cfg)
+    assert info.value.path == path
 
 
 def test_clamp_norm_exact() -> None:

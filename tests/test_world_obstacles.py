@@ -253,7 +253,7 @@ def test_from_config_each_kind() -> None:
         (ObstacleConfig(ObstacleKind.SPHERE, radius_m=-1.0), "obs.radius_m"),
         (ObstacleConfig(ObstacleKind.CYLINDER, height_m=0.0), "obs.height_m"),
         (ObstacleConfig(ObstacleKind.BOX, size_m=(1.0, -1.0, 1.0)), "obs.size_m"),
-        (ObstacleConfig(ObstacleKind.BOX, centre_m=(0.0, math.nan, 0.0)), "obs.centre_m"),
+        (ObstacleConfig(ObstacleKind.BOX, centre_m=(0.0, math.nan, 0.0)), "obs.centre_m[1]"),
         (ObstacleConfig(ObstacleKind.UNION), "obs.parts"),
         (
             ObstacleConfig(

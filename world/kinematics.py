@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from protocol.errors import ConfigError
 from protocol.scenario import VehicleConfig
+from protocol.scenario_check import check_section
 
 __all__ = [
     "VehicleLimits",
@@ -44,30 +44,24 @@ FloatArray = npt.NDArray[np.float64]
 
 @dataclass(frozen=True)
 class VehicleLimits:
-    """What a vehicle can do: top air speed (m/s), top acceleration (m/s^2), lag constant (s)."""
+    """What a vehicle can do: top air speed (m/s), top acceleration (m/s^2), lag constant (s).
+
+    The bounds are the scenario schema's (`VehicleConfig`), checked by `from_config`.
+    """
 
     max_speed_m_s: float
     max_accel_m_s2: float
     response_time_s: float
 
-    def __post_init__(self) -> None:
-        _require_positive("vehicle.max_speed_m_s", self.max_speed_m_s)
-        _require_positive("vehicle.max_accel_m_s2", self.max_accel_m_s2)
-        if not (np.isfinite(self.response_time_s) and self.response_time_s >= 0.0):
-            raise ConfigError("vehicle.response_time_s", "finite float >= 0", self.response_time_s)
-
     @classmethod
     def from_config(cls, cfg: VehicleConfig) -> VehicleLimits:
+        """The limits of a scenario's `vehicle` table; `ConfigError` if it breaks the schema."""
+        cfg = check_section(cfg, "scenario.vehicle")
         return cls(
             max_speed_m_s=float(cfg.max_speed_m_s),
             max_accel_m_s2=float(cfg.max_accel_m_s2),
             response_time_s=float(cfg.response_time_s),
         )
-
-
-def _require_positive(path: str, value: float) -> None:
-    if not (np.isfinite(value) and value > 0.0):
-        raise ConfigError(path, "finite float > 0", value)
 
 
 def clamp_norm(vectors: npt.ArrayLike, max_norm: float) -> FloatArray:

@@ -33,8 +33,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from protocol.errors import ConfigError
 from protocol.scenario import ObstacleConfig, ObstacleKind
+from protocol.scenario_check import check_section
 
 __all__ = [
     "Box",
@@ -275,43 +275,24 @@ def paper_cross(
     )
 
 
-def _positive(path: str, value: float) -> float:
-    if not (math.isfinite(value) and value > 0.0):
-        raise ConfigError(path, "finite float > 0", value)
-    return float(value)
-
-
-def _finite_vec3(path: str, values: Sequence[float]) -> Vec3:
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise ConfigError(path, "three finite floats", values)
-    return _vec3(values)
-
-
 def obstacle_from_config(cfg: ObstacleConfig, path: str = "obstacle") -> Obstacle:
     """Build the primitive (or union) a scenario's `ObstacleConfig` describes.
 
-    `path` names the config in errors, e.g. `scenario.obstacles[2]`. Raises `ConfigError` for
-    non-positive sizes, non-finite numbers or an empty union.
+    `path` names the config in errors, e.g. `scenario.obstacles[2]`. Raises `ConfigError` for a
+    config that breaks the scenario schema's rules (non-positive sizes, non-finite numbers, an
+    empty union, ...), which `check_section` applies.
     """
-    centre = _finite_vec3(f"{path}.centre_m", cfg.centre_m)
+    return _build(check_section(cfg, path))
+
+
+def _build(cfg: ObstacleConfig) -> Obstacle:
     if cfg.kind == ObstacleKind.BOX:
-        size = tuple(_positive(f"{path}.size_m", v) for v in cfg.size_m)
-        if not math.isfinite(cfg.yaw_deg):
-            raise ConfigError(f"{path}.yaw_deg", "finite float", cfg.yaw_deg)
-        return Box(centre, _finite_vec3(f"{path}.size_m", size), float(cfg.yaw_deg))
+        return Box(cfg.centre_m, cfg.size_m, cfg.yaw_deg)
     if cfg.kind == ObstacleKind.SPHERE:
-        return Sphere(centre, _positive(f"{path}.radius_m", cfg.radius_m))
+        return Sphere(cfg.centre_m, cfg.radius_m)
     if cfg.kind == ObstacleKind.CYLINDER:
-        radius = _positive(f"{path}.radius_m", cfg.radius_m)
-        return Cylinder(centre, radius, _positive(f"{path}.height_m", cfg.height_m))
-    if cfg.kind == ObstacleKind.UNION:
-        if not cfg.parts:
-            raise ConfigError(f"{path}.parts", "at least one part", cfg.parts)
-        parts = tuple(
-            obstacle_from_config(part, f"{path}.parts[{i}]") for i, part in enumerate(cfg.parts)
-        )
-        return Union(parts)
-    raise ConfigError(f"{path}.kind", "box, sphere, cylinder or union", cfg.kind)
+        return Cylinder(cfg.centre_m, cfg.radius_m, cfg.height_m)
+    return Union(tuple(_build(part) for part in cfg.parts))
 
 
 @dataclass(frozen=True)

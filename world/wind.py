@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from protocol.errors import ConfigError
 from protocol.scenario import WindAxis, WindConfig
+from protocol.scenario_check import check_section
 
 __all__ = [
     "GUST_OCTAVES",
@@ -74,15 +74,6 @@ def perlin1d(t: npt.ArrayLike, gradients: npt.ArrayLike) -> FloatArray:
     return 2.0 * ((1.0 - s) * g[i0] * f + s * g[i1] * (f - 1.0))
 
 
-def _check_config(cfg: WindConfig) -> None:
-    if not (np.isfinite(cfg.intensity_m_s) and cfg.intensity_m_s >= 0.0):
-        raise ConfigError("scenario.wind.intensity_m_s", "finite float >= 0", cfg.intensity_m_s)
-    if not (0.0 <= cfg.turbulence <= 1.0):
-        raise ConfigError("scenario.wind.turbulence", "float in [0, 1]", cfg.turbulence)
-    if not (np.isfinite(cfg.frequency_hz) and cfg.frequency_hz >= 0.0):
-        raise ConfigError("scenario.wind.frequency_hz", "finite float >= 0", cfg.frequency_hz)
-
-
 @dataclass(frozen=True, eq=False)
 class Wind:
     """A seeded wind field; `velocity_m_s(t_s, pos_m)` gives the wind at N positions.
@@ -102,7 +93,7 @@ class Wind:
 
     @classmethod
     def from_config(cls, cfg: WindConfig, rng: np.random.Generator) -> Wind:
-        _check_config(cfg)
+        cfg = check_section(cfg, "scenario.wind")  # the schema's rules; ConfigError if broken
         layers = 1 + GUST_OCTAVES
         gradients = np.stack([make_gradients(rng) for _ in range(layers)])
         offsets = rng.uniform(0.0, float(TABLE_SIZE), size=layers)

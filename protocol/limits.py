@@ -1,0 +1,37 @@
+"""Limits every side of the contract shares: one module, so that no two copies can disagree.
+
+Pure: the standard library only, no imports from the rest of skyflock (everything may read it).
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Final
+
+__all__ = [
+    "FLOAT_MAX",
+    "INT64_MAX",
+    "MAX_OBSTACLE_PARTS",
+    "max_bursty_dropout",
+]
+
+# One wire message carries at most this many obstacle readings, so a scenario has at most this
+# many convex obstacle parts (a union counts its parts) and an agent's obstacle table no more rows.
+MAX_OBSTACLE_PARTS: Final = 64
+
+# Ints on the wire and in a scenario are bounded to int64 (receivers store them in numpy arrays).
+INT64_MAX: Final = 2**63 - 1
+
+# The largest finite float: a float bounded by +-FLOAT_MAX is finite (NaN fails every bound).
+FLOAT_MAX: Final = sys.float_info.max
+
+
+def max_bursty_dropout(burst: float) -> float:
+    """The largest long-run loss fraction a Gilbert-Elliott chain of mean burst length `burst`
+    (> 1 messages) can give.
+
+    The bad state loses every message, the good one none; P(bad -> good) r = 1 / burst and
+    P(good -> bad) p = dropout r / (1 - dropout). p <= 1 holds exactly when
+    dropout <= burst / (1 + burst).
+    """
+    return burst / (1.0 + burst)

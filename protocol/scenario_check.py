@@ -1,0 +1,338 @@
+"""Scenario validation: data to `protocol.scenario` types by their schema, errors by field path.
+
+This module owns how a scenario (or one of its tables) is checked, and nothing else: the rules
+themselves are the annotations of `protocol.scenario` (types, `msgspec.Meta` bounds, defaults),
+read by `msgspec.convert(..., strict=True)`, plus the few rules that tie several fields together
+(`_check_*` below, the only ones written here). Files, overrides and shipped scenarios live in
+`protocol.scenario_file`; the world's modules call `check_section` on the configs they are given.
+
+Errors: every failure is a `ConfigError` whose path starts at the caller's root (`scenario.` for a
+file) and uses `[i]` for array indices: `scenario.obstacles[1].radius_m: expected number > 0,
+got -2`. `got` is the value as it was written, not as it was converted; `expected` is derived
+from the field's annotation. A float field accepts an int; an int field rejects bools and floats
+(`10.0` is not a count); NaN and infinities are rejected everywhere; enums take their string
+values. msgspec does not refuse unknown keys of a dataclass, so `_reject_unknown` does, first,
+with a "did you mean" suggestion (a typo must never turn silently into a default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import enum
+import functools
+import math
+import re
+from collections.abc import Callable, Mapping
+from typing import Annotated, Any, TypeVar, get_args, get_origin, get_type_hints
+
+import msgspec
+
+from protocol.errors import ConfigError
+from protocol.limits import FLOAT_MAX, MAX_OBSTACLE_PARTS, max_bursty_dropout
+from protocol.scenario import (
+    OBSTACLE_KIND_FIELDS,
+    AlgorithmConfig,
+    CommsConfig,
+    ObstacleConfig,
+    ObstacleKind,
+    RouteConfig,
+    RouteKind,
+    Scenario,
+)
+
+__all__ = ["check_section", "check_value", "convert_scenario", "to_plain"]
+
+T = TypeVar("T")
+
+
+class _Missing:
+    """The `got` of a required key that is absent."""
+
+    def __repr__(self) -> str:
+        return "nothing"
+
+
+_MISSING = _Missing()
+
+
+def message_error(path: str, expected: str, got: object, message: str) -> ConfigError:
+    """A ConfigError whose text is `message` instead of the `expected ..., got ...` form."""
+    err = ConfigError(path, expected, got)
+    err.args = (message,)  # str(err) is args[0]; path, expected and got stay as attributes
+    return err
+
+
+# --- reading the schema ------------------------------------------------------------------------
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return get_type_hints(cls, include_extras=True)
+
+
+def _unwrap(tp: Any) -> tuple[Any, list[msgspec.Meta]]:
+    """The type under `Annotated[...]` and its Meta constraints."""
+    metas: list[msgspec.Meta] = []
+    while get_origin(tp) is Annotated:
+        tp, *extra = get_args(tp)
+        metas.extend(m for m in extra if isinstance(m, msgspec.Meta))
+    return tp, metas
+
+
+def _is_table(tp: object) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _variadic_item(tp: object) -> object | None:
+    """The item type of `tuple[X, ...]`, else None."""
+    args = get_args(tp)
+    if get_origin(tp) is tuple and len(args) == 2 and args[1] is Ellipsis:
+        return args[0]
+    return None
+
+
+def _child(tp: Any, step: str | int) -> Any:
+    """The type one step (a field name or an array index) below `tp`, or None."""
+    base, _ = _unwrap(tp)
+    if isinstance(step, str):
+        return _hints(base).get(step) if _is_table(base) else None
+    item = _variadic_item(base)
+    if item is not None:
+        return item
+    args = get_args(base)
+    return args[step] if get_origin(base) is tuple and step < len(args) else None
+
+
+def _num(x: float) -> str:
+    return f"{x:g}"
+
+
+def _bounds(metas: list[msgspec.Meta]) -> str:
+    """` >= 0`, ` in (0, 1]`, ... ; the finite bounds +-FLOAT_MAX go without saying."""
+    lo = next(((m.gt, "(") for m in metas if m.gt is not None), None)
+    lo = lo or next(((m.ge, "[") for m in metas if m.ge is not None), None)
+    hi = next(((m.lt, ")") for m in metas if m.lt is not None), None)
+    hi = hi or next(((m.le, "]") for m in metas if m.le is not None), None)
+    lo = None if lo is not None and lo[0] == -FLOAT_MAX else lo
+    hi = None if hi is not None and hi[0] == FLOAT_MAX else hi
+    if lo is not None and hi is not None:
+        return f" in {lo[1]}{_num(lo[0])}, {_num(hi[0])}{hi[1]}"
+    if lo is not None:
+        return f" {'>' if lo[1] == '(' else '>='} {_num(lo[0])}"
+    if hi is not None:
+        return f" {'<' if hi[1] == ')' else '<='} {_num(hi[0])}"
+    return ""
+
+
+def describe(tp: Any) -> str:
+    """What a value of type `tp` looks like in a scenario file, with its bounds."""
+    base, metas = _unwrap(tp)
+    described = next((m.description for m in metas if m.description), None)
+    if described:
+        return described
+    if _is_table(base):
+        return "table"
+    if isinstance(base, type) and issubclass(base, enum.StrEnum):
+        return "one of " + ", ".join(repr(m.value) for m in base)
+    simple = {bool: "bool", str: "string", int: "int", float: "number"}
+    if base in simple:
+        return simple[base] + _bounds(metas)
+    item = _variadic_item(base)
+    if item is not None:
+        return (
+            "array of tables" if _is_table(_unwrap(item)[0]) else f"array (each {describe(item)})"
+        )
+    args = get_args(base)
+    if get_origin(base) is tuple and len(args) == 3 and all(_unwrap(a)[0] is float for a in args):
+        bounds = _bounds(_unwrap(args[0])[1])
+        return f"3 numbers{bounds}" if bounds else "3 numbers [x, y, z]"
+    return f"array of {len(args)} values"
+
+
+# --- msgspec's errors as ConfigErrors ----------------------------------------------------------
+
+_AT = re.compile(r"^(?P<what>.*?)(?: - at `\$(?P<path>.*)`)?$", re.DOTALL)
+_STEP = re.compile(r"\.([^.\[\]]+)|\[(\d+)\]")
+_FIELD = re.compile(r"`([^`]*)`")
+
+
+def _steps(path: str) -> list[str | int]:
+    return [name if name else int(index) for name, index in _STEP.findall(path)]
+
+
+def _join(root: str, steps: list[str | int]) -> str:
+    return root + "".join(f"[{s}]" if isinstance(s, int) else f".{s}" for s in steps)
+
+
+def _raw_at(raw: object, steps: list[str | int]) -> object:
+    for step in steps:
+        if isinstance(step, str) and isinstance(raw, Mapping):
+            raw = raw.get(step, _MISSING)
+        elif isinstance(step, int) and isinstance(raw, list | tuple) and step < len(raw):
+            raw = raw[step]
+        else:
+            return _MISSING
+    return raw
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _config_error(err: msgspec.ValidationError, raw: object, tp: Any, root: str) -> ConfigError:
+    match = _AT.match(str(err))
+    what, steps = (match["what"], _steps(match["path"] or "")) if match else (str(err), [])
+    types = [tp]
+    for step in steps:
+        types.append(_child(types[-1], step))
+    if what.startswith("Object missing required field"):
+        name = _FIELD.findall(what)[0]
+        return ConfigError(
+            _join(root, [*steps, name]), f"{describe(_child(types[-1], name))} (required)", _MISSING
+        )
+    value = _raw_at(raw, steps)
+    # Past its type, an element of a bounded vector breaks the vector's rule: name the vector.
+    if steps and isinstance(steps[-1], int) and _is_number(value) and math.isfinite(value):  # type: ignore[arg-type]
+        parent = _unwrap(types[-2])[0]
+        if _variadic_item(parent) is None and _bounds(_unwrap(types[-1])[1]):
+            steps, types = steps[:-1], types[:-1]
+            value = _raw_at(raw, steps)
+    expected = describe(types[-1]) if types[-1] is not None else "a valid value"
+    if isinstance(value, float) and not math.isfinite(value):
+        expected = f"finite {expected}"
+    return ConfigError(_join(root, steps), expected, value)
+
+
+def _unknown_key(path: str, key: str, known: list[str]) -> ConfigError:
+    message = f"{path}: unknown key; known keys: {', '.join(known)}"
+    close = difflib.get_close_matches(key, known, n=1)
+    if close:
+        message += f"; did you mean {close[0]!r}?"
+    return message_error(path, "one of the known keys " + ", ".join(known), key, message)
+
+
+def _reject_unknown(raw: object, tp: Any, path: str) -> None:
+    """Raise for the first key that names no field, in tables and arrays of tables."""
+    base, _ = _unwrap(tp)
+    if _is_table(base) and isinstance(raw, Mapping):
+        known = [f.name for f in dataclasses.fields(base)]
+        for key in raw:
+            if key not in known:
+                raise _unknown_key(f"{path}.{key}", str(key), known)
+        for name in known:
+            if name in raw:
+                _reject_unknown(raw[name], _hints(base)[name], f"{path}.{name}")
+    elif _variadic_item(base) is not None and isinstance(raw, list | tuple):
+        for i, item in enumerate(raw):
+            _reject_unknown(item, _variadic_item(base), f"{path}[{i}]")
+
+
+def check_value(path: str, raw: object, tp: type[T] | Any) -> Any:
+    """`raw` converted to the (annotated) type `tp`, or a ConfigError naming `path`."""
+    _reject_unknown(raw, tp, path)
+    try:
+        return msgspec.convert(raw, tp, strict=True)
+    except msgspec.ValidationError as err:
+        raise _config_error(err, raw, tp, path) from None
+
+
+def to_plain(value: object) -> Any:
+    """A config as plain data (enums as strings, tuples as lists), as a file would hold it.
+
+    Walks the dataclass fields with getattr: an instance `msgspec.convert` built keeps a field
+    that took its default out of its `__dict__` (the class attribute answers), so its `__dict__`
+    is not the whole config.
+    """
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, list | tuple):
+        return [to_plain(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy scalars and arrays
+        return to_plain(value.tolist())
+    return value
+
+
+# --- rules that tie several fields together ----------------------------------------------------
+
+
+def _check_algorithm(a: AlgorithmConfig, path: str) -> None:
+    if not a.exclusion_radius_m < a.neighbour_radius_m:
+        raise ConfigError(
+            f"{path}.exclusion_radius_m",
+            f"number < neighbour_radius_m ({a.neighbour_radius_m})",
+            a.exclusion_radius_m,
+        )
+    if not a.v_min_m_s <= a.v_max_m_s:
+        raise ConfigError(f"{path}.v_min_m_s", f"number <= v_max_m_s ({a.v_max_m_s})", a.v_min_m_s)
+
+
+def _check_route(r: RouteConfig, path: str) -> None:
+    if r.kind is RouteKind.WAYPOINTS and not r.waypoints_m:
+        raise ConfigError(f"{path}.waypoints_m", "at least 1 waypoint when kind = 'waypoints'", [])
+
+
+def _check_comms(c: CommsConfig, path: str) -> None:
+    if c.burst > 1.0 and c.dropout > max_bursty_dropout(c.burst):
+        limit = max_bursty_dropout(c.burst)
+        raise ConfigError(
+            f"{path}.dropout", f"number <= {limit:.3f} with burst = {c.burst:g}", c.dropout
+        )
+
+
+def _check_obstacle(
+    o: ObstacleConfig, path: str, raw: object = None, in_union: bool = False
+) -> None:
+    """The rules of `o`'s kind; `raw` is `o` as written, if known (errors quote it)."""
+    if in_union and o.kind is ObstacleKind.UNION:
+        raise ConfigError(
+            f"{path}.kind", "one of 'box', 'sphere', 'cylinder' (a union's part)", o.kind.value
+        )
+    written = raw if isinstance(raw, Mapping) else {}
+    for name, tp in OBSTACLE_KIND_FIELDS[o.kind].items():
+        check_value(f"{path}.{name}", written.get(name, to_plain(getattr(o, name))), tp)
+    for i, part in enumerate(o.parts):
+        _check_obstacle(part, f"{path}.parts[{i}]", _raw_at(written, ["parts", i]), True)
+
+
+def _check_scenario(s: Scenario, path: str, raw: object = None) -> None:
+    _check_route(s.route, f"{path}.route")
+    for i, o in enumerate(s.obstacles):
+        _check_obstacle(o, f"{path}.obstacles[{i}]", _raw_at(raw, ["obstacles", i]))
+    _check_comms(s.comms, f"{path}.comms")
+    _check_algorithm(s.algorithm, f"{path}.algorithm")
+    if s.obstacle_parts > MAX_OBSTACLE_PARTS:
+        raise ConfigError(
+            f"{path}.obstacles",
+            f"at most {MAX_OBSTACLE_PARTS} convex parts (a union counts its parts)",
+            s.obstacle_parts,
+        )
+
+
+_CHECKS: dict[type, Callable[[Any, str], None]] = {
+    Scenario: _check_scenario,
+    AlgorithmConfig: _check_algorithm,
+    RouteConfig: _check_route,
+    ObstacleConfig: _check_obstacle,
+    CommsConfig: _check_comms,
+}
+
+
+def convert_scenario(data: object, path: str = "scenario") -> Scenario:
+    """Decode and validate parsed scenario data (a TOML or JSON object)."""
+    scenario: Scenario = check_value(path, data, Scenario)
+    _check_scenario(scenario, path, data)
+    return scenario
+
+
+def check_section(cfg: T, path: str) -> T:
+    """`cfg` (a table of `protocol.scenario`, usually built in code) checked by the schema's rules
+    and returned normalised (ints in float fields become floats); `path` names it in errors,
+    e.g. `scenario.wind`."""
+    checked: T = check_value(path, to_plain(cfg), type(cfg))
+    check = _CHECKS.get(type(cfg))
+    if check is not None:
+        check(checked, path)
+    return checked
