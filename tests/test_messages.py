@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
-from dataclasses import fields, replace
 from typing import Any
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -23,6 +23,7 @@ from protocol.messages import (
     SCHEMA_VERSION,
     STATUSES,
     AgentBroadcast,
+    AgentStatus,
     Message,
     Mission,
     RunControl,
@@ -34,6 +35,13 @@ from protocol.messages import (
     wire_fields,
 )
 from protocol.types import Mode
+
+replace = msgspec.structs.replace
+
+
+def fields(msg: Any) -> tuple[msgspec.structs.FieldInfo, ...]:
+    return msgspec.structs.fields(msg)
+
 
 BROADCAST = AgentBroadcast(
     sender=3,
@@ -61,6 +69,7 @@ EXAMPLES: list[Message] = [
     Mission(seq=2),
     RunControl(seq=5, state="running", tick=12, stamp_s=0.6),
     RunControl(seq=6, state="done", tick=13, stamp_s=0.65),
+    AgentStatus(4, 30, 12, 0.6, 0, 0.25, 3, 9, 120, 2, 5, 1, "degraded"),
 ]
 
 
@@ -104,7 +113,7 @@ def test_every_type_round_trips_exactly(msg: Any) -> None:
     assert type(decode_any(data)) is type(msg)
 
 
-def test_schema_table_matches_the_dataclasses() -> None:
+def test_wire_fields_are_the_struct_fields() -> None:
     for name, cls in MESSAGE_TYPES.items():
         assert name == cls.__name__
         assert wire_fields(cls) == tuple(f.name for f in fields(cls))
@@ -326,6 +335,15 @@ messages = st.one_of(
         st.none() | vec3,
     ),
     st.builds(RunControl, count, st.sampled_from(sorted(RUN_STATES)), count, finite),
+    st.builds(
+        AgentStatus,
+        *([count] * 3),
+        finite,
+        mode,
+        finite,
+        *([count] * 6),
+        st.sampled_from(sorted(STATUSES)),
+    ),
 )
 
 msgpack_values = st.recursive(
@@ -347,6 +365,32 @@ def same_bits(a: Any, b: Any) -> bool:
     if isinstance(a, tuple):
         return len(a) == len(b) and all(same_bits(x, y) for x, y in zip(a, b, strict=True))
     return bool(a == b)
+
+
+def test_the_strategies_cover_every_message_type() -> None:
+    assert {type(m) for m in EXAMPLES} == set(MESSAGE_TYPES.values())
+    assert len(messages.original_strategies) == len(MESSAGE_TYPES)  # type: ignore[attr-defined]
+
+
+def plain(value: Any) -> Any:
+    """A field value as a msgpack client reads it (tuples as lists, enums as their values)."""
+    if isinstance(value, tuple):
+        return [plain(v) for v in value]
+    return value.value if hasattr(value, "value") else value
+
+
+@settings(max_examples=300)
+@given(messages)
+def test_the_wire_is_a_plain_msgpack_map(msg: Any) -> None:
+    obj = msgpack.unpackb(encode(msg), raw=False)
+    assert type(obj) is dict
+    assert list(obj) == ["v", "t", *wire_fields(type(msg))]
+    assert (obj["v"], obj["t"]) == (SCHEMA_VERSION, type(msg).__name__)
+    for f in fields(msg):
+        assert obj[f.name] == plain(getattr(msg, f.name)), f.name
+    assert msgpack.packb(obj, use_bin_type=True) == encode(
+        msg
+    )  # a client re-encodes it bit-exactly
 
 
 @settings(max_examples=300)
