@@ -11,6 +11,9 @@ from typing import Final
 __all__ = [
     "FLOAT_MAX",
     "INT64_MAX",
+    "MAX_ARRAY_LEN",
+    "MAX_MAP_LEN",
+    "MAX_MESSAGE_BYTES",
     "MAX_OBSTACLE_PARTS",
     "max_bursty_dropout",
 ]
@@ -21,6 +24,13 @@ MAX_OBSTACLE_PARTS: Final = 64
 
 # Ints on the wire and in a scenario are bounded to int64 (receivers store them in numpy arrays).
 INT64_MAX: Final = 2**63 - 1
+
+# The largest wire message, bytes; a payload beyond it is dropped unread.
+MAX_MESSAGE_BYTES: Final = 65536
+# Unpacker limits for a whole payload (unknown keys included) when a rejected payload is
+# classified; a hostile header cannot make the unpacker allocate more than these.
+MAX_ARRAY_LEN: Final = 4096
+MAX_MAP_LEN: Final = 256
 
 # The largest finite float: a float bounded by +-FLOAT_MAX is finite (NaN fails every bound).
 FLOAT_MAX: Final = sys.float_info.max

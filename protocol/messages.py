@@ -1,8 +1,8 @@
 """The wire contract: every message that crosses a process boundary, and its MessagePack codec.
 
 This module owns the message types, their field rules and the byte layout; it knows nothing of
-keys (`protocol.keys`), transports or clocks. It imports msgspec, msgpack, the standard library
-and protocol's pure type modules only: never zenoh, agent, world or deploy. It does no I/O.
+keys (`protocol.keys`), transports or clocks. It imports msgspec, the standard library and
+protocol's pure type modules only: never zenoh, agent, world or deploy. It does no I/O.
 
 Wire format (schema version `SCHEMA_VERSION`), readable by any msgpack client:
 - one msgpack map per message, string keys: `"v"` (schema version, int), `"t"` (the type name,
@@ -18,27 +18,35 @@ whose annotations carry the rules (`msgspec.Meta` bounds, enums, literals), and 
 `msgspec.msgpack.Decoder` per type checks them in C: a float field accepts an int; an int field
 rejects bools and floats; NaN and infinities are rejected in every known field (floats are bounded
 by +-`FLOAT_MAX`); ints are bounded to int64 so that receivers can store them in numpy arrays.
-Unknown keys are tolerated and not inspected (forward compatibility). `"v"` and `"t"` are read by
-a second, two-field decoder (a Struct's decoder fills a missing key from a default, and both keys
-are required). Every failure is a `PeerMessageError` whose `reason` is one of `REASONS` and whose
-detail names the field; no input bytes make `decode` raise anything else. A rejected payload is
-classified on the slow path (`_reason`), with msgpack's bounded unpacker. `encode` checks what it
-is about to send with the decoder and raises `ValueError` for a message its peers would drop.
+Unknown keys are tolerated and not inspected (forward compatibility). `"v"`, `"t"` and the
+fields with a default are first required by a small header decoder per type (a Struct's decoder
+fills a missing key from its default; on the wire, only `Mission`'s fields may be left out).
+Every failure is a `PeerMessageError` whose `reason` is one of `REASONS` and whose detail names
+the field; no input bytes make `decode` raise anything else. A rejected payload is classified on
+the slow path (`protocol.wire_reasons`): msgpack's bounded unpacker, then the first field in
+declaration order that is missing or breaks its rules. `encode` checks what it is about to send
+with the decoder and raises `ValueError` for a message its peers would drop.
 """
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Annotated, Any, Final, Literal, TypeVar
 
-import msgpack
 import msgspec
 
 from protocol.errors import PeerMessageError
-from protocol.limits import FLOAT_MAX, INT64_MAX, MAX_OBSTACLE_PARTS
+from protocol.limits import (
+    FLOAT_MAX,
+    INT64_MAX,
+    MAX_ARRAY_LEN,
+    MAX_MAP_LEN,
+    MAX_MESSAGE_BYTES,
+    MAX_OBSTACLE_PARTS,
+)
 from protocol.scenario import Shape
 from protocol.types import Mode
+from protocol.wire_reasons import OPTIONAL_ON_WIRE, REASONS, reason_for, unpack
 
 __all__ = [
     "AgentStatus",
@@ -67,29 +75,13 @@ __all__ = [
 ]
 
 SCHEMA_VERSION: Final = 1
-MAX_MESSAGE_BYTES: Final = 65536
 MAX_OBSTACLES: Final = MAX_OBSTACLE_PARTS
-# Unpacker limits for the whole payload (unknown keys included) when a rejected payload is
-# classified; a hostile header cannot make it allocate more than these.
-MAX_ARRAY_LEN: Final = 4096
-MAX_MAP_LEN: Final = 256
 
 Status = Literal["ok", "degraded", "lost"]
 RunState = Literal["running", "done", "hold", "land"]
 STATUSES: Final = frozenset(Status.__args__)  # type: ignore[attr-defined]
 RUN_STATES: Final = frozenset(RunState.__args__)  # type: ignore[attr-defined]
 FORMATIONS: Final = frozenset(s.value for s in Shape)
-REASONS: Final = frozenset(
-    {
-        "oversized",
-        "malformed",
-        "schema_version",
-        "wrong_type",
-        "missing_field",
-        "non_finite",
-        "out_of_range",
-    }
-)
 
 Float = Annotated[float, msgspec.Meta(ge=-FLOAT_MAX, le=FLOAT_MAX)]  # finite
 Positive = Annotated[float, msgspec.Meta(gt=0, le=FLOAT_MAX)]
@@ -220,7 +212,21 @@ class _Header(msgspec.Struct):
     t: str
 
 
+def _header_of(cls: type) -> type:
+    """The keys a Struct's own decoder would not require: "v", "t", and (but in the types of
+    `OPTIONAL_ON_WIRE`) every field that has a default, read as raw bytes."""
+    defaulted = [
+        (f.name, msgspec.Raw)
+        for f in msgspec.structs.fields(cls)
+        if cls.__name__ not in OPTIONAL_ON_WIRE and not f.required
+    ]
+    return msgspec.defstruct(f"_{cls.__name__}Header", [("v", int), ("t", str), *defaulted])
+
+
 _HEADER: Final = msgspec.msgpack.Decoder(_Header)
+_HEADERS: Final[dict[type, msgspec.msgpack.Decoder[Any]]] = {
+    cls: msgspec.msgpack.Decoder(_header_of(cls)) for cls in _TYPES
+}
 _DECODERS: Final[dict[type, msgspec.msgpack.Decoder[Any]]] = {
     cls: msgspec.msgpack.Decoder(cls) for cls in _TYPES
 }
@@ -252,15 +258,15 @@ def decode(data: bytes, expected: type[T]) -> T:
         raise TypeError(f"not a message type: {expected!r}")
     try:
         if len(data) <= MAX_MESSAGE_BYTES:
-            head = _HEADER.decode(data)
+            head = _HEADERS[expected].decode(data)
             if head.v == SCHEMA_VERSION and head.t == expected.__name__:
                 msg: T = decoder.decode(data)
                 return msg
     # Whatever a peer's bytes make the library raise is that peer's fault (msgspec's errors, a
     # TypeError for an object that is not bytes, a RecursionError for deep nesting).
     except Exception as err:
-        raise _reason(data, expected, err) from None
-    raise _reason(data, expected, None)
+        raise reason_for(data, expected, SCHEMA_VERSION, err) from None
+    raise reason_for(data, expected, SCHEMA_VERSION, None)
 
 
 def decode_any(data: bytes) -> Message:
@@ -270,88 +276,10 @@ def decode_any(data: bytes) -> Message:
     except Exception:  # the slow path below says why
         cls = None
     if cls is None:
-        obj = _unpack(data)
-        raise _fail("wrong_type", "t (unknown message type)", obj["t"])
+        tname = unpack(data, SCHEMA_VERSION)["t"]
+        raise PeerMessageError("wrong_type", f"t (unknown message type): {repr(tname)[:80]}")
     result: Message = decode(data, cls)
     return result
-
-
-# --- the slow path: why a payload was rejected -------------------------------------------------
-
-
-def _fail(reason: str, path: str, value: object) -> PeerMessageError:
-    return PeerMessageError(reason, f"{path}: {repr(value)[:80]}")
-
-
-def _unpack(data: object) -> dict[Any, Any]:
-    """Bytes to a msgpack map, or `PeerMessageError` (oversized, malformed, schema_version)."""
-    if not isinstance(data, bytes | bytearray | memoryview):
-        raise PeerMessageError("malformed", f"expected bytes, got {type(data).__name__}")
-    if len(data) > MAX_MESSAGE_BYTES:
-        raise PeerMessageError("oversized", f"{len(data)} bytes > {MAX_MESSAGE_BYTES}")
-    try:
-        obj = msgpack.unpackb(
-            data,
-            raw=False,
-            strict_map_key=False,
-            max_str_len=MAX_MESSAGE_BYTES,
-            max_bin_len=MAX_MESSAGE_BYTES,
-            max_ext_len=MAX_MESSAGE_BYTES,
-            max_array_len=MAX_ARRAY_LEN,
-            max_map_len=MAX_MAP_LEN,
-        )
-    # The boundary with msgpack: it raises ValueError subclasses (truncated, extra data, bad
-    # UTF-8, nesting), TypeError (unhashable map keys), and its pure-Python fallback may raise
-    # RecursionError. Whatever a peer's bytes make the library raise is that peer's fault.
-    except Exception as err:
-        # msgpack's limit errors read "<n> exceeds max_<kind>_len(<limit>)" in both backends.
-        reason = "oversized" if "exceeds max_" in str(err) else "malformed"
-        raise PeerMessageError(reason, f"{type(err).__name__}: {str(err)[:80]}") from None
-    if not isinstance(obj, dict):
-        raise PeerMessageError("malformed", f"expected a map, got {type(obj).__name__}")
-    version = obj.get("v")
-    if type(version) is not int or version != SCHEMA_VERSION:
-        raise PeerMessageError("schema_version", f"v: {version!r}, expected {SCHEMA_VERSION}")
-    if "t" not in obj:
-        raise PeerMessageError("missing_field", "t")
-    return obj
-
-
-_AT = re.compile(r"^(?P<what>.*?)(?: - at `\$(?P<path>.*)`)?$", re.DOTALL)
-_STEP = re.compile(r"\.([^.\[\]]+)|\[(\d+)\]")
-
-
-def _raw_at(obj: object, path: str) -> object:
-    for name, index in _STEP.findall(path):
-        if name and isinstance(obj, dict):
-            obj = obj.get(name)
-        elif index and isinstance(obj, list) and int(index) < len(obj):
-            obj = obj[int(index)]
-        else:
-            return None
-    return obj
-
-
-def _reason(data: bytes, expected: type, err: Exception | None) -> PeerMessageError:
-    """The `PeerMessageError` for a payload that did not decode as `expected`."""
-    obj = _unpack(data)
-    if obj["t"] != expected.__name__:
-        return _fail("wrong_type", f"t (expected {expected.__name__!r})", obj["t"])
-    match = _AT.match(str(err)) if isinstance(err, msgspec.ValidationError) else None
-    if match is None:  # msgpack read it, msgspec did not (a non-string key, say)
-        return PeerMessageError("malformed", f"{type(err).__name__}: {str(err)[:80]}")
-    what, at = match["what"], match["path"] or ""
-    path = f"{expected.__name__}{at}"
-    if what.startswith("Object missing required field"):
-        return PeerMessageError("missing_field", f"{path}.{what.split('`')[1]}")
-    value = _raw_at(obj, at)
-    if "of length <=" in what:
-        return PeerMessageError("oversized", f"{path}: more than {MAX_OBSTACLES} readings")
-    if isinstance(value, float) and value - value != 0.0:
-        return _fail("non_finite", path, value)
-    if what.startswith("Invalid enum value") or ("Expected `" in what and ", got" not in what):
-        return _fail("out_of_range", path, value)
-    return _fail("wrong_type", path, value)
 
 
 # --- encoding ----------------------------------------------------------------------------------
@@ -390,7 +318,7 @@ def encode(msg: Message) -> bytes:
         checked = _DECODERS[cls].decode(data)
     except msgspec.ValidationError as err:
         try:
-            why = _reason(data, cls, err)
+            why = reason_for(data, cls, SCHEMA_VERSION, err)
         except PeerMessageError as unpacked:
             why = unpacked
         raise ValueError(f"cannot encode {cls.__name__}: {why}") from err

@@ -11,7 +11,9 @@ finite (bounded by +-`FLOAT_MAX`, which NaN and infinities fail). `protocol.scen
 converts data to these types with `msgspec.convert` and adds the few rules that tie several fields
 together; `OBSTACLE_KIND_FIELDS` holds the bounds of an obstacle's fields that only its kind uses.
 Signs of the Boids weights are left free on purpose: Table 1 makes two of them negative,
-experiments may flip them.
+experiments may flip them. The tables stay frozen dataclasses (msgspec converts to them with the
+same bounds as to its own Structs), so `dataclasses.replace` keeps working wherever code varies a
+scenario. The module is a little over 400 lines because the whole schema reads in one place.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ file) and uses `[i]` for array indices: `scenario.obstacles[1].radius_m: expecte
 got -2`. `got` is the value as it was written, not as it was converted; `expected` is derived
 from the field's annotation. A float field accepts an int; an int field rejects bools and floats
 (`10.0` is not a count); NaN and infinities are rejected everywhere; enums take their string
-values. msgspec does not refuse unknown keys of a dataclass, so `_reject_unknown` does, first,
+values. msgspec does not refuse unknown keys of a dataclass, so `_prescan` does, first,
 with a "did you mean" suggestion (a typo must never turn silently into a default).
 """
 
@@ -193,11 +193,14 @@ def _config_error(err: msgspec.ValidationError, raw: object, tp: Any, root: str)
         )
     value = _raw_at(raw, steps)
     # Past its type, an element of a bounded vector breaks the vector's rule: name the vector.
-    if steps and isinstance(steps[-1], int) and _is_number(value) and math.isfinite(value):  # type: ignore[arg-type]
+    finite = _is_number(value) and math.isfinite(value)  # type: ignore[arg-type]
+    if steps and isinstance(steps[-1], int) and finite:
         parent = _unwrap(types[-2])[0]
         if _variadic_item(parent) is None and _bounds(_unwrap(types[-1])[1]):
             steps, types = steps[:-1], types[:-1]
             value = _raw_at(raw, steps)
+    if steps and isinstance(steps[-1], int) and _variadic_item(_unwrap(types[-2])[0]) is None:
+        types[-1] = _unwrap(types[-1])[0]  # an element of a vector: its type, not its bounds
     expected = describe(types[-1]) if types[-1] is not None else "a valid value"
     if isinstance(value, float) and not math.isfinite(value):
         expected = f"finite {expected}"
@@ -212,8 +215,9 @@ def _unknown_key(path: str, key: str, known: list[str]) -> ConfigError:
     return message_error(path, "one of the known keys " + ", ".join(known), key, message)
 
 
-def _reject_unknown(raw: object, tp: Any, path: str) -> None:
-    """Raise for the first key that names no field, in tables and arrays of tables."""
+def _prescan(raw: object, tp: Any, path: str) -> None:
+    """What msgspec does not refuse by path: a key that names no field (in tables and arrays of
+    tables), and an int too large for a float field (msgspec raises a bare OverflowError)."""
     base, _ = _unwrap(tp)
     if _is_table(base) and isinstance(raw, Mapping):
         known = [f.name for f in dataclasses.fields(base)]
@@ -222,15 +226,22 @@ def _reject_unknown(raw: object, tp: Any, path: str) -> None:
                 raise _unknown_key(f"{path}.{key}", str(key), known)
         for name in known:
             if name in raw:
-                _reject_unknown(raw[name], _hints(base)[name], f"{path}.{name}")
-    elif _variadic_item(base) is not None and isinstance(raw, list | tuple):
+                _prescan(raw[name], _hints(base)[name], f"{path}.{name}")
+    elif get_origin(base) is tuple and isinstance(raw, list | tuple):
         for i, item in enumerate(raw):
-            _reject_unknown(item, _variadic_item(base), f"{path}[{i}]")
+            child = _child(base, i)
+            if child is not None:
+                _prescan(item, child, f"{path}[{i}]")
+    elif base is float and isinstance(raw, int) and not isinstance(raw, bool):
+        try:
+            float(raw)
+        except OverflowError:
+            raise ConfigError(path, f"finite {describe(base)}", raw) from None
 
 
 def check_value(path: str, raw: object, tp: type[T] | Any) -> Any:
     """`raw` converted to the (annotated) type `tp`, or a ConfigError naming `path`."""
-    _reject_unknown(raw, tp, path)
+    _prescan(raw, tp, path)
     try:
         return msgspec.convert(raw, tp, strict=True)
     except msgspec.ValidationError as err:
