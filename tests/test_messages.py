@@ -227,6 +227,14 @@ def test_missing_type_name() -> None:
     assert reason(tampered(t=...)) == "missing_field"
 
 
+def test_fields_with_a_default_are_still_required_on_the_wire() -> None:
+    assert reason(tampered(obstacles=...)) == "missing_field"
+    cmd = wire(EXAMPLES[3])
+    del cmd["route_done"]
+    assert reason(pack(cmd), VelocityCommand) == "missing_field"
+    assert reason(pack({"v": 1, "t": "Mission"}), Mission) == "missing_field"  # seq has no default
+
+
 def test_missing_pos_is_missing_field() -> None:
     with pytest.raises(PeerMessageError) as info:
         decode(tampered(pos_m=...), AgentBroadcast)

@@ -177,6 +177,13 @@ def test_check_section_applies_the_files_rules(cfg: Any, path: str) -> None:
     assert from_file.value.path == path
 
 
+def test_an_int_too_large_for_a_float_names_its_path() -> None:
+    with pytest.raises(ConfigError) as info:
+        scenario_from_dict({"agents": {"start_centre_m": [0, 2**1100, 0]}})
+    assert info.value.path == "scenario.agents.start_centre_m[1]"
+    assert info.value.expected == "finite number"
+
+
 def test_check_section_normalises_ints_to_floats() -> None:
     checked = check_section(WindConfig(intensity_m_s=2), "scenario.wind")  # type: ignore[arg-type]
     assert checked == WindConfig(intensity_m_s=2.0) and type(checked.intensity_m_s) is float
