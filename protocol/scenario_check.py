@@ -41,7 +41,14 @@ from protocol.scenario import (
     Scenario,
 )
 
-__all__ = ["check_section", "check_value", "convert_scenario", "to_plain"]
+__all__ = [
+    "check_section",
+    "check_value",
+    "convert_scenario",
+    "describe",
+    "message_error",
+    "to_plain",
+]
 
 T = TypeVar("T")
 
@@ -239,22 +246,33 @@ def _prescan(raw: object, tp: Any, path: str) -> None:
             raise ConfigError(path, f"finite {describe(base)}", raw) from None
 
 
-def check_value(path: str, raw: object, tp: type[T] | Any) -> Any:
+def check_value(path: str, raw: object, tp: Any) -> Any:
     """`raw` converted to the (annotated) type `tp`, or a ConfigError naming `path`."""
     _prescan(raw, tp, path)
     try:
-        return msgspec.convert(raw, tp, strict=True)
+        value = msgspec.convert(raw, tp, strict=True)
     except msgspec.ValidationError as err:
         raise _config_error(err, raw, tp, path) from None
+    _fill(value)
+    return value
+
+
+def _fill(value: object) -> None:
+    """Store every field in the instance: `msgspec.convert` leaves a field that takes its
+    default to the class attribute, so an instance's `__dict__` would not be the whole config."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for f in dataclasses.fields(value):
+            item = getattr(value, f.name)
+            if f.name not in value.__dict__:
+                object.__setattr__(value, f.name, item)
+            _fill(item)
+    elif isinstance(value, tuple):
+        for item in value:
+            _fill(item)
 
 
 def to_plain(value: object) -> Any:
-    """A config as plain data (enums as strings, tuples as lists), as a file would hold it.
-
-    Walks the dataclass fields with getattr: an instance `msgspec.convert` built keeps a field
-    that took its default out of its `__dict__` (the class attribute answers), so its `__dict__`
-    is not the whole config.
-    """
+    """A config as plain data (enums as strings, tuples as lists), as a file would hold it."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, enum.Enum):

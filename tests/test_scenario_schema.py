@@ -222,3 +222,10 @@ def test_shipped_comments_quote_the_default_cruise_speed() -> None:
     assert sum(len(q) for q in quoted.values()) >= 6
     speed = AlgorithmConfig().structure_speed_m_s
     assert all(s == speed for q in quoted.values() for s in q), quoted
+
+
+def test_a_loaded_scenario_stores_every_field() -> None:
+    """A field that took its default is stored too, so `vars()` and pickling see the whole table."""
+    s = scenario_from_dict({"agents": {"count": 3}, "obstacles": [{"kind": "sphere"}]})
+    for table in (s, s.agents, s.formation, s.obstacles[0], s.mavlink):
+        assert set(vars(table)) == {f.name for f in dataclasses.fields(table)}
