@@ -12,6 +12,7 @@ for bad payloads. It imports msgpack, msgspec, the standard library and `protoco
 
 from __future__ import annotations
 
+import functools
 import re
 from typing import Any, Final
 
@@ -93,6 +94,11 @@ def _raw_at(obj: object, path: str) -> object:
     return obj
 
 
+@functools.cache
+def _fields(cls: type) -> tuple[msgspec.structs.FieldInfo, ...]:
+    return msgspec.structs.fields(cls)  # resolves the annotations: once per type
+
+
 def reason_for(
     data: bytes, expected: type, version: int, err: Exception | None
 ) -> PeerMessageError:
@@ -103,7 +109,7 @@ def reason_for(
     name = expected.__name__
     if obj["t"] != name:
         return _fail("wrong_type", f"t (expected {name!r})", obj["t"])
-    for field in msgspec.structs.fields(expected):
+    for field in _fields(expected):
         path = f"{name}.{field.name}"
         if field.name not in obj:
             if not field.required and expected.__name__ in OPTIONAL_ON_WIRE:
