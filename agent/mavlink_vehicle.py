@@ -41,7 +41,6 @@ from agent.vehicle import VehicleError
 from protocol.bus import Publisher
 from protocol.errors import ConfigError
 from protocol.frames import GeodeticOrigin, enu_to_ned, ned_to_enu
-from protocol.limits import MAX_OBSTACLE_PARTS
 from protocol.mavlink import (
     ARDUPILOT,
     COPTER_MODES,
@@ -522,7 +521,7 @@ class MavlinkVehicle:
             stamp_s=boot_ms / 1000.0,
             pos_m=tuple(map(float, pos)),  # type: ignore[arg-type]
             vel_m_s=tuple(map(float, vel)),  # type: ignore[arg-type]
-            obstacles=obstacles[:MAX_OBSTACLE_PARTS],
+            obstacles=obstacles[:64],
         )
 
     def command(self, cmd: VelocityCommand) -> None:

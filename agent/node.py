@@ -37,7 +37,6 @@ from protocol.cells import cell_of, cell_size_for, neighbour_cells
 from protocol.errors import PeerMessageError
 from protocol.impairment import ImpairedInbox, LinkImpairment
 from protocol.keys import Keys
-from protocol.limits import MAX_OBSTACLE_PARTS
 from protocol.messages import (
     AgentBroadcast,
     AgentStatus,
@@ -139,7 +138,7 @@ class AgentNode:
         bus: Bus,
         *,
         swarm: str = "default",
-        obstacle_capacity: int = MAX_OBSTACLE_PARTS,
+        obstacle_capacity: int = 64,
         clock: str = "lockstep",
         now: Callable[[], float] = time.monotonic,
         vehicle: Vehicle | None = None,
