@@ -68,6 +68,7 @@ from protocol.bus import Publisher
 from protocol.clock import Clock, Pacing
 from protocol.errors import ConfigError
 from protocol.frames import GeodeticOrigin, ned_to_enu
+from protocol.limits import MAX_OBSTACLE_PARTS
 from protocol.mavlink import (
     ARDUPILOT,
     Link,
@@ -88,7 +89,7 @@ LINK_TIMEOUT_S: Final = 2.5  # no message from the autopilot for this long: the 
 RECOVER_ANSWER_S: Final = ACK_TRIES * ACK_TIMEOUT_S  # a recovery's mode change, or try again
 STREAM_PERIOD_S: Final = 0.05  # the vehicle's own setpoint stream: 20 Hz
 HEARTBEAT_PERIOD_S: Final = 1.0
-MAX_OBSTACLES: Final = 64
+MAX_OBSTACLES: Final = MAX_OBSTACLE_PARTS
 
 
 class MavlinkVehicle:

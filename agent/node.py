@@ -33,6 +33,7 @@ from protocol.bus import Bus
 from protocol.clock import Clock, Pacing, system_clock
 from protocol.errors import PeerMessageError
 from protocol.keys import Keys
+from protocol.limits import MAX_OBSTACLE_PARTS
 from protocol.messages import Mission, RunControl, VehicleState, VelocityCommand, decode, encode
 from protocol.scenario import Scenario, Shape
 
@@ -60,7 +61,7 @@ class AgentNode:
         bus: Bus,
         *,
         swarm: str = "default",
-        obstacle_capacity: int = 64,
+        obstacle_capacity: int = MAX_OBSTACLE_PARTS,
         clock: Clock | None = None,
         vehicle: Vehicle | None = None,
     ) -> None:

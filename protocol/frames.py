@@ -17,7 +17,6 @@ Pure: numpy, pymap3d and the standard library only.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -248,7 +249,7 @@ def test_lockstep_answers_each_announced_tick_once_on_simulated_time() -> None:
         if sent[0] < len(ticks):
             t = ticks[sent[0]]
             sent[0] += 1
-            state = replace(vehicle_state(sent[0]), tick=t)
+            state = msgspec.structs.replace(vehicle_state(sent[0]), tick=t)
             bus.put(KEYS.vehicle_state(0), encode(state))
         else:  # every state answered: the world says done
             node.done = True
