@@ -87,6 +87,7 @@ SUMMARY_KEYS = (
     "recovery_frames",
     "min_separation_m",
     "min_obstacle_clearance_m",
+    "outcome",
     "arrived",
     "final_formation_error_m",
 )
