@@ -132,6 +132,13 @@ def test_exactly_one_module_imports_each_adapter_library(library: str, adapter: 
     assert users == [adapter]
 
 
+def test_only_the_clock_seam_reads_time_outside_deploy() -> None:
+    """Nodes get time from a `protocol.clock.Clock`: no module of agent, world or protocol but
+    the clock itself imports `time` (deploy, the composition root, builds the clocks)."""
+    users = [rel(p) for pkg in ("agent", "world", "protocol") for p in modules(pkg)]
+    assert [u for u in users if "time" in imported(ROOT / u)] == ["protocol/clock.py"]
+
+
 def test_checker_sees_every_kind_of_import(tmp_path: Path) -> None:
     src = tmp_path / "m.py"
     src.write_text(
