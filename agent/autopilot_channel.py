@@ -2,7 +2,8 @@
 
 `AutopilotChannel.take(msg, now_s)` reads one received message: only its own autopilot's (system
 `target`, component MAV_COMP_ID_AUTOPILOT1; COMMAND_ACKs from any of its components), so several
-vehicles can share one port. It keeps the flavour (from the first heartbeat), the landed state,
+vehicles can share one port. It keeps the flavour's profile (`agent.mavlink_profiles`, from the
+first heartbeat), the landed state,
 the command results, the obstacle readings of the newest instant and the autopilot's local
 origin in the swarm's shared frame: LOCAL_POSITION_NED is relative to the autopilot's local (EKF)
 origin, and HOME_POSITION gives home both geodetically and in that local frame, so the origin is
@@ -25,23 +26,17 @@ from typing import Any, Final
 
 import numpy as np
 
+from agent.mavlink_profiles import VehicleProfile, profile_of
 from agent.vehicle import VehicleError
 from protocol.clock import Clock
 from protocol.frames import GeodeticOrigin, enu_to_ned, ned_to_enu
 from protocol.mavlink import (
-    ARDUPILOT,
-    COPTER_MODES,
-    PX4,
-    PX4_AUTO_LOITER,
-    PX4_OFFBOARD,
     VELOCITY_TYPE_MASK,
     M,
     MavlinkLink,
     command_name,
-    flavour_of,
     result_name,
 )
-from protocol.mavlink import mode_name as _mode_name
 
 __all__ = ["ACK_TIMEOUT_S", "ACK_TRIES", "AUTOPILOT", "AutopilotChannel", "VehicleCommandError"]
 
@@ -52,8 +47,6 @@ NO_OBSTACLE_ID: Final = 65535  # OBSTACLE_DISTANCE_3D: an id out of range
 ACK_TIMEOUT_S: Final = 1.0
 ACK_TRIES: Final = 3
 POLL_S: Final = 0.002  # how long a wait sleeps between two looks at the link
-_FLIGHT_MODES: Final = {ARDUPILOT: COPTER_MODES["GUIDED"], PX4: PX4_OFFBOARD}
-_HOLD_MODES: Final = {ARDUPILOT: COPTER_MODES["LOITER"], PX4: PX4_AUTO_LOITER}
 
 
 class VehicleCommandError(VehicleError):
@@ -84,7 +77,7 @@ class AutopilotChannel:
         self.origin = origin
         self.dt_s = dt_s
         self.agent_id = agent_id
-        self.flavour: str | None = None
+        self.profile: VehicleProfile | None = None  # from the first heartbeat
         self.landed_state = M.MAV_LANDED_STATE_UNDEFINED
         self.acks: dict[int, int] = {}
         self.other_systems = 0
@@ -121,8 +114,8 @@ class AutopilotChannel:
             return None
         self.last_rx_s = now_s
         if kind == "HEARTBEAT":
-            if self.flavour is None:
-                self.flavour = flavour_of(msg.autopilot)
+            if self.profile is None:
+                self.profile = profile_of(msg.autopilot)
         elif kind == "LOCAL_POSITION_NED":
             self.new_local = True
         elif kind == "COMMAND_ACK":
@@ -178,21 +171,27 @@ class AutopilotChannel:
             np.array([self.local.x, self.local.y, self.local.z])
         )
 
-    def flight_mode(self) -> int:
-        """The custom mode velocity setpoints fly in: GUIDED (ArduPilot) or OFFBOARD (PX4)."""
-        return _FLIGHT_MODES.get(self.flavour or PX4, PX4_OFFBOARD)
+    @property
+    def flavour(self) -> str | None:
+        return None if self.profile is None else self.profile.flavour
 
-    def hold_mode(self) -> int:
-        """The custom mode that holds position: LOITER (ArduPilot) or AUTO.LOITER (PX4)."""
-        return _HOLD_MODES.get(self.flavour or PX4, PX4_AUTO_LOITER)
+    def flown(self) -> VehicleProfile:
+        """The profile of an autopilot skyflock flies (a VehicleError before its heartbeat, or
+        for an autopilot type that is neither ArduPilot nor PX4)."""
+        if self.profile is None:
+            hb = self.heartbeat
+            what = "no heartbeat yet" if hb is None else f"autopilot type {hb.autopilot} is"
+            raise VehicleError(f"system {self.target}: {what} neither ArduPilot nor PX4")
+        return self.profile
 
     def in_flight_mode(self) -> bool:
         hb = self.heartbeat
-        return hb is not None and bool(hb.custom_mode == self.flight_mode())
+        p = self.profile
+        return hb is not None and p is not None and bool(hb.custom_mode == p.flight_mode)
 
     def mode_name(self) -> str:
-        hb = self.heartbeat
-        return _mode_name(self.flavour or "", hb.custom_mode) if hb is not None else "unknown"
+        hb, p = self.heartbeat, self.profile
+        return "unknown" if hb is None or p is None else p.mode_name(hb.custom_mode)
 
     def armed(self) -> bool:
         hb = self.heartbeat

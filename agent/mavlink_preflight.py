@@ -1,13 +1,16 @@
-"""The MAVLink vehicle's preflight: telemetry set-up, flight mode, arming and the takeoff.
+"""The MAVLink vehicle's sequences: telemetry set-up, flight mode, arming, takeoff; landing.
 
 - telemetry, asked for with MAV_CMD_SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED and
   OBSTACLE_DISTANCE_3D at the control rate (a real autopilot may refuse the latter),
   GLOBAL_POSITION_INT at 1 Hz, HOME_POSITION once (MAV_CMD_REQUEST_MESSAGE; older autopilots
   refuse it, and GLOBAL_POSITION_INT places home instead);
-- ArduPilot: GUIDED, arm, NAV_TAKEOFF (param 7: metres above home), then wait for the climb. No
-  setpoint stream before: on ArduPilot a velocity setpoint would cancel a takeoff;
-- PX4: a hold setpoint stream for 1.2 s (PX4 wants more than 1 s above 2 Hz), then OFFBOARD,
-  then arm, then climb with velocity setpoints (the vehicle's own stream, while TAKING_OFF).
+- the flight mode, arming and the takeoff as the flavour's profile (`agent.mavlink_profiles`)
+  says: ArduPilot: GUIDED, arm, NAV_TAKEOFF (param 7: metres above home), then wait for the
+  climb, with no setpoint stream before (a velocity setpoint would cancel the takeoff); PX4: a
+  hold setpoint stream for 1.2 s, then OFFBOARD, then arm, then climb with velocity setpoints
+  (the vehicle's own stream, while TAKING_OFF).
+- the landing: NAV_LAND and a wait until it is down (or the link is lost: the autopilot lands
+  alone); on the ground and armed, a disarm.
 
 Each step waits on the vehicle's clock, bounded: a refusal or a timeout is a `VehicleError`.
 """
@@ -21,18 +24,20 @@ from typing import TYPE_CHECKING, Final
 import numpy as np
 
 from agent.autopilot_channel import VehicleCommandError
+from agent.mavlink_phase import Phase
+from agent.mavlink_profiles import Takeoff
 from agent.vehicle import VehicleError
-from protocol.mavlink import ARDUPILOT, M
+from protocol.mavlink import M
 
 if TYPE_CHECKING:
     from agent.mavlink_vehicle import MavlinkVehicle
 
-__all__ = ["enter_flight_mode", "set_up_telemetry", "take_off"]
+__all__ = ["enter_flight_mode", "land_and_disarm", "set_up_telemetry", "take_off"]
 
 log = logging.getLogger(__name__)
 
-STREAM_BEFORE_OFFBOARD_S: Final = 1.2
 STREAM_TIMEOUT_S: Final = 10.0
+LANDING_TIMEOUT_S: Final = 60.0
 CLIMB_M_S: Final = 2.5
 MIN_CLIMB_M_S: Final = 0.3
 ALTITUDE_TOLERANCE_M: Final = 0.3
@@ -65,7 +70,7 @@ def _at_altitude(v: MavlinkVehicle) -> bool:
 
 
 def take_off(v: MavlinkVehicle, home_z: float, service: Callable[[], None]) -> None:
-    """ArduPilot: GUIDED, arm, NAV_TAKEOFF. PX4: stream, OFFBOARD, arm, climb."""
+    """The flight mode, arm, then NAV_TAKEOFF or a climb on setpoints (the profile's)."""
     if v.takeoff_z_m <= home_z + MIN_TAKEOFF_HEIGHT_M:
         raise VehicleError(
             f"system {v.target}: takeoff altitude {v.takeoff_z_m:.1f} m is not above "
@@ -73,7 +78,7 @@ def take_off(v: MavlinkVehicle, home_z: float, service: Callable[[], None]) -> N
         )
     enter_flight_mode(v, service)
     v.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, service=service)
-    if v.flavour == ARDUPILOT:
+    if v.ap.flown().takeoff is Takeoff.NAV_TAKEOFF:
         height = v.takeoff_z_m - home_z
         v.command_ack(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, height, service=service)
         v.wait("no climb to takeoff altitude", lambda: _at_altitude(v), v.climb_timeout_s, service)
@@ -90,14 +95,41 @@ def take_off(v: MavlinkVehicle, home_z: float, service: Callable[[], None]) -> N
 
 
 def enter_flight_mode(v: MavlinkVehicle, service: Callable[[], None]) -> None:
-    """PX4: stream hold setpoints for 1.2 s, then OFFBOARD. ArduPilot: GUIDED (no stream)."""
-    if v.flavour != ARDUPILOT:
+    """Stream hold setpoints first if the profile wants it (PX4: 1.2 s), then ask for the flight
+    mode (GUIDED, OFFBOARD)."""
+    profile = v.ap.flown()
+    if profile.streams_before_flight_mode:
         v.climb_vel = np.zeros(3)
         t0 = v.now()
         v.wait(
             "(streaming setpoints)",
-            lambda: v.now() - t0 >= STREAM_BEFORE_OFFBOARD_S,
+            lambda: v.now() - t0 >= profile.stream_before_flight_mode_s,
             STREAM_TIMEOUT_S,
             service,
         )
-    v.command_ack(M.MAV_CMD_DO_SET_MODE, *v.mode_params(v.ap.flight_mode()), service=service)
+    params = profile.mode_params(profile.flight_mode)
+    v.command_ack(M.MAV_CMD_DO_SET_MODE, *params, service=service)
+
+
+def land_and_disarm(v: MavlinkVehicle) -> None:
+    """Land (if airborne) and disarm; wait until it is down, up to `LANDING_TIMEOUT_S`. A
+    failure is logged: the landing is the last thing the vehicle does."""
+    armed = v.ap.armed()
+    try:
+        if v.ap.landed_state == M.MAV_LANDED_STATE_ON_GROUND or not armed:
+            if armed:
+                v.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+            return
+        v.command_ack(M.MAV_CMD_NAV_LAND)
+        v.wait(
+            "no landing",
+            lambda: v.ap.landed() or v.phase is Phase.LOST,
+            LANDING_TIMEOUT_S,
+            lambda: None,
+        )
+        if v.phase is Phase.LOST:
+            log.warning("agent %d: link lost while landing; the autopilot lands alone", v.id)
+        else:
+            log.info("agent %d: landed", v.id)
+    except VehicleError as exc:
+        log.error("agent %d: land: %s", v.id, exc)

@@ -10,8 +10,9 @@ link pymavlink opens (`udpin:`, `udpout:`, `tcp:`, a serial device with its baud
   of its system), so several vehicles can share one port;
 - every command carries the target system and component and waits for its COMMAND_ACK; a
   refusal or three unanswered tries raise `VehicleCommandError`, naming command and result;
-- the takeoff (`agent.mavlink_preflight`), then velocity setpoints (SET_POSITION_TARGET_LOCAL_NED,
-  type mask 3527) every tick, far within ArduPilot's 3 s timeout and PX4's 1 s;
+- the takeoff (`agent.mavlink_preflight`, as the landing), then velocity setpoints
+  (SET_POSITION_TARGET_LOCAL_NED, type mask 3527) every tick, far within ArduPilot's 3 s
+  timeout and PX4's 1 s;
 - positions: LOCAL_POSITION_NED is relative to the autopilot's home, and HOME_POSITION's
   latitude, longitude and altitude place that home in the swarm's shared frame
   (`protocol.frames`), so vehicles from different homes agree on one ENU frame;
@@ -20,6 +21,10 @@ link pymavlink opens (`udpin:`, `udpout:`, `tcp:`, a serial device with its baud
   to hold after 1 s) and the agent tells its peers. When messages return it re-enters GUIDED or
   OFFBOARD (PX4: after a new setpoint stream) and is "ok" again;
 - hold and land on the operator's order or at the end of the flight.
+
+What differs per flavour (the flight and hold modes, the stream before the flight mode, the
+takeoff) is a `VehicleProfile` (`agent.mavlink_profiles`), known from the first heartbeat: the
+vehicle, its preflight and its recovery never branch on a flavour's name.
 
 Where the vehicle stands is one `Phase` (`agent.mavlink_phase`: the states, and the one
 transition function that changes them); what it knows of the autopilot, and what it sends it,
@@ -57,25 +62,14 @@ from agent.mavlink_phase import (
     status_of,
     transition,
 )
-from agent.mavlink_preflight import (
-    STREAM_BEFORE_OFFBOARD_S,
-    enter_flight_mode,
-    set_up_telemetry,
-    take_off,
-)
+from agent.mavlink_preflight import enter_flight_mode, land_and_disarm, set_up_telemetry, take_off
+from agent.mavlink_profiles import VEHICLE_PROFILES
 from agent.vehicle import VehicleError
 from protocol.bus import Publisher
 from protocol.clock import Clock, Pacing
 from protocol.errors import ConfigError
 from protocol.frames import GeodeticOrigin, ned_to_enu
-from protocol.mavlink import (
-    ARDUPILOT,
-    Link,
-    M,
-    MavlinkLink,
-    result_name,
-    set_mode_params,
-)
+from protocol.mavlink import Link, M, MavlinkLink, result_name
 from protocol.messages import VehicleState, VelocityCommand, encode
 from protocol.scenario import Scenario
 
@@ -85,7 +79,12 @@ log = logging.getLogger(__name__)
 
 MIN_RATE_HZ: Final = 10.0  # setpoints go out once per tick
 LINK_TIMEOUT_S: Final = 2.5  # no message from the autopilot for this long: the link is lost
-RECOVER_ANSWER_S: Final = ACK_TRIES * ACK_TIMEOUT_S  # a recovery's mode change, or try again
+# A recovery that has not brought the flight mode back after the longest stream and the time
+# to answer its mode change tries again.
+RECOVER_RETRY_S: Final = (
+    max(p.stream_before_flight_mode_s for p in VEHICLE_PROFILES.values())
+    + ACK_TRIES * ACK_TIMEOUT_S
+)
 STREAM_PERIOD_S: Final = 0.05  # the vehicle's own setpoint stream: 20 Hz
 HEARTBEAT_PERIOD_S: Final = 1.0
 MAX_OBSTACLES: Final = 64
@@ -221,8 +220,8 @@ class MavlinkVehicle:
 
     def _recover(self, now: float) -> None:
         """Back under the agent (after a link loss, a hold, or a mode change it did not ask
-        for): stream hold setpoints, ask for GUIDED/OFFBOARD (PX4: after 1.2 s of stream),
-        done when a heartbeat shows it. A refused mode change degrades the vehicle."""
+        for): stream hold setpoints, ask for the flight mode (after the profile's stream: PX4's
+        1.2 s), done when a heartbeat shows it. A refused mode change degrades the vehicle."""
         if self.ap.heartbeat is None:
             return  # wait for a fresh one
         if self.ap.in_flight_mode():
@@ -237,17 +236,15 @@ class MavlinkVehicle:
                 str(VehicleCommandError(M.MAV_CMD_DO_SET_MODE, self.target, result_name(result)))
             )
             return
-        if not asked and (self.flavour == ARDUPILOT or waited >= STREAM_BEFORE_OFFBOARD_S):
+        profile = self.ap.flown()
+        if not asked and waited >= profile.stream_before_flight_mode_s:
             self.ap.acks.pop(M.MAV_CMD_DO_SET_MODE, None)
-            self.ap.send_command(M.MAV_CMD_DO_SET_MODE, self.mode_params(self.ap.flight_mode()), 0)
+            self.ap.send_command(M.MAV_CMD_DO_SET_MODE, profile.mode_params(profile.flight_mode), 0)
             self._on(Event.MODE_SENT, now)
-        elif asked and waited > STREAM_BEFORE_OFFBOARD_S + RECOVER_ANSWER_S:
+        elif asked and waited > RECOVER_RETRY_S:
             self._on(Event.RETRY, now)  # no answer, or no mode change: try again
 
     # Commands ------------------------------------------------------------------------------
-    def mode_params(self, custom_mode: int) -> tuple[float, ...]:
-        return set_mode_params(self.flavour or "", custom_mode)
-
     def command_ack(
         self, command: int, *params: float, service: Callable[[], None] = lambda: None
     ) -> None:
@@ -280,11 +277,7 @@ class MavlinkVehicle:
             self.heartbeat_timeout_s,
             service,
         )
-        if self.flavour is None:
-            raise VehicleError(
-                f"system {self.target}: autopilot type {self.ap.heartbeat.autopilot} is neither "
-                "ArduPilot nor PX4"
-            )
+        self.ap.flown()  # ArduPilot or PX4, else a VehicleError
         log.info(
             "agent %d: %s autopilot, system %d, in %s",
             self.id,
@@ -373,7 +366,8 @@ class MavlinkVehicle:
             return
         self._on(Event.HOLD, self.now())
         try:
-            self.command_ack(M.MAV_CMD_DO_SET_MODE, *self.mode_params(self.ap.hold_mode()))
+            profile = self.ap.flown()
+            self.command_ack(M.MAV_CMD_DO_SET_MODE, *profile.mode_params(profile.hold_mode))
         except VehicleError as exc:
             log.error("agent %d: hold: %s", self.id, exc)
 
@@ -388,25 +382,7 @@ class MavlinkVehicle:
         self._on(Event.FINISH, self.now())
         if not land or self.phase is Phase.LOST or self.ap.heartbeat is None:
             return
-        armed = self.ap.armed()
-        try:
-            if self.ap.landed_state == M.MAV_LANDED_STATE_ON_GROUND or not armed:
-                if armed:
-                    self.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
-                return
-            self.command_ack(M.MAV_CMD_NAV_LAND)
-            self.wait(
-                "no landing",
-                lambda: self.ap.landed() or self.phase is Phase.LOST,
-                60.0,
-                lambda: None,
-            )
-            if self.phase is Phase.LOST:
-                log.warning("agent %d: link lost while landing; the autopilot lands alone", self.id)
-            else:
-                log.info("agent %d: landed", self.id)
-        except VehicleError as exc:
-            log.error("agent %d: land: %s", self.id, exc)
+        land_and_disarm(self)
 
     def degrade(self, reason: str) -> None:
         """The vehicle is no longer ours to command: say so to the peers, send nothing."""

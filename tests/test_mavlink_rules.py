@@ -183,15 +183,50 @@ def test_timesync_and_set_mode_are_answered() -> None:
     assert replies(ap, other, 3.1) == []  # for system 7: not answered
 
 
-def test_the_rules_never_branch_on_the_flavour() -> None:
-    """What differs per flavour is profile data: the rules never compare a flavour name."""
-    for name in ("mavlink_rules.py", "mavlink_telemetry.py", "mavlink_fleet.py"):
-        tree = ast.parse((ROOT / "world" / name).read_text(encoding="utf-8"))
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Compare):
-                names = {n.id for n in ast.walk(node) if isinstance(n, ast.Name)}
-                names |= {n.attr for n in ast.walk(node) if isinstance(n, ast.Attribute)}
-                assert not names & {"flavour", "ARDUPILOT", "PX4"}, (name, ast.unparse(node))
+FLAVOUR_NAMES = {"flavour", "ARDUPILOT", "PX4"}
+# What differs per flavour is profile data: only the profiles read a flavour's name.
+NO_FLAVOUR_BRANCH = [
+    "world/mavlink_rules.py",
+    "world/mavlink_telemetry.py",
+    "world/mavlink_fleet.py",
+    *sorted(
+        str(p.relative_to(ROOT))
+        for p in (ROOT / "agent").glob("*.py")
+        if p.name != "mavlink_profiles.py"
+    ),
+]
+
+
+def flavour_reads(source: str, imports: bool) -> list[str]:
+    """Every comparison that names a flavour in `source` (with `imports`: every import of a
+    flavour's name too)."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Compare):
+            names = {n.id for n in ast.walk(node) if isinstance(n, ast.Name)}
+            names |= {n.attr for n in ast.walk(node) if isinstance(n, ast.Attribute)}
+            if names & FLAVOUR_NAMES:
+                found.append(ast.unparse(node))
+        imported = {a.name for a in node.names} if isinstance(node, ast.ImportFrom) else set()
+        if imports and imported & FLAVOUR_NAMES:
+            found.append(ast.unparse(node))
+    return found
+
+
+@pytest.mark.parametrize("path", NO_FLAVOUR_BRANCH)
+def test_no_branch_on_the_flavour_outside_the_profiles(path: str) -> None:
+    """The world's rules and the agent's vehicle read a profile, never compare a flavour name
+    (and the agent's modules do not even import one)."""
+    source = (ROOT / path).read_text(encoding="utf-8")
+    assert flavour_reads(source, imports=path.startswith("agent/")) == []
+
+
+def test_the_flavour_check_finds_a_branch() -> None:
+    source = "from protocol.mavlink import ARDUPILOT\nif v.flavour != ARDUPILOT:\n    pass\n"
+    assert sorted(flavour_reads(source, imports=True)) == [
+        "from protocol.mavlink import ARDUPILOT",
+        "v.flavour != ARDUPILOT",
+    ]
 
 
 @pytest.mark.parametrize(

@@ -15,14 +15,16 @@ import numpy as np
 import pytest
 
 from agent.mavlink_phase import Event, Phase, status_of, transition
+from agent.mavlink_profiles import VEHICLE_PROFILES, Takeoff, profile_of
 from agent.mavlink_vehicle import LINK_TIMEOUT_S, MavlinkVehicle
 from protocol.clock import FakeClock, Pacing
 from protocol.frames import GeodeticOrigin
 from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, PX4_OFFBOARD, M, memory_pair
 from protocol.messages import VelocityCommand
 from protocol.scenario import Scenario, VehicleConfig
-from world.autopilot import Fleet, FleetFlight
+from world.autopilot import PROFILES, Fleet, FleetFlight
 from world.kinematics import VehicleLimits
+from world.mavlink_profiles import PX4_STREAM_MIN_S
 
 STEP_S = 0.02  # the simulated autopilots' step
 
@@ -253,3 +255,18 @@ def test_landing_at_the_finish() -> None:
     rig.v.finish(land=True)
     assert rig.v.phase is Phase.GROUND
     assert rig.ap.landed and not rig.ap.armed
+
+
+def test_the_vehicle_profiles_match_the_simulated_autopilots() -> None:
+    """What the companion expects of a flavour is what the world's autopilot of it does."""
+    for flavour, vehicle in VEHICLE_PROFILES.items():
+        autopilot = PROFILES[flavour]
+        assert vehicle.flight_mode == autopilot.flight_mode
+        assert vehicle.hold_mode in autopilot.modes and vehicle.hold_mode != vehicle.flight_mode
+        assert vehicle.streams_before_flight_mode == autopilot.stream_before_flight_mode
+        if vehicle.streams_before_flight_mode:
+            assert vehicle.stream_before_flight_mode_s > PX4_STREAM_MIN_S
+        climbs = vehicle.takeoff is Takeoff.CLIMB_ON_SETPOINTS
+        assert climbs == autopilot.lifts_off_on_setpoint
+        assert profile_of(autopilot.autopilot_type) is vehicle
+    assert profile_of(M.MAV_AUTOPILOT_GENERIC) is None
