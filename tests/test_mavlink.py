@@ -48,6 +48,8 @@ class Sim:
     ports: list[int]
     link_down: threading.Event
     pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    # Per autopilot, every mode it was in, in order, with the setpoints it had had by then.
+    modes: list[list[tuple[int, int]]] = field(default_factory=list)
 
     def ap(self, i: int = 0) -> Any:
         return self.fleet.autopilots[i]
@@ -68,10 +70,13 @@ def autopilots(
     h = np.array(homes if homes is not None else [[10.0 * i, 0.0, 0.0] for i in range(n)])
     fleet = Fleet.udp(flavours, ports, ORIGIN, h, sensor_range_m=15.0, reject=reject)
     stop, down = threading.Event(), threading.Event()
-    sim = Sim(fleet, ports, down, h.copy())
+    sim = Sim(fleet, ports, down, h.copy(), [[] for _ in range(n)])
 
     def on_step(_: float, pos: np.ndarray) -> None:
         sim.pos = pos.copy()
+        for ap, seen in zip(fleet.autopilots, sim.modes, strict=True):
+            if not seen or seen[-1][0] != ap.custom_mode:
+                seen.append((ap.custom_mode, ap.counts.get("setpoints", 0)))
 
     limits = VehicleLimits.from_config(VehicleConfig())
     th = threading.Thread(
@@ -330,22 +335,30 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
             for i in range(2)
         ]
         try:
-            in_flight_mode: dict[int, bool] = {}
-
-            def run(i: int) -> None:
-                prepare(vs[i])
-                in_flight_mode[i] = sim.ap(i).in_flight_mode()  # PX4 leaves OFFBOARD 1 s later
-
-            threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+            threads = [threading.Thread(target=prepare, args=(v,)) for v in vs]
             for t in threads:
                 t.start()
             for t in threads:
                 t.join(30.0)
-            assert in_flight_mode == {0: True, 1: True}
+            initial, flight = (
+                (COPTER_MODES["STABILIZE"], GUIDED)
+                if flavour == "ardupilot"
+                else (PX4_AUTO_LOITER, PX4_OFFBOARD)
+            )
             for i, v in enumerate(vs):
                 assert v.phase is Phase.FLYING and v.flavour == flavour and v.status == "ok"
                 ap = sim.ap(i)
                 assert ap.armed and not ap.landed
+                # The preflight put the autopilot in its flight mode. Once FLYING the vehicle
+                # streams no more (here nobody commands it), so PX4 may have left OFFBOARD since,
+                # 1 s after the stream: then only after the last setpoint it ever got.
+                modes, setpoints = list(sim.modes[i]), ap.counts.get("setpoints", 0)
+                assert [m for m, _ in modes[:2]] == [initial, flight]
+                if flavour == "px4" and len(modes) == 3:
+                    assert modes[2] == (PX4_AUTO_LOITER, setpoints)
+                    assert ap.counts["offboard_loss"] == 1
+                else:
+                    assert len(modes) == 2
                 state = first_state(v, timeout_s=2.0)
                 # World frame, from different homes: centimetres (the home's 1e-7 degrees).
                 assert np.allclose(state.pos_m, sim.pos[i], atol=0.03)
