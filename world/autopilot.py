@@ -9,7 +9,7 @@ real time on a `Clock`).
 
 from __future__ import annotations
 
-from world.mavlink_fleet import Fleet, FleetFlight, fleet_for, serve, takeoff_altitudes
+from world.mavlink_fleet import Fleet, FleetFlight, fleet_for, fleet_on, serve, takeoff_altitudes
 from world.mavlink_profiles import (
     ARDUPILOT_PROFILE,
     ARDUPILOT_SETPOINT_TIMEOUT_S,
@@ -35,6 +35,7 @@ __all__ = [
     "Sample",
     "Schedule",
     "fleet_for",
+    "fleet_on",
     "serve",
     "takeoff_altitudes",
 ]

@@ -33,11 +33,32 @@ from world.obstacles import ObstacleField
 from world.sensor import horizontal_scan, sense
 from world.spawn import spawn
 
-__all__ = ["Fleet", "FleetFlight", "fleet_for", "serve", "takeoff_altitudes"]
+__all__ = [
+    "Fleet",
+    "FleetFlight",
+    "fleet_for",
+    "fleet_on",
+    "serve",
+    "takeoff_altitudes",
+    "udp_links",
+]
 
 log = logging.getLogger(__name__)
 
 _BAD_MESSAGE = (ValueError, TypeError, OverflowError, AttributeError)
+
+
+def udp_links(ports: Sequence[int], host: str = "127.0.0.1") -> list[MavlinkLink]:
+    """Autopilot i's link (system i + 1): UDP to a companion at `host:ports[i]`."""
+    return [
+        Link(
+            f"udpout:{host}:{port}",
+            system=i + 1,
+            component=M.MAV_COMP_ID_AUTOPILOT1,
+            field="--mavlink",
+        )
+        for i, port in enumerate(ports)
+    ]
 
 
 class Fleet:
@@ -81,17 +102,13 @@ class Fleet:
         reject: dict[int, frozenset[int]] | None = None,
     ) -> Fleet:
         """Autopilot i sends to a companion at `host:ports[i]`."""
-        links = [
-            Link(
-                f"udpout:{host}:{port}",
-                system=i + 1,
-                component=M.MAV_COMP_ID_AUTOPILOT1,
-                field="--mavlink",
-            )
-            for i, port in enumerate(ports)
-        ]
         return cls(
-            flavours, links, origin, homes_enu_m, sensor_range_m=sensor_range_m, reject=reject
+            flavours,
+            udp_links(ports, host),
+            origin,
+            homes_enu_m,
+            sensor_range_m=sensor_range_m,
+            reject=reject,
         )
 
     def __len__(self) -> int:
@@ -189,20 +206,31 @@ def fleet_for(
     host: str = "127.0.0.1",
     reject: dict[int, frozenset[int]] | None = None,
 ) -> Fleet:
-    """The scenario's vehicles as autopilots, each on the ground below its bus-flight start
-    position (home), flavour i from `scenario.mavlink.autopilots`. With the agents climbing to
-    `takeoff_altitudes`, a MAVLink flight starts where the bus flight starts, hovering."""
+    """The scenario's vehicles as autopilots (`fleet_on`), autopilot i sending to a companion at
+    `host:ports[i]`."""
+    return fleet_on(scenario, udp_links(ports, host), reject=reject)
+
+
+def fleet_on(
+    scenario: Scenario,
+    links: Sequence[MavlinkLink],
+    *,
+    reject: dict[int, frozenset[int]] | None = None,
+) -> Fleet:
+    """The scenario's vehicles as autopilots on `links` (open already: UDP, or memory links in
+    tests), each on the ground below its bus-flight start position (home), flavour i from
+    `scenario.mavlink.autopilots`. With the agents climbing to `takeoff_altitudes`, a MAVLink
+    flight starts where the bus flight starts, hovering."""
     m = scenario.mavlink
     start, _ = spawn(scenario.agents, np.random.default_rng(scenario.seed))
     homes = start * np.array([1.0, 1.0, 0.0])
     n = scenario.agents.count
-    return Fleet.udp(
+    return Fleet(
         [m.autopilots[i % len(m.autopilots)].value for i in range(n)],
-        ports,
+        links,
         GeodeticOrigin(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m),
         homes,
         sensor_range_m=scenario.sensor.range_m,
-        host=host,
         reject=reject,
     )
 

@@ -58,6 +58,7 @@ class WorldNode:
         progress: Callable[[int, int], None] | None = None,
         mavlink_ports: Sequence[int] | None = None,
         mavlink_reject: dict[int, frozenset[int]] | None = None,
+        fleet: Fleet | None = None,
     ) -> None:
         s = scenario
         self.s = s
@@ -67,12 +68,15 @@ class WorldNode:
         self.lockstep_timeout_s = lockstep_timeout_s
         self.start_timeout_s = start_timeout_s
         self.n = s.agents.count
-        self.fleet: Fleet | None = None
+        self.fleet = fleet  # the autopilots on links open already (`fleet_on`), or on ports:
         home: np.ndarray | None = None
-        if mavlink_ports is not None:
+        if fleet is None and mavlink_ports is not None:
             if len(mavlink_ports) != self.n:
                 raise WorldError(f"{self.n} vehicles need {self.n} MAVLink ports")
             self.fleet = fleet_for(s, mavlink_ports, reject=mavlink_reject)
+        if self.fleet is not None:
+            if len(self.fleet) != self.n:
+                raise WorldError(f"{self.n} vehicles need {self.n} autopilots")
             home = np.array([ap.home_enu_m for ap in self.fleet.autopilots])
         meta = {
             "scenario": s.name,
