@@ -69,7 +69,12 @@ from protocol.bus import Publisher
 from protocol.clock import Clock, Pacing
 from protocol.errors import ConfigError
 from protocol.frames import GeodeticOrigin, ned_to_enu
-from protocol.mavlink import Link, M, MavlinkLink, result_name
+from protocol.mavlink import (
+    Link,
+    M,
+    MavlinkLink,
+    result_name,
+)
 from protocol.messages import VehicleState, VelocityCommand, encode
 from protocol.scenario import Scenario
 
