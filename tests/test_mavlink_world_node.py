@@ -137,6 +137,7 @@ class Agent:
     running: bool = False
     done: bool = False
     prepare_error: str | None = None
+    finished: bool = False  # landed (or never up), and gone from the bus
     phases: list[Phase] = field(default_factory=list)  # the vehicle's phase after each step
 
     def service(self) -> None:
@@ -167,6 +168,7 @@ class Agent:
         v.finish(land=True)
         self.service()
         token.close()
+        self.finished = True
 
 
 @dataclass
@@ -239,6 +241,8 @@ def flight(
         for a in agents:
             turns.start(f"agent {a.i}", a.run)
         result = node.run()
+        # The landing's last seconds let every agent see its vehicle down, and leave.
+        assert [a.finished for a in agents] == [True] * n
         return Flight(node, agents, result, ticks)
 
     try:
