@@ -228,7 +228,7 @@ def run_run(
 ) -> int:
     from dataclasses import replace
 
-    from deploy.outputs import fly_and_report
+    from deploy.outputs import fly_and_report, outcome_text
     from protocol.scenario_file import load_scenario, validate_scenario, with_overrides
 
     scenario = with_overrides(
@@ -261,6 +261,7 @@ def run_run(
     }
     summary["collisions"] = metrics["collisions"]["total"]
     print(json.dumps(summary, indent=2))
+    print(outcome_text(metrics), file=sys.stderr)
     print(f"wrote {out_dir}/metrics.json, trajectories.npz and plots", file=sys.stderr)
     return 0
 

@@ -1,7 +1,8 @@
 """Fly a scenario on a backend and write everything a user looks at afterwards.
 
 Writes, in the output folder: `scenario.json` (the resolved scenario, every value used),
-`metrics.json` (world.metrics plus run facts, among them the world's `arrived` and `outcome`),
+`metrics.json` (world.metrics plus run facts, among them the world's `arrived` and `outcome`, and
+`stuck`: world.stuck's agents, each {agent, stuck_s, longest_s, at_m}),
 `trajectories.npz` (world.recording's format) and the PNG plots of deploy.plots.
 """
 
@@ -19,9 +20,10 @@ from protocol.errors import ConfigError
 from protocol.scenario import Scenario
 from protocol.scenario_file import scenario_to_dict
 from world.metrics import compute_metrics
+from world.stuck import stuck_agents
 from world.world import RunResult
 
-__all__ = ["fly", "fly_and_report", "scenario_metrics"]
+__all__ = ["fly", "fly_and_report", "outcome_text", "scenario_metrics"]
 
 
 def fly(
@@ -94,6 +96,9 @@ def scenario_metrics(run: RunResult) -> dict[str, Any]:
     )
     m["arrived"] = run.arrived
     m["outcome"] = run.outcome.value
+    m["stuck"] = [
+        a.as_dict() for a in stuck_agents(run.recording, s.algorithm.formation_tolerance_m)
+    ]
     m["formation"] = s.formation.shape.value
     m["scenario"] = s.name
     m["seed"] = s.seed
@@ -107,6 +112,25 @@ def scenario_metrics(run: RunResult) -> dict[str, Any]:
         "broadcast_radius_m": s.comms.broadcast_radius_m,
     }
     return m
+
+
+def outcome_text(metrics: dict[str, Any], *, most: int = 5) -> str:
+    """One line on how the run ended, from its metrics.json: `arrived` or, for a run that did not
+    arrive, its outcome and the agents stuck longest (at most `most`), e.g.
+    `did not arrive (timed_out): agent 7 stuck for 200 s at (155, 20, 25)`."""
+    if metrics["arrived"]:
+        return "arrived"
+    head = f"did not arrive ({metrics['outcome']})"
+    stuck = sorted(metrics.get("stuck", []), key=lambda a: (-a["longest_s"], a["agent"]))
+    if not stuck:
+        return f"{head}: no agent stuck"
+    parts = [
+        f"agent {a['agent']} stuck for {a['longest_s']:.0f} s at "
+        f"({', '.join(f'{v:.0f}' for v in a['at_m'])})"
+        for a in stuck[:most]
+    ]
+    more = f" and {len(stuck) - most} more" if len(stuck) > most else ""
+    return f"{head}: {', '.join(parts)}{more}"
 
 
 def fly_and_report(

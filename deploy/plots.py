@@ -28,6 +28,7 @@ from mpl_toolkits.mplot3d import Axes3D
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 from numpy.typing import ArrayLike
 
+from deploy.plot_outcome import plot_stuck_top
 from protocol.types import Mode
 from world.metrics import (
     clearance_series,
@@ -432,7 +433,7 @@ def write_run_plots(
 
     Files: trajectories_3d.png, trajectories_top.png, min_separation.png,
     obstacle_clearance.png ("no obstacles" when the field is empty), formation_error.png,
-    modes.png.
+    modes.png, stuck_top.png (deploy.plot_outcome).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -443,4 +444,5 @@ def write_run_plots(
         plot_obstacle_clearance(rec, field, out_dir / "obstacle_clearance.png", title),
         plot_formation_error(rec, out_dir / "formation_error.png", title, formation_tolerance_m),
         plot_modes(rec, out_dir / "modes.png", title),
+        plot_stuck_top(rec, field, out_dir / "stuck_top.png", title, formation_tolerance_m),
     ]

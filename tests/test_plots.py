@@ -20,6 +20,7 @@ EXPECTED = {
     "obstacle_clearance.png",
     "formation_error.png",
     "modes.png",
+    "stuck_top.png",
 }
 
 
