@@ -92,6 +92,7 @@ def fly_environment(job: tuple[str, int, int, str]) -> dict[str, Any]:
         "success": bool(m["arrived"]) and collisions == 0,
         "time_s": t,
         "free_time_s": t_free,
+        "free_outcome": free["outcome"],
         "time_ratio": None if t is None or not t_free else round(t / t_free, 3),
         "stuck_agent_s": round(sum(a["stuck_s"] for a in m["stuck"]), 2),
         "stuck": sorted(m["stuck"], key=lambda a: -a["longest_s"])[:5],

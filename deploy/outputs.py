@@ -123,7 +123,9 @@ def outcome_text(metrics: dict[str, Any], *, most: int = 5) -> str:
     head = f"did not arrive ({metrics['outcome']})"
     stuck = sorted(metrics.get("stuck", []), key=lambda a: (-a["longest_s"], a["agent"]))
     if not stuck:
-        return f"{head}: no agent stuck"
+        err = metrics.get("final_formation_error_m")
+        tail = "" if err is None else f", final formation error {err:.1f} m"
+        return f"{head}: no agent stuck{tail}"
     parts = [
         f"agent {a['agent']} stuck for {a['longest_s']:.0f} s at "
         f"({', '.join(f'{v:.0f}' for v in a['at_m'])})"

@@ -87,4 +87,7 @@ def test_summary_names_the_stuck_agents_of_a_run_that_did_not_arrive() -> None:
     )
     assert outcome_text(metrics, most=1).endswith("at (155, 20, 25) and 1 more")
     assert outcome_text({**metrics, "stuck": []}) == "did not arrive (timed_out): no agent stuck"
+    assert outcome_text({**metrics, "stuck": [], "final_formation_error_m": 2.34}) == (
+        "did not arrive (timed_out): no agent stuck, final formation error 2.3 m"
+    )
     assert outcome_text({**metrics, "arrived": True, "outcome": "arrived"}) == "arrived"
