@@ -395,6 +395,10 @@ def _build(family: str, rng: np.random.Generator, u: float, n: int, shape: Shape
     return out
 
 
+def _vec3(p: Any) -> tuple[float, float, float]:
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
 def environment(family: str, index: int, seed: int = 0) -> Environment:
     """Environment `index` of `family` for the benchmark's `seed` (deterministic)."""
     fam = FAMILIES.index(family) if family in FAMILIES else -1
@@ -411,15 +415,13 @@ def environment(family: str, index: int, seed: int = 0) -> Environment:
         start_centre_m=(0.0, 0.0, ALTITUDE_M),
         start_extent_m=(extent, extent, 10.0),
     )
-    end = tuple(float(v) for v in parts["end"])
     if "waypoints" in parts:
         route = RouteConfig(
-            kind=RouteKind.WAYPOINTS,
-            waypoints_m=tuple(tuple(float(v) for v in w) for w in parts["waypoints"]),
+            kind=RouteKind.WAYPOINTS, waypoints_m=tuple(_vec3(w) for w in parts["waypoints"])
         )
     else:
-        route = RouteConfig(destination_m=end)  # type: ignore[arg-type]
-    passage = tuple(tuple(float(v) for v in p) for p in parts["passage"])
+        route = RouteConfig(destination_m=_vec3(parts["end"]))
+    passage = tuple(_vec3(p) for p in parts["passage"])
     length = _polyline_length(np.asarray(passage))
     speed = AlgorithmConfig().structure_speed_m_s
     nominal = (length + extent) / speed + 40.0
@@ -440,7 +442,7 @@ def environment(family: str, index: int, seed: int = 0) -> Environment:
         index=index,
         difficulty=round(u, 4),
         scenario=validate_scenario(scenario),
-        passage_m=passage,  # type: ignore[arg-type]
+        passage_m=passage,
         params={"agents": n, "shape": shape.value, **parts["params"]},
     )
     check_passage(env)
