@@ -30,23 +30,35 @@ that differ from protocol.scenario's defaults, so the algorithm's defaults are t
 
 from __future__ import annotations
 
-import dataclasses
-import enum
-import json
 import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from agent.formation import slot_offsets
+from bench.env_geometry import (
+    ALTITUDE_M,
+    building_at_corner,
+    clearance,
+    corner_route,
+    forest,
+    formation_half_width_m,
+    formation_radius_m,
+    free_zones,
+    polyline_length,
+    polyline_samples,
+    route_polyline,
+    trap,
+    wall,
+    zigzag,
+)
+from bench.scenario_toml import scenario_toml
 from protocol.scenario import (
     AgentsConfig,
     AlgorithmConfig,
     CommsConfig,
     FormationConfig,
     ObstacleConfig,
-    ObstacleKind,
     Orientation,
     RouteConfig,
     RouteKind,
@@ -56,7 +68,6 @@ from protocol.scenario import (
     WindConfig,
 )
 from protocol.scenario_file import validate_scenario
-from world.obstacles import ObstacleField
 
 __all__ = [
     "FAMILIES",
@@ -70,8 +81,6 @@ __all__ = [
 ]
 
 FAMILIES = ("forest", "wall", "corners", "trap", "spread", "combo")
-ALTITUDE_M = 20.0
-PILLAR_HEIGHT_M = 40.0
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _SHAPES = (Shape.LINE, Shape.CIRCLE, Shape.TRIANGLE)
 
@@ -94,67 +103,7 @@ class Environment:
 
     @property
     def route_length_m(self) -> float:
-        return _polyline_length(_route_polyline(self.scenario))
-
-
-def formation_half_width_m(shape: Shape, n: int, spacing_m: float) -> float:
-    """Half the formation's width across its heading (the largest lateral slot offset)."""
-    off = slot_offsets(shape, np.arange(n), np.full(n, n), spacing_m)
-    return float(np.abs(off[:, 1]).max())
-
-
-def _formation_radius_m(shape: Shape, n: int, spacing_m: float) -> float:
-    off = slot_offsets(shape, np.arange(n), np.full(n, n), spacing_m)
-    return float(np.linalg.norm(off[:, :2], axis=1).max())
-
-
-def _route_polyline(s: Scenario) -> np.ndarray:
-    start = np.asarray(s.agents.start_centre_m)
-    if s.route.kind == RouteKind.WAYPOINTS:
-        return np.vstack([start, np.asarray(s.route.waypoints_m)])
-    return np.vstack([start, np.asarray(s.route.destination_m)])
-
-
-def _polyline_length(p: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
-
-
-def _samples(polyline: np.ndarray, step_m: float = 0.5) -> np.ndarray:
-    out = [polyline[:1]]
-    for a, b in zip(polyline[:-1], polyline[1:], strict=True):
-        k = max(1, int(math.ceil(np.linalg.norm(b - a) / step_m)))
-        out.append(a + (b - a) * (np.arange(1, k + 1) / k)[:, None])
-    return np.vstack(out)
-
-
-def _clearance(obstacles: list[ObstacleConfig], points: np.ndarray) -> float:
-    if not obstacles:
-        return math.inf
-    return float(ObstacleField.from_configs(obstacles).min_clearance(points).min())
-
-
-def _start_box_points(a: AgentsConfig) -> np.ndarray:
-    c, e = np.asarray(a.start_centre_m), np.asarray(a.start_extent_m) / 2.0
-    g = np.linspace(-1.0, 1.0, 9)
-    xx, yy, zz = np.meshgrid(g, g, np.linspace(-1.0, 1.0, 3))
-    return c + np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1) * e
-
-
-def _disc(centre: np.ndarray, radius_m: float) -> np.ndarray:
-    """Points filling a horizontal disc (every 2 m) at the centre's altitude."""
-    g = np.arange(-radius_m, radius_m + 1e-9, 2.0)
-    xx, yy = np.meshgrid(g, g)
-    keep = xx**2 + yy**2 <= radius_m**2
-    return np.asarray(centre) + np.stack([xx[keep], yy[keep], np.zeros(keep.sum())], axis=1)
-
-
-def _zones(a: AgentsConfig, end_m: np.ndarray, radius_m: float, spacing_m: float) -> np.ndarray:
-    """The places no obstacle may come within D of: the start box, and the formation's disc
-    (its radius plus D) at the start centre and at the end."""
-    r = radius_m + spacing_m
-    return np.vstack(
-        [_start_box_points(a), _disc(np.asarray(a.start_centre_m), r), _disc(end_m, r)]
-    )
+        return polyline_length(route_polyline(self.scenario))
 
 
 def check_passage(env: Environment) -> float:
@@ -168,12 +117,12 @@ def check_passage(env: Environment) -> float:
         passage[-1], s.route.end_m
     ):
         raise PassageError(f"{env.id}: the passage must run from the start centre to the end")
-    free = _clearance(obstacles, _samples(passage))
+    free = clearance(obstacles, polyline_samples(passage))
     if free < 1.5 * d:
         raise PassageError(f"{env.id}: passage clearance {free:.2f} m < 1.5 D = {1.5 * d} m")
-    radius = _formation_radius_m(s.formation.shape, s.agents.count, d)
-    zones = _zones(s.agents, np.asarray(s.route.end_m), radius, d)
-    if _clearance(obstacles, zones) < d:
+    radius = formation_radius_m(s.formation.shape, s.agents.count, d)
+    zones = free_zones(s.agents, np.asarray(s.route.end_m), radius, d)
+    if clearance(obstacles, zones) < d:
         raise PassageError(f"{env.id}: an obstacle is within D of the start or the end zone")
     return free
 
@@ -181,127 +130,12 @@ def check_passage(env: Environment) -> float:
 # --- families -------------------------------------------------------------------------------
 
 
-def _pillar(x: float, y: float, r: float, name: str) -> ObstacleConfig:
-    return ObstacleConfig(
-        kind=ObstacleKind.CYLINDER,
-        name=name,
-        centre_m=(round(x, 2), round(y, 2), 0.0),
-        radius_m=round(r, 2),
-        height_m=PILLAR_HEIGHT_M,
-    )
-
-
-def _box(name: str, cx: float, cy: float, sx: float, sy: float, h: float) -> ObstacleConfig:
-    return ObstacleConfig(
-        kind=ObstacleKind.BOX,
-        name=name,
-        centre_m=(round(cx, 2), round(cy, 2), round(h / 2.0, 2)),
-        size_m=(round(sx, 2), round(sy, 2), round(h, 2)),
-    )
-
-
-def _keep_free(
-    candidate: ObstacleConfig, keep: np.ndarray, zones: np.ndarray, spacing_m: float
-) -> bool:
-    """The candidate keeps 1.5 D (and a little) from the passage samples and D from the zones."""
-    if _clearance([candidate], keep) < 1.5 * spacing_m + 0.5:
-        return False
-    return _clearance([candidate], zones) >= spacing_m
-
-
-def _forest(
-    rng: np.random.Generator,
-    count: int,
-    x_range: tuple[float, float],
-    passage: np.ndarray,
-    spacing_m: float,
-    zones: np.ndarray,
-) -> list[ObstacleConfig]:
-    keep = _samples(passage)
-    out: list[ObstacleConfig] = []
-    for _ in range(count * 20):
-        if len(out) == count:
-            break
-        p = _pillar(
-            float(rng.uniform(*x_range)),
-            float(rng.uniform(-50.0, 50.0)),
-            float(rng.uniform(1.5, 4.0)),
-            f"pillar-{len(out)}",
-        )
-        if _keep_free(p, keep, zones, spacing_m):
-            out.append(p)
-    return out
-
-
-def _zigzag(rng: np.random.Generator, x0: float, x1: float, legs: int) -> list[np.ndarray]:
-    xs = np.linspace(x0, x1, legs + 1)[1:-1]
-    return [np.array([x, rng.uniform(-25.0, 25.0), ALTITUDE_M]) for x in xs]
-
-
-def _wall(
-    x: float, gap_y: float, gap_m: float, thick_m: float, name: str = "wall"
-) -> ObstacleConfig:
-    reach = abs(gap_y) + gap_m / 2.0 + 100.0
-    lo_top, hi_bot = gap_y - gap_m / 2.0, gap_y + gap_m / 2.0
-    south = _box(f"{name}-south", x, (lo_top - reach) / 2.0, thick_m, lo_top + reach, 40.0)
-    north = _box(f"{name}-north", x, (hi_bot + reach) / 2.0, thick_m, reach - hi_bot, 40.0)
-    return ObstacleConfig(kind=ObstacleKind.UNION, name=name, parts=(south, north))
-
-
-def _trap(x_back: float, inner_m: float, depth_m: float, thick_m: float) -> ObstacleConfig:
-    half = inner_m / 2.0 + thick_m / 2.0
-    arm_x = x_back - depth_m / 2.0
-    parts = (
-        _box("trap-back", x_back, 0.0, thick_m, inner_m + 2.0 * thick_m, 40.0),
-        _box("trap-arm-south", arm_x, -half, depth_m, thick_m, 40.0),
-        _box("trap-arm-north", arm_x, half, depth_m, thick_m, 40.0),
-    )
-    return ObstacleConfig(kind=ObstacleKind.UNION, name="trap", parts=parts)
-
-
-def _corner_route(rng: np.random.Generator, lead_m: float, tail_m: float) -> list[np.ndarray]:
-    pts, heading = [np.array([0.0, 0.0, ALTITUDE_M])], 0.0
-    sign = rng.choice([-1.0, 1.0])
-    legs = int(rng.integers(2, 4)) + 1
-    for j in range(legs):
-        leg = float(rng.uniform(70.0, 100.0))
-        leg = max(leg, lead_m + 30.0) if j == 0 else leg
-        leg = max(leg, tail_m + 30.0) if j == legs - 1 else leg
-        pts.append(pts[-1] + leg * np.array([math.cos(heading), math.sin(heading), 0.0]))
-        heading += sign * math.radians(rng.uniform(60.0, 120.0))
-        sign = -sign
-    return pts
-
-
-def _building_at_corner(
-    name: str,
-    route: np.ndarray,
-    k: int,
-    near_m: float,
-    size: tuple[float, float, float],
-    zones: np.ndarray,
-    spacing_m: float,
-) -> ObstacleConfig | None:
-    """A box on the inside of corner k, moved out along the bisector until it keeps `near_m`
-    from the whole route polyline (None if it cannot also keep D from the zones)."""
-    a, c, b = route[k - 1], route[k], route[k + 1]
-    u, v = (a - c) / np.linalg.norm(a - c), (b - c) / np.linalg.norm(b - c)
-    bis = (u + v) / max(float(np.linalg.norm(u + v)), 1e-9)
-    keep = _samples(route)
-    for dist in np.arange(near_m, 120.0, 1.0):
-        p = c + bis * (dist + max(size[0], size[1]) / 2.0)
-        box = _box(name, float(p[0]), float(p[1]), size[0], size[1], size[2])
-        if _clearance([box], keep) >= near_m:
-            return box if _clearance([box], zones) >= spacing_m else None
-    return None
-
-
 def _build(family: str, rng: np.random.Generator, u: float, n: int, shape: Shape) -> dict[str, Any]:
     """Family-specific parts: end, route waypoints, obstacles, passage, start extent, wind."""
     d = FormationConfig().spacing_m
     start = np.array([0.0, 0.0, ALTITUDE_M])
     half_w = formation_half_width_m(shape, n, d)
-    radius = _formation_radius_m(shape, n, d)
+    radius = formation_radius_m(shape, n, d)
     lead, tail = max(45.0, radius + 2 * d + 5.0), radius + 2 * d + 10.0
     extent = 40.0 + (u * (2 * CommsConfig().broadcast_radius_m - 40.0) if family == "spread" else 0)
     agents = AgentsConfig(start_extent_m=(extent, extent, 10.0))
@@ -311,14 +145,14 @@ def _build(family: str, rng: np.random.Generator, u: float, n: int, shape: Shape
     )  # 3 D up to 2 D wider than the formation
 
     def zones(end: np.ndarray) -> np.ndarray:
-        return _zones(agents, end, radius, d)
+        return free_zones(agents, end, radius, d)
 
     if family in ("forest", "combo"):
         if family == "forest":
             length = max(220.0, lead + tail + 100.0)
             end = np.array([length, 0.0, ALTITUDE_M])
             count = 6 + int(round(34 * u))
-            passage = [start, *_zigzag(rng, 0.0, length, 4), end]
+            passage = [start, *zigzag(rng, 0.0, length, 4), end]
             x_range = (lead, length - tail)
             walls: list[ObstacleConfig] = []
         else:
@@ -327,10 +161,10 @@ def _build(family: str, rng: np.random.Generator, u: float, n: int, shape: Shape
             end = np.array([length, 0.0, ALTITUDE_M])
             count = 4 + int(round(16 * u))
             gap_y = float(rng.uniform(-10.0, 10.0))
-            walls = [_wall(wx, gap_y, gap, 6.0)]
+            walls = [wall(wx, gap_y, gap, 6.0)]
             passage = [
                 start,
-                *_zigzag(rng, 0.0, wx - 50.0, 3),
+                *zigzag(rng, 0.0, wx - 50.0, 3),
                 np.array([wx - 30.0, gap_y, ALTITUDE_M]),
                 np.array([wx + 30.0, gap_y, ALTITUDE_M]),
                 end,
@@ -340,14 +174,14 @@ def _build(family: str, rng: np.random.Generator, u: float, n: int, shape: Shape
                 enabled=True, intensity_m_s=round(float(rng.uniform(0.5, 2.5)), 2)
             )
             out["params"].update(gap_m=round(gap, 2), gap_y_m=round(gap_y, 2))
-        pillars = _forest(rng, count, x_range, np.asarray(passage), d, zones(end))
+        pillars = forest(rng, count, x_range, np.asarray(passage), d, zones(end))
         out.update(end=end, obstacles=walls + pillars, passage=passage)
         out["params"]["pillars"] = len(pillars)
     elif family == "wall":
         gap_y = float(rng.uniform(-15.0, 15.0))
         wx = float(rng.uniform(max(90.0, lead + 10.0), max(130.0, lead + 50.0)))
         end = np.array([wx + max(90.0, tail + 20.0), 0.0, ALTITUDE_M])
-        out.update(end=end, obstacles=[_wall(wx, gap_y, gap, float(rng.uniform(3.0, 10.0)))])
+        out.update(end=end, obstacles=[wall(wx, gap_y, gap, float(rng.uniform(3.0, 10.0)))])
         out["passage"] = [
             start,
             np.array([wx - 30.0, gap_y, ALTITUDE_M]),
@@ -357,7 +191,7 @@ def _build(family: str, rng: np.random.Generator, u: float, n: int, shape: Shape
         out["params"].update(gap_m=round(gap, 2), gap_y_m=round(gap_y, 2))
         out["params"]["formation_width_m"] = round(2 * half_w, 2)
     elif family == "corners":
-        route = _corner_route(rng, lead, tail)
+        route = corner_route(rng, lead, tail)
         near = 1.5 * d + (1.0 - u) * 12.0
         rp = np.asarray(route)
         obstacles = []
@@ -367,7 +201,7 @@ def _build(family: str, rng: np.random.Generator, u: float, n: int, shape: Shape
                 float(rng.uniform(15.0, 30.0)),
                 float(rng.uniform(60.0, 80.0)),
             )
-            b = _building_at_corner(f"building-{k}", rp, k, near, size, zones(rp[-1]), d)
+            b = building_at_corner(f"building-{k}", rp, k, near, size, zones(rp[-1]), d)
             if b is not None:
                 obstacles.append(b)
         out.update(end=rp[-1], obstacles=obstacles, passage=route, waypoints=route[1:])
@@ -378,7 +212,7 @@ def _build(family: str, rng: np.random.Generator, u: float, n: int, shape: Shape
         inner = 2 * half_w + 2 * d + u * 20.0
         end = np.array([x_back + max(60.0, tail + 10.0), 0.0, ALTITUDE_M])
         side = float(rng.choice([-1.0, 1.0])) * (inner / 2.0 + thick + 1.5 * d + 6.0)
-        out.update(end=end, obstacles=[_trap(x_back, inner, depth, thick)])
+        out.update(end=end, obstacles=[trap(x_back, inner, depth, thick)])
         out["passage"] = [
             start,
             np.array([x_back - depth - 30.0, side, ALTITUDE_M]),
@@ -422,7 +256,7 @@ def environment(family: str, index: int, seed: int = 0) -> Environment:
     else:
         route = RouteConfig(destination_m=_vec3(parts["end"]))
     passage = tuple(_vec3(p) for p in parts["passage"])
-    length = _polyline_length(np.asarray(passage))
+    length = polyline_length(np.asarray(passage))
     speed = AlgorithmConfig().structure_speed_m_s
     nominal = (length + extent) / speed + 40.0
     scenario = Scenario(
@@ -457,61 +291,6 @@ def environments(
     return [
         environment(families[i % len(families)], i // len(families), seed) for i in range(count)
     ]
-
-
-# --- TOML ------------------------------------------------------------------------------------
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, enum.Enum):
-        return json.dumps(v.value)
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"no TOML form for {v!r}")
-
-
-def _changed(obj: Any) -> dict[str, Any]:
-    """The fields of a dataclass instance that differ from its class defaults."""
-    default = type(obj)(kind=obj.kind) if isinstance(obj, ObstacleConfig) else type(obj)()
-    return {
-        f.name: getattr(obj, f.name)
-        for f in dataclasses.fields(obj)
-        if getattr(obj, f.name) != getattr(default, f.name)
-    }
-
-
-def _obstacle_lines(o: ObstacleConfig, table: str) -> list[str]:
-    lines = [f"[[{table}]]", f"kind = {_toml_value(o.kind)}"]
-    changed = _changed(o)
-    parts = changed.pop("parts", ())
-    lines += [f"{k} = {_toml_value(v)}" for k, v in changed.items()]
-    for p in parts:
-        lines += ["", *_obstacle_lines(p, f"{table}.parts")]
-    return lines
-
-
-def scenario_toml(s: Scenario, header: str = "") -> str:
-    """A TOML text that loads (protocol.scenario_file) to `s`, holding only non-default values."""
-    lines = [f"# {line}" for line in header.splitlines()]
-    top = _changed(s)
-    for key in ("name", "description", "seed"):
-        if key in top:
-            lines.append(f"{key} = {_toml_value(top.pop(key))}")
-    obstacles = top.pop("obstacles", ())
-    for section, value in top.items():
-        lines += ["", f"[{section}]"]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in _changed(value).items()]
-    for o in obstacles:
-        lines += ["", *_obstacle_lines(o, "obstacles")]
-    return "\n".join(lines) + "\n"
 
 
 def with_algorithm(s: Scenario, **changes: Any) -> Scenario:

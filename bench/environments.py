@@ -33,20 +33,19 @@ from typing import Any
 
 import numpy as np
 
-try:  # run as a script (bench/ on sys.path) or imported as bench.environments
-    from env_generator import FAMILIES, environment, environments, scenario_toml, with_algorithm
-except ModuleNotFoundError:  # pragma: no cover
-    from bench.env_generator import (
-        FAMILIES,
-        environment,
-        environments,
-        scenario_toml,
-        with_algorithm,
-    )
+if __package__ in (None, ""):  # run as a script: the repository root, not bench/, on the path
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from deploy.outputs import fly, outcome_text, scenario_metrics
-from protocol.scenario import Scenario
-from protocol.scenario_file import load_scenario
+from bench.env_generator import (  # noqa: E402
+    FAMILIES,
+    environment,
+    environments,
+    scenario_toml,
+    with_algorithm,
+)
+from deploy.outputs import fly, outcome_text, scenario_metrics  # noqa: E402
+from protocol.scenario import Scenario  # noqa: E402
+from protocol.scenario_file import load_scenario  # noqa: E402
 
 PRESETS: dict[str, dict[str, Any]] = {"defaults": {}}
 """`[algorithm]` changes per preset name, applied to every environment before it flies."""
