@@ -28,7 +28,6 @@ from mpl_toolkits.mplot3d import Axes3D
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 from numpy.typing import ArrayLike
 
-from deploy.plot_outcome import plot_stuck_top
 from protocol.types import Mode
 from world.metrics import (
     clearance_series,
@@ -435,6 +434,8 @@ def write_run_plots(
     obstacle_clearance.png ("no obstacles" when the field is empty), formation_error.png,
     modes.png, stuck_top.png (deploy.plot_outcome).
     """
+    from deploy.plot_outcome import plot_stuck_top
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     return [
