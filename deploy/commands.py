@@ -109,7 +109,7 @@ def run_run(
 ) -> int:
     from dataclasses import replace
 
-    from deploy.outputs import fly_and_report
+    from deploy.outputs import fly_and_report, outcome_text
     from protocol.scenario_file import load_scenario, validate_scenario, with_overrides
 
     impairment = dict(impairment or {})
@@ -132,6 +132,7 @@ def run_run(
     summary = {k: metrics[k] for k in SUMMARY_KEYS}
     summary["collisions"] = metrics["collisions"]["total"]
     print(json.dumps(rounded(summary), indent=2))
+    print(outcome_text(metrics), file=sys.stderr)
     written = "metrics.json, trajectories.npz" + (" and plots" if plots else "")
     print(f"wrote {out_dir}/{written}", file=sys.stderr)
     return 0
