@@ -14,7 +14,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from protocol.clock import Pacing
 from protocol.errors import ConfigError, SkyflockError
+from protocol.impairment import IMPAIRMENT_FIELDS
 from protocol.scenario import Shape
 
 __all__ = ["main"]
@@ -44,7 +46,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--clock",
-        choices=["lockstep", "realtime"],
+        choices=list(Pacing),
         default="lockstep",
         help="processes backend: lockstep (reproducible, faster than real time) or "
         "realtime (wall clock at the control rate)",
@@ -114,7 +116,7 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("world", help="the simulated vehicles, obstacles and wind, on the bus")
     p.add_argument("scenario", help="name or path")
     _add_net(p)
-    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--clock", choices=list(Pacing), default="lockstep")
     p.add_argument("--out", type=Path, default=Path("out/world"), help="where to write")
     p.add_argument("--quiet", action="store_true")
     p.add_argument(
@@ -141,7 +143,7 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--id", type=int, required=True, help="agent id (0-based, unique)")
     p.add_argument("scenario", help="name or path")
     _add_net(p)
-    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--clock", choices=list(Pacing), default="lockstep")
     p.add_argument(
         "--vehicle",
         default="bus",
@@ -275,16 +277,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "scenarios":
             return commands.run_scenarios()
         if args.command == "run":
-            imp = {
-                k: v
-                for k, v in (
-                    ("latency_ms", args.latency_ms),
-                    ("jitter_ms", args.jitter_ms),
-                    ("dropout", args.dropout),
-                    ("burst", args.burst),
-                )
-                if v is not None
-            }
+            imp = {k: getattr(args, k) for k in IMPAIRMENT_FIELDS if getattr(args, k) is not None}
             return commands.run_run(
                 args.scenario,
                 backend=args.backend,

@@ -15,9 +15,9 @@ from protocol.errors import ConfigError
 from protocol.scenario import Scenario
 
 __all__ = [
-    "IMPAIRMENT_FLAGS",
     "SUMMARY_KEYS",
     "check_inproc_options",
+    "impairment_flag",
     "rounded",
     "run_paper",
     "run_run",
@@ -35,37 +35,23 @@ def run_scenarios() -> int:
     return 0
 
 
-# The impairment flags of `skyflock run`, by the scenario field each one sets.
-IMPAIRMENT_FLAGS = {
-    "latency_ms": "--latency-ms",
-    "jitter_ms": "--jitter-ms",
-    "dropout": "--dropout",
-    "burst": "--burst",
-}
+def impairment_flag(field: str) -> str:
+    """The `skyflock run` flag that sets `[comms]` field `field`: `latency_ms` -> `--latency-ms`."""
+    return "--" + field.replace("_", "-")
 
 
-def check_inproc_options(
-    scenario: Scenario, *, clock: str, impairment: Mapping[str, float]
-) -> None:
-    """Refuse what the in-process runner would otherwise ignore: it steps in lockstep and does
-    not apply link impairment, so a realtime or impaired run would silently fly clean."""
-    if clock != "lockstep":
-        raise ConfigError(
-            "--clock",
-            "lockstep with --backend inproc (it always steps in lockstep; "
-            "realtime needs --backend processes)",
-            clock,
-        )
-    for name, value in impairment.items():
-        raise ConfigError(  # the first one given: the message names it
-            IMPAIRMENT_FLAGS[name],
-            "no impairment with --backend inproc (it does not apply link impairment; "
-            "use --backend processes)",
-            value,
-        )
+def check_inproc_options(scenario: Scenario, *, flags: Mapping[str, float]) -> None:
+    """Refuse an impaired run in-process (it would fly clean), naming the flag that asked for
+    it, or the scenario's field. `scenario` has the `flags` applied already."""
     from deploy.inproc import refuse_impairment  # scipy and the algorithm: not at CLI import
 
-    refuse_impairment(scenario)
+    try:
+        refuse_impairment(scenario)
+    except ConfigError as exc:
+        field = exc.path.removeprefix("scenario.comms.")
+        if field in flags:
+            raise ConfigError(impairment_flag(field), exc.expected, exc.got) from None
+        raise
 
 
 def rounded(value: object, digits: int = 3) -> object:
@@ -109,22 +95,19 @@ def run_run(
 ) -> int:
     from dataclasses import replace
 
-    from deploy.outputs import fly_and_report, outcome_text
+    from deploy.outputs import fly_and_report, outcome_text, refuse_for_inproc
     from protocol.scenario_file import load_scenario, validate_scenario, with_overrides
 
     impairment = dict(impairment or {})
     scenario = with_overrides(
         load_scenario(scenario_ref), agents=agents, shape=formation, seed=seed
     )
-    if vehicles == "mavlink" and backend != "processes":
-        raise ConfigError(
-            "--vehicles", "bus with --backend inproc (mavlink needs processes)", vehicles
-        )
-    if backend == "inproc":
-        check_inproc_options(scenario, clock=clock, impairment=impairment)
     if impairment:
         comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
         scenario = validate_scenario(replace(scenario, comms=comms))
+    if backend == "inproc":  # fly() refuses these too; here before anything is written
+        refuse_for_inproc(clock=clock, vehicles=vehicles)
+        check_inproc_options(scenario, flags=impairment)  # naming the flag, not the field
     out_dir = out if out is not None else Path("out") / scenario.name
     metrics = fly_and_report(
         scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles

@@ -19,27 +19,23 @@ from scipy.spatial import cKDTree
 from agent.brain import Brains, TickInput, TickOutput
 from agent.tables import PeerState
 from protocol.errors import ConfigError
+from protocol.impairment import impairing_fields
 from protocol.scenario import Scenario
 from world.world import Progress, RunResult, World
 
-__all__ = ["IMPAIRMENT_FIELDS", "radius_pairs", "refuse_impairment", "run_inproc"]
-
-# The `[comms]` fields of link impairment, which this runner does not apply (yet).
-IMPAIRMENT_FIELDS = ("latency_ms", "jitter_ms", "dropout", "burst")
+__all__ = ["radius_pairs", "refuse_impairment", "run_inproc"]
 
 
 def refuse_impairment(scenario: Scenario) -> None:
-    """Raise a ConfigError naming the first `[comms]` impairment field that is set: this runner
+    """Raise a ConfigError naming the first `[comms]` field that impairs delivery: this runner
     delivers every in-radius broadcast one tick later, so an impaired run would fly clean."""
-    for name in IMPAIRMENT_FIELDS:
-        value = getattr(scenario.comms, name)
-        if value:
-            raise ConfigError(
-                f"scenario.comms.{name}",
-                "0 with --backend inproc (it does not apply link impairment; "
-                "use --backend processes)",
-                value,
-            )
+    for name in impairing_fields(scenario.comms):
+        raise ConfigError(
+            f"scenario.comms.{name}",
+            "no impairment with --backend inproc (it does not apply link impairment; "
+            "use --backend processes)",
+            getattr(scenario.comms, name),
+        )
 
 
 def radius_pairs(

@@ -16,6 +16,7 @@ import numpy as np
 
 from deploy.inproc import run_inproc
 from deploy.progress import progress_bar
+from protocol.clock import Pacing
 from protocol.errors import ConfigError
 from protocol.scenario import Scenario
 from protocol.scenario_file import scenario_to_dict
@@ -23,7 +24,7 @@ from world.metrics import compute_metrics
 from world.stuck import stuck_agents
 from world.world import RunResult
 
-__all__ = ["fly", "fly_and_report", "outcome_text", "scenario_metrics"]
+__all__ = ["fly", "fly_and_report", "outcome_text", "refuse_for_inproc", "scenario_metrics"]
 
 
 def fly(
@@ -41,6 +42,7 @@ def fly(
     frames = int(round(scenario.run.max_duration_s * scenario.run.control_rate_hz))
     label = f"{scenario.name} ({scenario.agents.count} agents, {backend})"
     if backend == "inproc":
+        refuse_for_inproc(clock=clock, vehicles=vehicles)  # and run_inproc refuses impairment
         with progress_bar(frames, label, quiet) as bar:
             return run_inproc(scenario, progress=bar)
     if backend != "processes":
@@ -48,6 +50,24 @@ def fly(
     if out_dir is None:
         raise ConfigError("--out", "an output folder for the processes backend", None)
     return _fly_processes(scenario, out_dir, label, frames, quiet, clock, vehicles)
+
+
+def refuse_for_inproc(*, clock: str, vehicles: str) -> None:
+    """Raise a ConfigError for what the in-process runner cannot honour: it steps in lockstep
+    (simulated time) and flies the world's own vehicles."""
+    if clock not in set(Pacing):
+        raise ConfigError("--clock", " or ".join(Pacing), clock)
+    if clock != Pacing.LOCKSTEP:
+        raise ConfigError(
+            "--clock",
+            "lockstep with --backend inproc (it always steps in lockstep; "
+            "realtime needs --backend processes)",
+            clock,
+        )
+    if vehicles != "bus":
+        raise ConfigError(
+            "--vehicles", "bus with --backend inproc (mavlink needs processes)", vehicles
+        )
 
 
 def _fly_processes(

@@ -45,13 +45,18 @@ from protocol.scenario_check import check_section
 
 __all__ = [
     "ANCHOR_EVERY",
+    "IMPAIRMENT_FIELDS",
     "DelayLine",
     "ImpairedInbox",
     "LinkImpairment",
     "hash_uniform",
+    "impairing_fields",
     "link_key",
     "splitmix64",
 ]
+
+# The `[comms]` fields of link impairment (each `skyflock run` flag is the name with dashes).
+IMPAIRMENT_FIELDS = ("latency_ms", "jitter_ms", "dropout", "burst")
 
 T = TypeVar("T")
 
@@ -127,7 +132,7 @@ class LinkImpairment:
         self._bursty = burst > 1 and dropout > 0
         self._r = 1.0 / burst if self._bursty else 1.0
         self._p = dropout * self._r / (1.0 - dropout) if self._bursty else 0.0
-        self._enabled = latency_ms > 0 or jitter_ms > 0 or dropout > 0
+        self._enabled = bool(impairing_fields(cfg))
         self._keys: dict[tuple[int, int], int] = {}
         self._links: dict[tuple[int, int], _Link] = {}
 
@@ -285,3 +290,9 @@ class ImpairedInbox(Generic[T]):
             out.extend(self._line.pop_due(now_s))
         self.delivered += len(out)
         return out
+
+
+def impairing_fields(cfg: CommsConfig) -> list[str]:
+    """The `[comms]` fields of `cfg` that impair delivery; empty when every message arrives on
+    time. `burst` only shapes the loss that `dropout` asks for: it impairs nothing alone."""
+    return [name for name in ("latency_ms", "jitter_ms", "dropout") if getattr(cfg, name) > 0]

@@ -321,7 +321,8 @@ def test_world_and_agent_fly_through_the_router_of_their_zenoh_config(
         (["--latency-ms", "50"], "--latency-ms", "50.0"),
         (["--jitter-ms", "5"], "--jitter-ms", "5.0"),
         (["--dropout", "0.2"], "--dropout", "0.2"),
-        (["--burst", "3"], "--burst", "3.0"),
+        (["--dropout", "0.2", "--burst", "3"], "--dropout", "0.2"),
+        (["--vehicles", "mavlink"], "--vehicles", "mavlink"),
     ],
 )
 def test_inproc_refuses_what_it_would_ignore(
@@ -334,7 +335,7 @@ def test_inproc_refuses_what_it_would_ignore(
     assert value in err and "--backend inproc" in err and "processes" in err
 
 
-@pytest.mark.parametrize("field", ["latency_ms", "jitter_ms", "dropout", "burst"])
+@pytest.mark.parametrize("field", ["latency_ms", "jitter_ms", "dropout"])
 def test_inproc_refuses_a_scenario_files_impairment(
     field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -348,16 +349,34 @@ def test_inproc_refuses_a_scenario_files_impairment(
     code = cli.main(["run", str(path), "--backend", "inproc", "--no-plots", "--quiet"])
     err = capsys.readouterr().err
     assert code == 2
-    assert f"scenario.comms.{field}: expected 0 with --backend inproc" in err
+    assert f"scenario.comms.{field}: expected no impairment with --backend inproc" in err
 
 
-def test_check_inproc_options_accepts_a_clean_lockstep_run() -> None:
+def test_check_inproc_options_accepts_what_impairs_nothing() -> None:
+    """Zeros, and a burst length without loss, impair nothing: accepted in-process."""
     s = load_scenario("formation")
-    commands.check_inproc_options(s, clock="lockstep", impairment={})
-    with pytest.raises(ConfigError):
-        commands.check_inproc_options(
-            replace(s, comms=replace(s.comms, dropout=0.1)), clock="lockstep", impairment={}
-        )
+    zeros = {"latency_ms": 0.0, "jitter_ms": 0.0, "dropout": 0.0, "burst": 3.0}
+    commands.check_inproc_options(replace(s, comms=replace(s.comms, **zeros)), flags=zeros)
+    with pytest.raises(ConfigError, match="scenario.comms.dropout"):
+        commands.check_inproc_options(replace(s, comms=replace(s.comms, dropout=0.1)), flags={})
+    with pytest.raises(ConfigError, match="--dropout"):
+        flags = {"dropout": 0.1}
+        commands.check_inproc_options(replace(s, comms=replace(s.comms, **flags)), flags=flags)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "named"),
+    [({"clock": "realtime"}, "--clock"), ({"vehicles": "mavlink"}, "--vehicles")],
+)
+def test_fly_refuses_in_process_what_it_cannot_honour(
+    kwargs: dict[str, str], named: str, tmp_path: Path
+) -> None:
+    """Every caller of fly(), not only the command line (benchmarks, the paper's experiments)."""
+    from deploy.outputs import fly
+
+    s = load_scenario("formation")
+    with pytest.raises(ConfigError, match=named):
+        fly(s, backend="inproc", out_dir=tmp_path, **kwargs)  # type: ignore[arg-type]
 
 
 # --- what the user reads ------------------------------------------------------------------------
