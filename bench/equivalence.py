@@ -29,6 +29,7 @@ VARIANTS: dict[str, dict[str, str]] = {
 def summary(m: dict) -> dict:
     rec = [e["recovery_frames"] for e in m["recovery_frames"]]
     return {
+        "outcome": m["outcome"],
         "arrived": m["arrived"],
         "collisions": m["collisions"]["total"],
         "formation_frames": m["formation_frames"],
@@ -54,10 +55,16 @@ def main() -> None:
         default=["inproc", "processes"],
         help="the two variants to compare (default: inproc processes)",
     )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        help="keep every run's output (logs, metrics, trajectories) in OUT/SCENARIO-VARIANT "
+        "(default: a temporary folder, removed)",
+    )
     args = ap.parse_args()
     first, second = args.pair
     print(
-        "| scenario | backend | arrived | collisions | formation frames | recovery frames | "
+        "| scenario | backend | outcome | collisions | formation frames | recovery frames | "
         "min separation m | frames | wall s |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
@@ -66,12 +73,13 @@ def main() -> None:
         rows = {}
         for variant in (first, second):
             with tempfile.TemporaryDirectory() as tmp:
+                out = Path(tmp) if args.out is None else args.out / f"{name}-{variant}"
                 t = time.monotonic()
-                m = scenario_metrics(fly(s, out_dir=Path(tmp), **VARIANTS[variant]))
+                m = scenario_metrics(fly(s, out_dir=out, **VARIANTS[variant]))
                 rows[variant] = (summary(m), time.monotonic() - t)
         for backend, (r, wall) in rows.items():
             print(
-                f"| {name} | {backend} | {r['arrived']} | {r['collisions']} | "
+                f"| {name} | {backend} | {r['outcome']} | {r['collisions']} | "
                 f"{r['formation_frames']} | {r['recovery_frames']} | "
                 f"{r['min_separation_m']:.2f} | {r['frames']} | {wall:.0f} |"
             )
