@@ -93,7 +93,6 @@ RECOVER_RETRY_S: Final = (
 )
 STREAM_PERIOD_S: Final = 0.05  # the vehicle's own setpoint stream: 20 Hz
 HEARTBEAT_PERIOD_S: Final = 1.0
-MAX_OBSTACLES: Final = MAX_OBSTACLE_PARTS
 
 
 class MavlinkVehicle:
@@ -356,7 +355,7 @@ class MavlinkVehicle:
             stamp_s=boot_ms / 1000.0,
             pos_m=tuple(map(float, pos)),  # type: ignore[arg-type]
             vel_m_s=tuple(map(float, vel)),  # type: ignore[arg-type]
-            obstacles=obstacles[:MAX_OBSTACLES],
+            obstacles=obstacles[:MAX_OBSTACLE_PARTS],
         )
 
     def command(self, cmd: VelocityCommand) -> None:

@@ -19,7 +19,7 @@ class ConfigError(SkyflockError, ValueError):
     """A user-supplied value is wrong: names the path of the field, what was expected, what came.
 
     >>> str(ConfigError("scenario.agents.count", "int >= 1", "ten"))
-    "scenario.agents.count: expected int >= 1, got 'ten'"
+    "scenario.agents.count: expected int in [1, 100000], got 'ten'"
     """
 
     def __init__(self, path: str, expected: str, got: object) -> None:

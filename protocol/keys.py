@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Final, SupportsIndex
 
 from protocol.errors import ConfigError, PeerMessageError
+from protocol.limits import INT64_MAX
 
 __all__ = ["ROOT", "Keys"]
 
@@ -33,7 +34,6 @@ ROOT: Final = "skyflock"
 _SWARM = re.compile(r"[A-Za-z0-9_-]+")
 _UINT = r"(?:0|[1-9][0-9]{0,18})"  # at most 19 digits: int64 is checked after the match
 _SINT = r"(?:0|-?[1-9][0-9]{0,18})"
-_INT64_MAX: Final = 2**63 - 1
 
 Cell = tuple[int, int, int]
 
@@ -159,6 +159,6 @@ def _match(pattern: re.Pattern[str], key: object) -> list[int]:
     """The numbers in `key`, which must match `pattern` and fit in int64 (numpy tables)."""
     m = pattern.fullmatch(key) if isinstance(key, str) else None
     numbers = [int(g) for g in m.groups()] if m is not None else []
-    if m is None or any(abs(n) > _INT64_MAX for n in numbers):
+    if m is None or any(abs(n) > INT64_MAX for n in numbers):
         raise PeerMessageError("bad_key", repr(key)[:200])
     return numbers

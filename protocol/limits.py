@@ -11,6 +11,7 @@ from typing import Final
 __all__ = [
     "FLOAT_MAX",
     "INT64_MAX",
+    "MAX_AGENTS",
     "MAX_ARRAY_LEN",
     "MAX_MAP_LEN",
     "MAX_MESSAGE_BYTES",
@@ -24,6 +25,11 @@ MAX_OBSTACLE_PARTS: Final = 64
 
 # Ints on the wire and in a scenario are bounded to int64 (receivers store them in numpy arrays).
 INT64_MAX: Final = 2**63 - 1
+
+# The largest swarm a scenario may ask for: every side allocates per-agent arrays (the world's
+# (frames, agents) recording, the agents' tables), so a count beyond this is refused as a config
+# error before anything is allocated.
+MAX_AGENTS: Final = 100_000
 
 # The largest wire message, bytes; a payload beyond it is dropped unread.
 MAX_MESSAGE_BYTES: Final = 65536

@@ -10,7 +10,8 @@ Wire format (schema version `SCHEMA_VERSION`), readable by any msgpack client:
 - int fields are msgpack ints; float fields are float64; a 3-vector is an array of 3 float64
   (ENU, metres or m/s as its name says); a bool is a msgpack bool; enums travel as their values
   (`mode` as the int of `protocol.types.Mode`, `formation`, `status`, `state` as strings);
-- `obstacles` is an array of at most `MAX_OBSTACLES` arrays `[part_id, x_m, y_m, z_m]`;
+- `obstacles` is an array of at most `protocol.limits.MAX_OBSTACLE_PARTS` arrays
+  `[part_id, x_m, y_m, z_m]`;
 - an optional field (`Mission`) is nil or may be left out; every other field is required.
 
 Decoding rules: the types below are the schema. Each message type is a frozen `msgspec.Struct`
@@ -54,7 +55,6 @@ __all__ = [
     "MAX_ARRAY_LEN",
     "MAX_MAP_LEN",
     "MAX_MESSAGE_BYTES",
-    "MAX_OBSTACLES",
     "MESSAGE_TYPES",
     "REASONS",
     "RUN_STATES",
@@ -75,7 +75,6 @@ __all__ = [
 ]
 
 SCHEMA_VERSION: Final = 1
-MAX_OBSTACLES: Final = MAX_OBSTACLE_PARTS
 
 Status = Literal["ok", "degraded", "lost"]
 RunState = Literal["running", "done", "hold", "land"]
@@ -88,7 +87,7 @@ Positive = Annotated[float, msgspec.Meta(gt=0, le=FLOAT_MAX)]
 Count = Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)]  # ids, sequence numbers, ticks
 Vec3 = tuple[Float, Float, Float]
 ObstacleReading = tuple[Count, Float, Float, Float]  # (part_id, x_m, y_m, z_m), ENU
-Obstacles = Annotated[tuple[ObstacleReading, ...], msgspec.Meta(max_length=MAX_OBSTACLES)]
+Obstacles = Annotated[tuple[ObstacleReading, ...], msgspec.Meta(max_length=MAX_OBSTACLE_PARTS)]
 
 # Callers may pass a plain int or str where the decoder narrows the value to an enum or a
 # literal: the static types are the wide ones, msgspec reads the narrow ones at run time.
@@ -109,7 +108,7 @@ class AgentBroadcast(msgspec.Struct, frozen=True):
 
     `tick` is the lockstep tick this broadcast answers (0 under the realtime clock). `error_m`,
     `centre_m` and `heading_rad` are meaningless while `structure_ok` is False. `obstacles` are
-    the closest known surface points per obstacle part (at most `MAX_OBSTACLES`).
+    the closest known surface points per obstacle part (at most `MAX_OBSTACLE_PARTS`).
     """
 
     sender: Count

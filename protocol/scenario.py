@@ -7,7 +7,8 @@ z up). Defaults are the project's documented choices (docs/algorithm.md).
 
 This module is the one source of each field's type, bounds and default. A field's bounds are
 `msgspec.Meta` constraints on its annotation (`Positive`, `Probability`, ...); every float is
-finite (bounded by +-`FLOAT_MAX`, which NaN and infinities fail). `protocol.scenario_check`
+finite (bounded by +-`FLOAT_MAX`, which NaN and infinities fail) and every int fits in int64
+(`INT64_MAX`; an agent count in `MAX_AGENTS`). `protocol.scenario_check`
 converts data to these types with `msgspec.convert` and adds the few rules that tie several fields
 together; `OBSTACLE_KIND_FIELDS` holds the bounds of an obstacle's fields that only its kind uses.
 Signs of the Boids weights are left free on purpose: Table 1 makes two of them negative,
@@ -24,7 +25,7 @@ from typing import Annotated, Any
 
 from msgspec import Meta
 
-from protocol.limits import FLOAT_MAX
+from protocol.limits import FLOAT_MAX, INT64_MAX, MAX_AGENTS
 
 __all__ = [
     "AgentsConfig",
@@ -62,8 +63,9 @@ NonNegative = Annotated[float, Meta(ge=0, le=FLOAT_MAX)]
 Probability = Annotated[float, Meta(ge=0, le=1)]
 UnitOpenBelow = Annotated[float, Meta(gt=0, le=1)]  # (0, 1]
 UnitOpenAbove = Annotated[float, Meta(ge=0, lt=1)]  # [0, 1)
-AtLeastOne = Annotated[int, Meta(ge=1)]
-NonNegativeInt = Annotated[int, Meta(ge=0)]
+AtLeastOne = Annotated[int, Meta(ge=1, le=INT64_MAX)]
+NonNegativeInt = Annotated[int, Meta(ge=0, le=INT64_MAX)]
+AgentCount = Annotated[int, Meta(ge=1, le=MAX_AGENTS)]
 Latitude = Annotated[float, Meta(ge=-89, le=89, description="a latitude in [-89, 89]")]
 Longitude = Annotated[float, Meta(ge=-180, le=180, description="a longitude in [-180, 180]")]
 Altitude = Annotated[float, Meta(ge=-500, le=10000, description="an altitude in [-500, 10000]")]
@@ -161,9 +163,10 @@ class AgentsConfig:
     """The swarm at start: `count` agents, uniformly random in a box, random speeds.
 
     Positions are drawn so that no two agents start closer than `min_start_separation_m`.
+    `count` is at most `protocol.limits.MAX_AGENTS`.
     """
 
-    count: AtLeastOne = 10
+    count: AgentCount = 10
     start_centre_m: Vec3 = (0.0, 0.0, 20.0)
     start_extent_m: NonNegativeVec3 = (40.0, 40.0, 10.0)
     start_speed_max_m_s: Number = 2.0
@@ -294,7 +297,7 @@ class CommsConfig:
 
     broadcast_radius_m: Positive = 60.0
     stale_after_s: Positive = 1.0
-    table_capacity: AtLeastOne = 64
+    table_capacity: AgentCount = 64
     latency_ms: NonNegative = 0.0
     jitter_ms: NonNegative = 0.0
     dropout: UnitOpenAbove = 0.0
@@ -413,6 +416,12 @@ class Scenario:
     @property
     def dt_s(self) -> float:
         return 1.0 / self.run.control_rate_hz
+
+    @property
+    def frames(self) -> int:
+        """Ticks in a run of `run.max_duration_s`: the last frame's index, the one every backend
+        and report counts to (`max_duration_s / dt_s`, rounded)."""
+        return int(round(self.run.max_duration_s / self.dt_s))
 
     @property
     def obstacle_parts(self) -> int:

@@ -29,7 +29,7 @@ from typing import Annotated, Any, TypeVar, get_args, get_origin, get_type_hints
 import msgspec
 
 from protocol.errors import ConfigError
-from protocol.limits import FLOAT_MAX, MAX_OBSTACLE_PARTS, max_bursty_dropout
+from protocol.limits import FLOAT_MAX, INT64_MAX, MAX_OBSTACLE_PARTS, max_bursty_dropout
 from protocol.scenario import (
     OBSTACLE_KIND_FIELDS,
     AlgorithmConfig,
@@ -112,7 +112,9 @@ def _child(tp: Any, step: str | int) -> Any:
 
 
 def _num(x: float) -> str:
-    return f"{x:g}"
+    if x == INT64_MAX:
+        return "2**63 - 1"
+    return str(x) if isinstance(x, int) else f"{x:g}"
 
 
 def _bounds(metas: list[msgspec.Meta]) -> str:

@@ -272,7 +272,7 @@ def test_preflight_ends_when_every_vehicle_hovers_under_its_agent_then_all_land(
         assert a.phases == [Phase.GROUND, Phase.TAKING_OFF, Phase.READY, Phase.FLYING, Phase.GROUND]
     # The flight itself: every vehicle recorded alive, hovering at its takeoff altitude.
     rec = f.result.recording
-    assert rec.frames == round(s.run.max_duration_s * s.run.control_rate_hz)
+    assert rec.frames == s.frames
     assert rec.alive.all()
     np.testing.assert_allclose(rec.positions_m[0, :, 2], takeoff_altitudes(s), atol=0.35)
     # The landing ends 2 s (its settling) after every vehicle is down and disarmed.

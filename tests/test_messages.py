@@ -13,10 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.errors import PeerMessageError
+from protocol.limits import MAX_OBSTACLE_PARTS
 from protocol.messages import (
     FORMATIONS,
     MAX_MESSAGE_BYTES,
-    MAX_OBSTACLES,
     MESSAGE_TYPES,
     REASONS,
     RUN_STATES,
@@ -257,9 +257,11 @@ def test_two_element_vector_is_wrong_type() -> None:
 
 
 def test_sixty_five_obstacles_are_oversized() -> None:
-    many = [[i, 0.0, 0.0, 0.0] for i in range(MAX_OBSTACLES + 1)]
+    many = [[i, 0.0, 0.0, 0.0] for i in range(MAX_OBSTACLE_PARTS + 1)]
     assert reason(tampered(obstacles=many)) == "oversized"
-    assert decode(tampered(obstacles=many[:MAX_OBSTACLES]), AgentBroadcast).obstacles[-1][0] == 63
+    assert (
+        decode(tampered(obstacles=many[:MAX_OBSTACLE_PARTS]), AgentBroadcast).obstacles[-1][0] == 63
+    )
 
 
 def test_seventy_kilobyte_payload_is_oversized() -> None:
@@ -300,7 +302,7 @@ def test_encode_refuses_what_a_peer_would_drop() -> None:
     with pytest.raises(ValueError, match="non_finite"):
         encode(replace(BROADCAST, pos_m=(0.0, float("nan"), 0.0)))
     with pytest.raises(ValueError, match="oversized"):
-        encode(replace(BROADCAST, obstacles=((0, 0.0, 0.0, 0.0),) * (MAX_OBSTACLES + 1)))
+        encode(replace(BROADCAST, obstacles=((0, 0.0, 0.0, 0.0),) * (MAX_OBSTACLE_PARTS + 1)))
     with pytest.raises(ValueError, match="out_of_range"):
         encode(replace(BROADCAST, status="fine"))
     with pytest.raises(ValueError):
@@ -312,7 +314,9 @@ def test_encode_refuses_what_a_peer_would_drop() -> None:
 finite = st.floats(allow_nan=False, allow_infinity=False)
 vec3 = st.tuples(finite, finite, finite)
 count = st.integers(min_value=0, max_value=2**63 - 1)
-obstacles = st.lists(st.tuples(count, finite, finite, finite), max_size=MAX_OBSTACLES).map(tuple)
+obstacles = st.lists(st.tuples(count, finite, finite, finite), max_size=MAX_OBSTACLE_PARTS).map(
+    tuple
+)
 mode = st.sampled_from([0, 1])
 
 messages = st.one_of(

@@ -68,13 +68,13 @@ def arrival_series(s: Scenario, rec: Recording) -> np.ndarray:
 def check_arrival(s: Scenario, rec: Recording, m: dict[str, Any]) -> None:
     arr = arrival_series(s, rec)
     assert m["arrived"] and m["outcome"] == "arrived"
-    assert rec.frames < round(s.run.max_duration_s * s.run.control_rate_hz)
+    assert rec.frames < s.frames
     assert arr[-1] and not arr[:-1].any()  # stopped on the first frame that arrived
 
 
 def check_no_stop_on_arrival(s: Scenario, rec: Recording, m: dict[str, Any]) -> None:
     arr = arrival_series(s, rec)
-    assert rec.frames == round(s.run.max_duration_s * s.run.control_rate_hz)
+    assert rec.frames == s.frames
     assert arr.any() and int(np.argmax(arr)) < rec.frames - 100  # flew on well past arrival
     assert m["arrived"] and m["outcome"] == "arrived"  # and still there at the end
 
@@ -95,7 +95,7 @@ def check_recovery(s: Scenario, rec: Recording, m: dict[str, Any]) -> None:
     (enc,) = m["recovery_frames"]  # passed the box once, then formed again
     assert enc["recovery_frames"] is not None
     assert rec.frames == enc["end_frame"] + enc["recovery_frames"]
-    assert rec.frames < round(s.run.max_duration_s * s.run.control_rate_hz)
+    assert rec.frames < s.frames
     assert not m["arrived"] and m["outcome"] == "stopped"
     assert m["collisions"]["total"] == 0
 

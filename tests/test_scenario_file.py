@@ -200,9 +200,12 @@ def test_unknown_table() -> None:
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ('[agents]\ncount = "ten"', "scenario.agents.count: expected int >= 1, got 'ten'"),
-        ("[agents]\ncount = true", "scenario.agents.count: expected int >= 1, got True"),
-        ("[agents]\ncount = 10.0", "scenario.agents.count: expected int >= 1, got 10.0"),
+        (
+            '[agents]\ncount = "ten"',
+            "scenario.agents.count: expected int in [1, 100000], got 'ten'",
+        ),
+        ("[agents]\ncount = true", "scenario.agents.count: expected int in [1, 100000], got True"),
+        ("[agents]\ncount = 10.0", "scenario.agents.count: expected int in [1, 100000], got 10.0"),
         (
             "[agents]\nstart_centre_m = [1, 2]",
             "scenario.agents.start_centre_m: expected 3 numbers [x, y, z], got [1, 2]",
@@ -227,7 +230,7 @@ def test_unknown_table() -> None:
         ("name = 3", "scenario.name: expected string, got 3"),
         ("agents = 3", "scenario.agents: expected table, got 3"),
         ("obstacles = 3", "scenario.obstacles: expected array of tables, got 3"),
-        ("seed = -1", "scenario.seed: expected int >= 0, got -1"),
+        ("seed = -1", "scenario.seed: expected int in [0, 2**63 - 1], got -1"),
         (
             "[[obstacles]]\nkind = 'sphere'\n[[obstacles]]\nkind = 'sphere'\nradius_m = -2",
             "scenario.obstacles[1].radius_m: expected number > 0, got -2",
@@ -409,13 +412,13 @@ def test_with_overrides_applies_and_keeps_the_rest() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"agents": 0}, "scenario.agents.count: expected int >= 1, got 0"),
-        ({"agents": True}, "scenario.agents.count: expected int >= 1, got True"),
+        ({"agents": 0}, "scenario.agents.count: expected int in [1, 100000], got 0"),
+        ({"agents": True}, "scenario.agents.count: expected int in [1, 100000], got True"),
         (
             {"shape": "hexagon"},
             "scenario.formation.shape: expected one of 'line', 'circle', 'triangle', got 'hexagon'",
         ),
-        ({"seed": -5}, "scenario.seed: expected int >= 0, got -5"),
+        ({"seed": -5}, "scenario.seed: expected int in [0, 2**63 - 1], got -5"),
     ],
 )
 def test_with_overrides_validates(kwargs: dict[str, Any], message: str) -> None:

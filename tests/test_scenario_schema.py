@@ -11,8 +11,7 @@ import msgspec
 import pytest
 
 from protocol.errors import ConfigError
-from protocol.limits import FLOAT_MAX, MAX_OBSTACLE_PARTS, max_bursty_dropout
-from protocol.messages import MAX_OBSTACLES
+from protocol.limits import FLOAT_MAX, INT64_MAX, MAX_AGENTS, MAX_OBSTACLE_PARTS, max_bursty_dropout
 from protocol.scenario import (
     OBSTACLE_KIND_FIELDS,
     AlgorithmConfig,
@@ -24,7 +23,7 @@ from protocol.scenario import (
     WindConfig,
 )
 from protocol.scenario_check import check_section, to_plain
-from protocol.scenario_file import scenario_from_dict, shipped_scenarios
+from protocol.scenario_file import parse_scenario, scenario_from_dict, shipped_scenarios
 
 
 def unwrap(tp: Any) -> tuple[Any, list[msgspec.Meta]]:
@@ -184,6 +183,46 @@ def test_an_int_too_large_for_a_float_names_its_path() -> None:
     assert info.value.expected == "finite number"
 
 
+def int_fields(cls: type, path: list[str]) -> list[tuple[str, list[msgspec.Meta]]]:
+    out: list[tuple[str, list[msgspec.Meta]]] = []
+    for name, tp in get_type_hints(cls, include_extras=True).items():
+        base, metas = unwrap(tp)
+        if dataclasses.is_dataclass(base) and base is not ObstacleConfig:
+            out += int_fields(base, [*path, name])
+        elif base is int:
+            out.append((".".join([*path, name]), metas))
+    return out
+
+
+def test_every_int_field_fits_in_int64() -> None:
+    fields = dict(int_fields(Scenario, []))
+    assert {"seed", "agents.count", "route.laps", "comms.table_capacity"} <= set(fields)
+    for path, metas in fields.items():
+        highs = [m.le for m in metas if m.le is not None]
+        assert highs and max(highs) <= INT64_MAX, path
+
+
+@pytest.mark.parametrize(
+    ("text", "path", "got"),
+    [
+        ("[agents]\ncount = 100000000000000000000", "scenario.agents.count", 10**20),
+        (f"[agents]\ncount = {MAX_AGENTS + 1}", "scenario.agents.count", MAX_AGENTS + 1),
+        (f"seed = {INT64_MAX + 1}", "scenario.seed", INT64_MAX + 1),
+        (f"[route]\nlaps = {INT64_MAX + 1}", "scenario.route.laps", INT64_MAX + 1),
+        ("[comms]\ntable_capacity = 10000000000", "scenario.comms.table_capacity", 10**10),
+    ],
+)
+def test_a_huge_int_in_a_file_is_a_config_error(text: str, path: str, got: int) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_scenario(text)
+    assert (info.value.path, info.value.got) == (path, got)
+    assert str(info.value).startswith(f"{path}: expected int ")
+
+
+def test_the_agent_count_cap_is_allowed() -> None:
+    assert parse_scenario(f"[agents]\ncount = {MAX_AGENTS}").agents.count == MAX_AGENTS
+
+
 def test_check_section_normalises_ints_to_floats() -> None:
     checked = check_section(WindConfig(intensity_m_s=2), "scenario.wind")  # type: ignore[arg-type]
     assert checked == WindConfig(intensity_m_s=2.0) and type(checked.intensity_m_s) is float
@@ -199,7 +238,6 @@ def test_the_gilbert_elliott_bound_is_exact(burst: float) -> None:
 
 
 def test_one_obstacle_cap_for_files_and_the_wire() -> None:
-    assert MAX_OBSTACLES == MAX_OBSTACLE_PARTS
     spheres = [{"kind": "sphere"}] * MAX_OBSTACLE_PARTS
     assert len(scenario_from_dict({"obstacles": spheres}).obstacles) == MAX_OBSTACLE_PARTS
     union = {"kind": "union", "parts": [{"kind": "box"}] * 2}

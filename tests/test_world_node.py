@@ -111,7 +111,7 @@ def test_realtime_ticks_advance_at_the_control_rate_whatever_arrives() -> None:
     s = tiny(duration_s=1.0)
     t_start = FakeClock().monotonic()
     result, agents, _, clock = fly(s, Pacing.REALTIME, [0.0, None, None])  # two never answer
-    frames = round(s.run.max_duration_s * s.run.control_rate_hz)
+    frames = s.frames
     assert result.recording.frames == frames
     assert result.outcome is Outcome.TIMED_OUT
     assert result.wall_s == pytest.approx((frames + 1) * s.dt_s, abs=1e-6)
@@ -150,7 +150,7 @@ def test_lockstep_waits_for_slow_answers_and_counts_misses_after_the_timeout() -
     result, agents, node, clock = fly(
         s, Pacing.LOCKSTEP, [slow, 0.0, None], lockstep_timeout_s=timeout
     )
-    frames = round(s.run.max_duration_s * s.run.control_rate_hz)
+    frames = s.frames
     rec = result.recording
     assert rec.frames == frames
     assert node.misses.tolist() == [0, 0, MAX_MISSES]  # then no longer waited for

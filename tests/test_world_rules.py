@@ -142,3 +142,10 @@ def test_the_run_ends_when_every_agent_has_left() -> None:
     assert record(w, f) is False
     assert record(w, {**f, "alive": np.zeros(3, bool)}) is True
     assert w.outcome is Outcome.AGENTS_LOST
+
+
+def test_the_frame_count_is_the_scenarios() -> None:
+    s = load_scenario("formation")
+    s = replace(s, run=RunConfig(max_duration_s=315.0, control_rate_hz=33.3))
+    assert s.frames == round(315.0 / s.dt_s) == 10489  # duration * rate would round to 10490
+    assert World(s, {}).frames == s.frames

@@ -10,7 +10,7 @@ Stop rules (`[run]`, checked after each recorded frame k, in this order; `world.
 the tests): `stop_on_arrival` and the swarm has arrived; `stop_on_formation` and the formation
 is complete; `stop_after_recovery` and the formation is complete again after some alive agent
 came within `algorithm.obstacle_radius_m` of an obstacle and none is now; every agent that was
-alive has left; frame k is the last of `max_duration_s` at `control_rate_hz`. The outcome is
+alive has left; frame k is `Scenario.frames`, the last of `max_duration_s`. The outcome is
 `arrived` whenever the arrival rule holds at the last frame, else the reason the run ended.
 """
 
@@ -109,7 +109,7 @@ class World:
         self.field = ObstacleField.from_configs(s.obstacles)
         self.sensed_field = self.field.convex_parts()
         self.limits = VehicleLimits.from_config(s.vehicle)
-        self.frames = int(round(s.run.max_duration_s / self.dt))
+        self.frames = s.frames
         self.w = self.wind.velocity_m_s(0.0, self.pos)  # the wind of the last integration
         self.progress = progress
         self.tick = -1  # the last frame recorded
