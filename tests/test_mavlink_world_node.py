@@ -250,6 +250,7 @@ def flight(
     finally:
         stuck = turns.stop()
         node.close()
+        fleet.close()  # the node leaves a fleet it was given to its owner
         for a in agents:
             a.vehicle.close()
         assert turns.errors == [] and stuck == []

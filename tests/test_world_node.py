@@ -8,6 +8,7 @@ state and answers with a velocity command after a chosen delay, or not at all.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -184,3 +185,49 @@ def test_agents_leaving_end_the_run_as_agents_lost() -> None:
     assert result.outcome is Outcome.AGENTS_LOST
     assert 20 < result.recording.frames < 30
     assert not result.recording.alive[-1].any()
+
+
+def test_close_closes_every_handle_it_opened() -> None:
+    hub = MemoryHub()
+    bus = hub.client()
+    node = WorldNode(tiny(), bus, clock=FakeClock(Pacing.LOCKSTEP), swarm=SWARM)
+    opened = bus.open_handles()
+    keys = Keys(SWARM)
+    assert ("subscription", keys.vehicle_cmd_all()) in opened
+    assert ("watch", keys.alive_all()) in opened
+    assert ("publisher", keys.control()) in opened
+    assert sum(kind == "publisher" for kind, _ in opened) == 3 + 1  # a state per vehicle
+    node.close()
+    assert bus.open_handles() == []
+    assert hub.subs == [] and hub.watches == []
+    node.close()  # again: nothing happens
+    assert bus.open_handles() == []
+
+
+@dataclass
+class KeptFleet:
+    """A fleet the node is given: it flies it, but its owner closes it."""
+
+    autopilots: list[Any]
+    closed: bool = False
+
+    def __len__(self) -> int:
+        return len(self.autopilots)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@dataclass
+class Home:
+    home_enu_m: tuple[float, float, float]
+
+
+def test_close_leaves_a_fleet_it_was_given_to_its_owner() -> None:
+    bus = MemoryHub().client()
+    fleet = KeptFleet([Home((10.0 * i, 0.0, 0.0)) for i in range(3)])
+    node = WorldNode(tiny(), bus, clock=FakeClock(Pacing.LOCKSTEP), swarm=SWARM, fleet=fleet)  # type: ignore[arg-type]
+    assert node.world.pos[:, 0].tolist() == [0.0, 10.0, 20.0]  # at the autopilots' homes
+    node.close()
+    assert not fleet.closed
+    assert bus.open_handles() == []

@@ -69,11 +69,14 @@ class WorldNode:
         self.start_timeout_s = start_timeout_s
         self.n = s.agents.count
         self.fleet = fleet  # the autopilots on links open already (`fleet_on`), or on ports:
+        self._owns_fleet = False  # a fleet it was given is its owner's to close
+        self._closed = False
         home: np.ndarray | None = None
         if fleet is None and mavlink_ports is not None:
             if len(mavlink_ports) != self.n:
                 raise WorldError(f"{self.n} vehicles need {self.n} MAVLink ports")
             self.fleet = fleet_for(s, mavlink_ports, reject=mavlink_reject)
+            self._owns_fleet = True
         if self.fleet is not None:
             if len(self.fleet) != self.n:
                 raise WorldError(f"{self.n} vehicles need {self.n} autopilots")
@@ -369,5 +372,14 @@ class WorldNode:
         return world.result(drops=self.drops, wall_s=wall_s)
 
     def close(self) -> None:
-        if self.fleet is not None:
+        """Close everything the node opened on the bus (and the fleet, if it made it)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._cmd_sub.close()
+        self._watch.close()
+        for pub in self._state_pubs:
+            pub.close()
+        self._control.close()
+        if self._owns_fleet and self.fleet is not None:
             self.fleet.close()
