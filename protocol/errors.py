@@ -18,7 +18,7 @@ class SkyflockError(Exception):
 class ConfigError(SkyflockError, ValueError):
     """A user-supplied value is wrong: names the path of the field, what was expected, what came.
 
-    >>> str(ConfigError("scenario.agents.count", "int >= 1", "ten"))
+    >>> str(ConfigError("scenario.agents.count", "int in [1, 100000]", "ten"))
     "scenario.agents.count: expected int in [1, 100000], got 'ten'"
     """
 

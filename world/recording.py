@@ -17,19 +17,35 @@ Arrays (F = number of frames recorded, N = agents), all float64 unless stated:
 | route_done         | (F, N) b1  | the agent reported its route done (formed, carrot at the end)|
 
 `trajectories.npz` (numpy's zip of .npy files, readable without skyflock) holds these keys plus
-`dt_s` (scalar) and `meta_json` (a JSON string: scenario name, seed, backend, skyflock version).
+`dt_s` (scalar), `meta_json` (a JSON string: scenario name, seed, backend, skyflock version) and
+`format_version` (int scalar), which says which of these keys the file has:
+
+| format_version  | arrays                                                                   |
+|-----------------|--------------------------------------------------------------------------|
+| 1 (no such key) | all but `route_done` (`load` fills it with False and logs a warning)     |
+| 2               | all of the table above                                                   |
+
+A file of a version newer than `FORMAT_VERSION` is refused (`RecordingFormatError`).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
-__all__ = ["ARRAY_KEYS", "Recording", "Recorder"]
+from protocol.errors import SkyflockError
+
+__all__ = ["ARRAY_KEYS", "FORMAT_VERSION", "Recording", "RecordingFormatError", "Recorder"]
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION: Final = 2
+"""The version `save` writes; `load` reads it and every older one (the module's table)."""
 
 ARRAY_KEYS = (
     "positions_m",
@@ -43,6 +59,13 @@ ARRAY_KEYS = (
     "alive",
     "route_done",
 )
+_ADDED_IN: Final = {
+    "route_done": 2
+}  # keys a version added, filled in when an older file lacks them
+
+
+class RecordingFormatError(SkyflockError):
+    """A trajectories file this skyflock cannot read (written by a newer one)."""
 
 
 @dataclass(frozen=True)
@@ -77,13 +100,35 @@ class Recording:
     def save(self, path: Path) -> None:
         arrays = {k: getattr(self, k) for k in ARRAY_KEYS}
         np.savez_compressed(
-            path, dt_s=np.float64(self.dt_s), meta_json=np.array(json.dumps(self.meta)), **arrays
+            path,
+            format_version=np.int64(FORMAT_VERSION),
+            dt_s=np.float64(self.dt_s),
+            meta_json=np.array(json.dumps(self.meta)),
+            **arrays,
         )
 
     @classmethod
     def load(cls, path: Path) -> Recording:
+        """Read a file of any known version; a key an older one lacks gets its neutral value."""
         with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in ARRAY_KEYS}
+            version = int(z["format_version"]) if "format_version" in z.files else 1
+            if version > FORMAT_VERSION:
+                raise RecordingFormatError(
+                    f"{path}: recording format version {version}; this skyflock reads versions "
+                    f"up to {FORMAT_VERSION} (written by a newer skyflock?)"
+                )
+            arrays = {k: z[k] for k in ARRAY_KEYS if k in z.files}
+            for key, since in _ADDED_IN.items():
+                if key not in arrays and version < since:
+                    log.warning(
+                        "%s: format version %d has no %s; taken as False", path, version, key
+                    )
+                    arrays[key] = np.zeros(arrays["alive"].shape, dtype=np.bool_)
+            missing = sorted(set(ARRAY_KEYS) - set(arrays))
+            if missing:
+                raise RecordingFormatError(
+                    f"{path}: recording format version {version} lacks {', '.join(missing)}"
+                )
             return cls(dt_s=float(z["dt_s"]), meta=json.loads(str(z["meta_json"])), **arrays)
 
 
