@@ -78,23 +78,32 @@ def brains(ids: list[int], algorithm: AlgorithmConfig | None = None, **formation
     )
 
 
-def tick(b: Brains, now_s: float, pos_m: np.ndarray, inbox: PeerState | None = None) -> TickOutput:
-    n = b.ids.shape[0]
+def still_input(
+    now_s: float,
+    pos_m: np.ndarray,
+    inbox: PeerState | None = None,
+    inbox_rows: list[int] | None = None,
+) -> TickInput:
+    """Agents at `pos_m`, not moving, sensing no obstacle (one empty slot), with `inbox`
+    delivered to `inbox_rows` (default: every message to row 0), no obstacle readings in it."""
+    n = pos_m.shape[0]
     inbox = no_messages() if inbox is None else inbox
     m = len(inbox)
-    return b.tick(
-        TickInput(
-            now_s,
-            pos_m,
-            np.zeros((n, 3)),
-            np.zeros((n, 1, 3)),
-            np.zeros((n, 1), bool),
-            np.zeros(m, np.int64),
-            inbox,
-            np.zeros((m, 1, 3)),
-            np.zeros((m, 1), bool),
-        )
+    return TickInput(
+        now_s=now_s,
+        pos_m=pos_m,
+        vel_m_s=np.zeros((n, 3)),
+        sensed_points_m=np.zeros((n, 1, 3)),
+        sensed_mask=np.zeros((n, 1), bool),
+        inbox_rows=np.zeros(m, np.int64) if inbox_rows is None else np.array(inbox_rows, np.int64),
+        inbox=inbox,
+        inbox_points_m=np.zeros((m, 1, 3)),
+        inbox_mask=np.zeros((m, 1), bool),
     )
+
+
+def tick(b: Brains, now_s: float, pos_m: np.ndarray, inbox: PeerState | None = None) -> TickOutput:
+    return b.tick(still_input(now_s, pos_m, inbox))
 
 
 # --------------------------------------------------------------------------- B = N vs N x B = 1
@@ -269,20 +278,7 @@ def test_ideal_positions_are_slot_offsets_around_eq_3_centre() -> None:
     pos = np.array([[1.0, 5.0, 20.0], [-3.0, 1.0, 19.0], [2.0, -6.0, 21.0]])  # mean (0, 0, 20)
     senders = [1, 2, 0, 2, 0, 1]
     inbox = peer_messages(senders, [tuple(pos[j]) for j in senders])
-    m = len(inbox)
-    out = b.tick(
-        TickInput(
-            0.0,
-            pos,
-            np.zeros((3, 3)),
-            np.zeros((3, 1, 3)),
-            np.zeros((3, 1), bool),
-            np.array([0, 0, 1, 1, 2, 2]),
-            inbox,
-            np.zeros((m, 1, 3)),
-            np.zeros((m, 1), bool),
-        )
-    )
+    out = b.tick(still_input(0.0, pos, inbox, inbox_rows=[0, 0, 1, 1, 2, 2]))
     assert b.structure.initialised.all()
     expected = [[0.0, -6.0, 20.0], [0.0, 0.0, 20.0], [0.0, 6.0, 20.0]]
     np.testing.assert_allclose(out.ideal_m, expected, atol=1e-12)
@@ -302,20 +298,7 @@ def test_apply_mission_changes_shape_and_spacing_and_re_slots() -> None:
     pos = np.array([[1.0, 5.0, 20.0], [-3.0, 1.0, 19.0], [2.0, -6.0, 21.0]])  # mean (0, 0, 20)
     senders = [1, 2, 0, 2, 0, 1]
     inbox = peer_messages(senders, [tuple(pos[j]) for j in senders])
-    m = len(inbox)
-    out = b.tick(
-        TickInput(
-            0.0,
-            pos,
-            np.zeros((3, 3)),
-            np.zeros((3, 1, 3)),
-            np.zeros((3, 1), bool),
-            np.array([0, 0, 1, 1, 2, 2]),
-            inbox,
-            np.zeros((m, 1, 3)),
-            np.zeros((m, 1), bool),
-        )
-    )
+    out = b.tick(still_input(0.0, pos, inbox, inbox_rows=[0, 0, 1, 1, 2, 2]))
     expected = [[0.0, -8.0, 20.0], [0.0, 0.0, 20.0], [0.0, 8.0, 20.0]]
     np.testing.assert_allclose(out.ideal_m, expected, atol=1e-12)
 
