@@ -7,9 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from protocol.scenario import AgentsConfig, RouteConfig, RunConfig
+from protocol.scenario import AgentsConfig, ObstacleConfig, ObstacleKind, RouteConfig, RunConfig
 from protocol.scenario_file import load_scenario
-from world.rules import Outcome, arrived, formation_complete
+from world.metrics import compute_metrics
+from world.rules import Encounter, Outcome, Recovery, arrived, formation_complete, recoveries
 from world.world import World
 
 END = np.array([30.0, 0.0, 20.0])
@@ -149,3 +150,100 @@ def test_the_frame_count_is_the_scenarios() -> None:
     s = replace(s, run=RunConfig(max_duration_s=315.0, control_rate_hz=33.3))
     assert s.frames == round(315.0 / s.dt_s) == 10489  # duration * rate would round to 10490
     assert World(s, {}).frames == s.frames
+
+
+SPHERE_C = END + np.array([20.0, 0.0, 0.0])
+
+
+def sphere(centre_m: np.ndarray) -> ObstacleConfig:
+    return ObstacleConfig(kind=ObstacleKind.SPHERE, centre_m=tuple(centre_m), radius_m=1.0)  # type: ignore[arg-type]
+
+
+def world_with_sphere(run: RunConfig, *more: ObstacleConfig) -> World:
+    """`world(run)` with a sphere of 1 m, 20 m ahead of the formed line (obstacle boundary 6 m)."""
+    w = world(run)
+    s = replace(w.s, obstacles=(sphere(SPHERE_C), *more))
+    assert s.algorithm.obstacle_radius_m == 6.0
+    return World(s, {})
+
+
+def place(w: World, *, near: bool, complete: bool) -> dict[str, np.ndarray]:
+    """The line at the end, agent 0 within 4 m of the sphere's surface if `near`; the agents
+    report ideal positions 0.5 m (complete) or 2 m (not) from where they are."""
+    f = at_end(w)
+    if near:
+        w.pos[0] = SPHERE_C + [-5.0, 0.0, 0.0]
+    f["route_done"][:] = False
+    f["ideal_m"] = w.pos + [0.5 if complete else 2.0, 0.0, 0.0]
+    return f
+
+
+def test_stop_after_recovery_stops_on_the_frame_the_metrics_call_recovered() -> None:
+    w = world_with_sphere(RunConfig(max_duration_s=1.0, stop_after_recovery=True))
+    frames = [  # (near, complete) per frame; recovered at frame 6
+        (False, True),  # 0: no encounter yet: complete is not a recovery
+        (True, True),  # 1: the encounter starts; complete while near
+        (False, False),  # 2: the last agent left: the encounter ends here
+        (True, False),  # 3: back within 1 frame: the same encounter
+        (False, False),  # 4: it ends again
+        (False, False),  # 5
+        (False, True),  # 6: complete: recovered
+    ]
+    ends = [record(w, place(w, near=n, complete=c)) for n, c in frames]
+    assert ends == [False] * 6 + [True]
+    result = w.result()
+    assert result.outcome is Outcome.STOPPED and result.recording.frames == 6
+    [enc] = compute_metrics(
+        result.recording,
+        result.field,
+        formation_tolerance_m=TOL,
+        obstacle_radius_m=6.0,
+        collision_distance_m=1.0,
+        destination_m=None,
+        arrive_radius_m=RADIUS,
+    )["recovery_frames"]
+    assert (enc["start_frame"], enc["end_frame"], enc["recovery_frames"]) == (1, 4, 2)
+    assert enc["end_frame"] + enc["recovery_frames"] == result.recording.frames
+
+
+def test_without_stop_after_recovery_a_recovery_does_not_stop_the_run() -> None:
+    w = world_with_sphere(RunConfig(max_duration_s=0.1, stop_on_arrival=False))  # 5 ticks
+    steps = [(False, True), (True, True), (False, True), (False, True), (False, True)]
+    assert [record(w, place(w, near=n, complete=c)) for n, c in steps] == [False] * 5
+    assert record(w, place(w, near=False, complete=True)) is True
+    assert w.outcome is Outcome.TIMED_OUT
+
+
+def test_a_return_within_the_merge_gap_after_a_recovery_is_the_same_encounter() -> None:
+    rule = Recovery(2)
+    flags = [  # (near obstacle 0, near obstacle 1, complete)
+        (True, False, False),  # 0: encounter with 0 starts
+        (False, False, True),  # 1: ends and recovers at once
+        (True, False, False),  # 2: back 1 frame later: reopened
+        (False, True, False),  # 3: 0 ends; 1 starts
+        (False, False, False),  # 4: 1 ends
+        (False, False, True),  # 5: both recover
+    ]
+    got = [rule.update([a, b], c) for a, b, c in flags]
+    assert got == [False, True, False, False, False, True]
+    assert rule.result() == [Encounter(0, 0, 3, 5), Encounter(1, 3, 4, 5)]
+    near = np.array([f[:2] for f in flags])
+    complete = np.array([f[2] for f in flags])
+    assert recoveries(near, complete) == rule.result()
+    assert recoveries(near, complete, merge_gap_frames=1) == [  # gap 1: not merged
+        Encounter(0, 0, 1, 1),
+        Encounter(0, 2, 3, 5),
+        Encounter(1, 3, 4, 5),
+    ]
+
+
+def test_stop_after_recovery_is_per_obstacle() -> None:
+    """The encounter with the first sphere recovers while an agent is near the second one."""
+    other = END + np.array([0.0, -30.0, 0.0])
+    w = world_with_sphere(RunConfig(max_duration_s=1.0, stop_after_recovery=True), sphere(other))
+    assert record(w, place(w, near=True, complete=False)) is False  # near the first
+    f = place(w, near=False, complete=True)
+    w.pos[2] = other + [0.0, 4.0, 0.0]  # near the second
+    f["ideal_m"][2] = w.pos[2] + [0.5, 0.0, 0.0]
+    assert record(w, f) is True
+    assert w.outcome is Outcome.STOPPED and w.tick == 1

@@ -4,12 +4,10 @@ It reads a `world.recording.Recording` and an obstacle field (anything with `__l
 `signed_distance`, e.g. `world.obstacles.ObstacleField`); `world.metrics` states its numbers.
 Numpy and the standard library only; no I/O.
 
-An encounter with obstacle j (paper section 5.5) is a maximal run of frames in which some alive
-agent has signed distance <= obstacle_radius_m to j's surface; runs with the same obstacle
-separated by fewer than `MERGE_GAP_FRAMES` frames, or with no complete formation between them,
-are merged (an agent that leaves the risk zone and comes back before the formation recovered is
-still in the same encounter). Its end frame is the first frame after the run (the last agent has
-left the risk zone).
+An encounter with obstacle j (paper section 5.5) and its recovery are `world.rules`' (the rule the
+world stops on with `run.stop_after_recovery`); this module gives that rule the per-frame
+"near" flags of a recording: some alive agent has signed distance <= obstacle_radius_m to j's
+surface.
 """
 
 from __future__ import annotations
@@ -20,19 +18,16 @@ from typing import Protocol
 import numpy as np
 
 from world.recording import Recording
+from world.rules import MERGE_GAP_FRAMES, recoveries
 
 __all__ = [
     "MERGE_GAP_FRAMES",
     "ObstaclePass",
     "SignedDistanceField",
     "clearance_series",
-    "encounters_from_near",
     "obstacle_encounters",
     "obstacle_pass",
 ]
-
-MERGE_GAP_FRAMES = 5
-"""Encounters with one obstacle separated by fewer frames than this are one encounter."""
 
 CHUNK_POINTS = 200_000  # points per signed-distance call: bounds memory at N = 1000
 
@@ -95,35 +90,6 @@ def clearance_series(rec: Recording, field: SignedDistanceField) -> np.ndarray:
     return obstacle_pass(rec, field, 0.0).clearance_m
 
 
-def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
-    """Maximal runs of True in a 1-D bool array as (start, end) with end exclusive."""
-    padded = np.concatenate(([False], flags.astype(bool), [False]))
-    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
-    return [(int(s), int(e)) for s, e in zip(edges[0::2], edges[1::2], strict=True)]
-
-
-def encounters_from_near(
-    near: np.ndarray,
-    merge_gap_frames: int = MERGE_GAP_FRAMES,
-    complete: np.ndarray | None = None,
-) -> list[tuple[int, int, int]]:
-    out: list[tuple[int, int, int]] = []
-    for j in range(near.shape[1]):
-        merged: list[list[int]] = []
-        for start, end in _runs(near[:, j]):
-            gap = start - merged[-1][1] if merged else 0
-            unrecovered = (
-                complete is not None and merged and not complete[merged[-1][1] : start].any()
-            )
-            if merged and (gap < merge_gap_frames or unrecovered):
-                merged[-1][1] = end
-            else:
-                merged.append([start, end])
-        out.extend((j, s, e) for s, e in merged)
-    out.sort(key=lambda t: (t[1], t[0]))
-    return out
-
-
 def obstacle_encounters(
     rec: Recording,
     field: SignedDistanceField,
@@ -139,4 +105,5 @@ def obstacle_encounters(
     (next start - previous end) is below merge_gap_frames are merged.
     """
     near = obstacle_pass(rec, field, obstacle_radius_m).near
-    return encounters_from_near(near, merge_gap_frames)
+    found = recoveries(near, None, merge_gap_frames)
+    return [(e.obstacle, e.start, e.end) for e in found if e.end is not None]  # every one ends

@@ -8,10 +8,11 @@ JSON-able values. Numpy, scipy and the standard library only; it must not import
 `deploy`, and it does no I/O.
 
 Definitions (frame k is the state after k ticks of `dt_s`; only agents with `alive[k]` count):
-- formation complete at k: at least one agent alive and every alive agent's formation error
-  |positions_m - ideal_m| <= formation_tolerance_m (the paper: "within 1 unit").
-- encounter with obstacle j: `world.encounters` (which also holds the clearance series);
-  recovery = first complete frame >= the encounter's end, minus its end.
+the world's own rules, `world.rules`, applied to the recorded frames:
+- formation complete at k: `world.rules.formation_complete_frames` (the paper: "within 1 unit").
+- encounter with obstacle j and its recovery: `world.rules.Recovery`, over the near flags of
+  `world.encounters` (which also holds the clearance series); recovery frames = the frame it
+  recovered at, minus the encounter's end (the frame `run.stop_after_recovery` stops at).
 - arrived: `world.rules.arrived` at the last frame, the rule the world stopped on.
 """
 
@@ -26,16 +27,14 @@ from scipy.spatial import cKDTree
 
 from protocol.types import Mode
 from world.encounters import (
-    MERGE_GAP_FRAMES,
     ObstaclePass,
     SignedDistanceField,
     clearance_series,
-    encounters_from_near,
     obstacle_encounters,
     obstacle_pass,
 )
 from world.recording import Recording
-from world.rules import arrived
+from world.rules import MERGE_GAP_FRAMES, arrived, formation_complete_frames, recoveries
 
 __all__ = [
     "MERGE_GAP_FRAMES",
@@ -67,10 +66,8 @@ def formation_error_series(rec: Recording) -> np.ndarray:
 
 
 def formation_complete_series(rec: Recording, formation_tolerance_m: float) -> np.ndarray:
-    """(F,) bool: some agent alive and every alive agent within tolerance of its ideal slot."""
-    alive = rec.alive.astype(bool)
-    within = (rec.formation_error_m <= formation_tolerance_m) | ~alive
-    return within.all(axis=1) & alive.any(axis=1)
+    """(F,) bool: the world's formation-complete rule at every recorded frame."""
+    return formation_complete_frames(rec.positions_m, rec.ideal_m, rec.alive, formation_tolerance_m)
 
 
 @dataclass(frozen=True)
@@ -277,13 +274,14 @@ def compute_metrics(
     obs = obstacle_pass(rec, field, obstacle_radius_m)
 
     recovery: list[dict[str, Any]] = []
-    for j, start, end in encounters_from_near(obs.near, complete=complete):
-        done = int(next_complete[end])
-        frames = done - end if done >= 0 else None
+    for enc in recoveries(obs.near, complete):
+        end = enc.end
+        assert end is not None
+        frames = None if enc.recovered is None else enc.recovered - end
         recovery.append(
             {
-                "obstacle": j,
-                "start_frame": start,
+                "obstacle": enc.obstacle,
+                "start_frame": enc.start,
                 "end_frame": end,
                 "recovery_frames": frames,
                 "recovery_s": None if frames is None else frames * rec.dt_s,

@@ -8,10 +8,11 @@ and else `step(commands)` the kinematics one tick. `result()` then gives the `Ru
 
 Stop rules (`[run]`, checked after each recorded frame k, in this order; `world.rules` defines
 the tests): `stop_on_arrival` and the swarm has arrived; `stop_on_formation` and the formation
-is complete; `stop_after_recovery` and the formation is complete again after some alive agent
-came within `algorithm.obstacle_radius_m` of an obstacle and none is now; every agent that was
-alive has left; frame k is `Scenario.frames`, the last of `max_duration_s`. The outcome is
-`arrived` whenever the arrival rule holds at the last frame, else the reason the run ended.
+is complete; `stop_after_recovery` and some encounter with an obstacle (some alive agent within
+`algorithm.obstacle_radius_m` of it) has recovered at k (`world.rules.Recovery`: the frame a
+run's metrics call recovered); every agent that was alive has left; frame k is
+`Scenario.frames`, the last of `max_duration_s`. The outcome is `arrived` whenever the arrival
+rule holds at the last frame, else the reason the run ended.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from protocol.scenario import Scenario
 from world.kinematics import VehicleLimits, ground_velocity, step_vehicles
 from world.obstacles import ObstacleField
 from world.recording import Recorder, Recording
-from world.rules import Outcome, arrived, formation_complete
+from world.rules import Outcome, Recovery, arrived, formation_complete
 from world.sensor import sense
 from world.spawn import spawn
 from world.wind import Wind
@@ -118,7 +119,7 @@ class World:
         self._rec = Recorder(self.dt, {**meta, "route_end_m": list(s.route.end_m)})
         self._end_m = np.asarray(s.route.end_m, dtype=np.float64)
         self._seen_alive = False
-        self._encountered = False
+        self._recovery = Recovery(len(self.field))
 
     # Sensing --------------------------------------------------------------------------------
     def sense(self) -> tuple[np.ndarray, np.ndarray]:
@@ -185,12 +186,11 @@ class World:
         complete = formation_complete(self.pos, ideal_m, alive, tol)
         if s.run.stop_on_formation and complete:
             return Outcome.STOPPED
-        if s.run.stop_after_recovery and len(self.field) and alive.any():
-            clearance = self.field.min_clearance(self.pos[alive])
-            near = bool(clearance.min() <= s.algorithm.obstacle_radius_m)
-            if self._encountered and not near and complete:
+        if s.run.stop_after_recovery and len(self.field):
+            sd = self.field.signed_distance(self.pos[alive])  # (alive agents, obstacles)
+            near = (sd <= s.algorithm.obstacle_radius_m).any(axis=0)
+            if self._recovery.update(near, complete):
                 return Outcome.STOPPED
-            self._encountered |= near
         self._seen_alive |= bool(alive.any())
         if self._seen_alive and not alive.any():
             return Outcome.AGENTS_LOST
