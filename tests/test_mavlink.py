@@ -3,10 +3,11 @@
 (agent.mavlink_vehicle) against the simulated autopilots.
 
 The autopilots fly in real time in a thread (`world.autopilot.serve`), so these tests check the
-wire and the sequences end to end; the flavours' timing rules (ArduPilot's 3 s setpoint timeout,
-PX4's 1 s offboard loss and its 1 s stream before OFFBOARD) and the telemetry rates are checked
-exactly on a fake clock in test_mavlink_rules.py and test_mavlink_vehicle.py. Every wait is
-bounded.
+bytes on the wire, real pymavlink parsing and the sequences end to end: one smoke test per
+flavour, and what only real sockets show (several systems on one port). Every timing rule
+(ArduPilot's 3 s setpoint timeout, PX4's 1 s offboard loss and its 1 s stream before OFFBOARD,
+the telemetry rates, link loss and recovery, refusals, timeouts) is checked exactly on a fake
+clock in test_mavlink_rules.py and test_mavlink_vehicle.py, not here. Every wait is bounded.
 """
 
 from __future__ import annotations
@@ -26,12 +27,20 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402  (the test's own, independent client)
 
-from agent.mavlink_vehicle import MavlinkVehicle, Phase, VehicleCommandError  # noqa: E402
+from agent.mavlink_vehicle import MavlinkVehicle, Phase  # noqa: E402
 from deploy.launcher import free_udp_ports  # noqa: E402
 from protocol.clock import Pacing, SystemClock  # noqa: E402
 from protocol.frames import GeodeticOrigin  # noqa: E402
-from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, PX4_OFFBOARD, M  # noqa: E402
-from protocol.messages import VehicleState, VelocityCommand  # noqa: E402
+from protocol.mavlink import (  # noqa: E402
+    COPTER_MODES,
+    PX4,
+    PX4_AUTO_LOITER,
+    PX4_OFFBOARD,
+    VELOCITY_TYPE_MASK,
+    M,
+    set_mode_params,
+)
+from protocol.messages import VehicleState  # noqa: E402
 from protocol.scenario import ObstacleConfig, ObstacleKind, Scenario, VehicleConfig  # noqa: E402
 from world.autopilot import Fleet, serve  # noqa: E402
 from world.kinematics import VehicleLimits  # noqa: E402
@@ -135,12 +144,17 @@ class Client:
         """COMMAND_LONG; returns the COMMAND_ACK's result."""
         self.seen.pop("COMMAND_ACK", None)
         p = (*params, *([0.0] * (7 - len(params))))
-        self.conn.mav.command_long_send(self.target, 1, command, 0, *p)
+        self.conn.mav.command_long_send(self.target, M.MAV_COMP_ID_AUTOPILOT1, command, 0, *p)
         return int(self.wait("COMMAND_ACK", lambda m: m.command == command).result)
 
     def velocity(self, vn: float, ve: float, vd: float) -> None:
         self.conn.mav.set_position_target_local_ned_send(
-            0, self.target, 1, M.MAV_FRAME_LOCAL_NED, 3527, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0
+            0,
+            self.target,
+            M.MAV_COMP_ID_AUTOPILOT1,
+            M.MAV_FRAME_LOCAL_NED,
+            VELOCITY_TYPE_MASK,
+            *(0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0),
         )
 
     def stream(self, seconds: float, v: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
@@ -184,7 +198,7 @@ def test_heartbeat_names_the_flavour_and_state(client_for: Callable[..., Client]
         assert a.wait("EXTENDED_SYS_STATE").landed_state == M.MAV_LANDED_STATE_ON_GROUND
 
 
-def test_ardupilot_guided_arm_takeoff_velocity_and_the_stop(
+def test_ardupilot_guided_arm_takeoff_and_velocity(
     client_for: Callable[..., Client],
 ) -> None:
     with autopilots(["ardupilot"]) as sim:
@@ -207,9 +221,10 @@ def test_ardupilot_guided_arm_takeoff_velocity_and_the_stop(
         c.stream(1.0, (2.0, 0.0, 0.0))  # 2 m/s north
         moving = c.wait("LOCAL_POSITION_NED")
         assert moving.vx == pytest.approx(2.0, abs=0.2) and moving.x > 1.0
-        # Silence: it stops and holds after 3 s (exact times: test_mavlink_rules.py), in GUIDED.
-        c.wait("LOCAL_POSITION_NED", lambda m: abs(m.vx) < 0.2, timeout=8.0)
-        assert c.wait("HEARTBEAT").custom_mode == GUIDED  # it stops; it does not change mode
+        # What it does when the setpoints stop, 3 s later: test_mavlink_rules.py, exactly.
+
+
+OFFBOARD = set_mode_params(PX4, PX4_OFFBOARD)  # MAV_CMD_DO_SET_MODE's parameters
 
 
 def test_px4_refuses_offboard_without_a_stream_then_flies_it(
@@ -218,39 +233,18 @@ def test_px4_refuses_offboard_without_a_stream_then_flies_it(
     with autopilots(["px4"]) as sim:
         c = client_for(sim.ports[0])
         c.wait("HEARTBEAT")
-        refused = c.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0)
-        assert refused == M.MAV_RESULT_TEMPORARILY_REJECTED
-        c.stream(0.5)  # too short: still refused
-        assert c.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == M.MAV_RESULT_TEMPORARILY_REJECTED
-        c.stream(0.8)
-        assert c.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == M.MAV_RESULT_ACCEPTED
+        refused = c.command(M.MAV_CMD_DO_SET_MODE, *OFFBOARD)
+        assert refused == M.MAV_RESULT_TEMPORARILY_REJECTED  # no stream at all
+        # A stream well over PX4's 1 s (the exact rule: test_mavlink_rules.py), then OFFBOARD.
+        c.stream(2.0)
+        assert c.command(M.MAV_CMD_DO_SET_MODE, *OFFBOARD) == M.MAV_RESULT_ACCEPTED
         assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
         hb = c.wait("HEARTBEAT", lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
         assert hb.custom_mode == PX4_OFFBOARD
         c.stream(2.0, (0.0, 0.0, -2.0))  # climb at 2 m/s in OFFBOARD
         assert c.wait("LOCAL_POSITION_NED").z < -2.5
-        # The stream stops: after 1 s PX4 falls back to AUTO.LOITER and holds.
-        c.stream(0.5, (0.0, 0.0, 0.0))
-        t_last = time.monotonic()
-        hb = c.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_AUTO_LOITER, timeout=4.0)
-        assert time.monotonic() - t_last > 1.0
-        assert sim.ap().counts.get("offboard_loss") == 1
-        assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-
-
-def test_px4_takeoff_to_an_amsl_altitude_then_holds(client_for: Callable[..., Client]) -> None:
-    with autopilots(["px4"]) as sim:
-        c = client_for(sim.ports[0])
-        c.wait("HEARTBEAT")
-        assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
-        assert c.command(M.MAV_CMD_NAV_TAKEOFF, *[float("nan")] * 6, 488.0 + 5.0) == 0
-        c.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_TAKEOFF)
-        g = c.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 4900, timeout=10.0)
-        assert g.alt == pytest.approx(493_000, abs=150)
-        c.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_AUTO_LOITER, timeout=3.0)
-        assert c.command(M.MAV_CMD_NAV_LAND) == M.MAV_RESULT_ACCEPTED
-        c.wait("HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, timeout=10.0)
-        assert sim.ap().landed
+        g = c.wait("GLOBAL_POSITION_INT")
+        assert g.alt - 488_000 == pytest.approx(g.relative_alt, abs=1)  # mm AMSL over home
 
 
 def test_every_command_is_acknowledged_and_intervals_are_kept(
@@ -260,10 +254,14 @@ def test_every_command_is_acknowledged_and_intervals_are_kept(
         c = client_for(sim.ports[0])
         c.wait("HEARTBEAT")
         assert c.command(M.MAV_CMD_DO_FLIGHTTERMINATION, 1) == M.MAV_RESULT_UNSUPPORTED
-        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 999, 1e5) == M.MAV_RESULT_DENIED
+        unknown = 999  # no message has this id
+        assert unknown not in M.mavlink_map
+        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, unknown, 1e5) == M.MAV_RESULT_DENIED
         # The rate kept is checked exactly on a fake clock (test_mavlink_rules.py).
-        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 50_000) == M.MAV_RESULT_ACCEPTED
-        assert c.command(M.MAV_CMD_REQUEST_MESSAGE, 242) == M.MAV_RESULT_ACCEPTED
+        local = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, local, 50_000) == M.MAV_RESULT_ACCEPTED
+        home_id = M.MAVLINK_MSG_ID_HOME_POSITION
+        assert c.command(M.MAV_CMD_REQUEST_MESSAGE, home_id) == M.MAV_RESULT_ACCEPTED
         home = c.wait("HOME_POSITION")
         assert home.latitude == pytest.approx(473977420, abs=2)
         # SET_MODE (the message, not the command) is acknowledged too.
@@ -279,8 +277,9 @@ def test_obstacle_messages_from_the_simulated_sensor(client_for: Callable[..., C
     with autopilots(["ardupilot"], [[0.0, 0.0, 0.0]], obstacles=field_) as _:
         c = client_for(_.ports[0])
         c.wait("HEARTBEAT")
-        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 11037, 100_000) == 0
-        assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 330, 100_000) == 0
+        for message in (M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D, M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE):
+            ok = c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, message, 100_000)
+            assert ok == M.MAV_RESULT_ACCEPTED
         o3 = c.wait("OBSTACLE_DISTANCE_3D")
         # The closest point of the box is 7 m north: NED (7, 0, 0) from home.
         assert (o3.frame, o3.obstacle_id) == (M.MAV_FRAME_LOCAL_NED, 0)
@@ -320,10 +319,6 @@ def first_state(v: MavlinkVehicle, timeout_s: float = 5.0) -> VehicleState:
             return state
         time.sleep(0.002)
     raise AssertionError(f"no vehicle state within {timeout_s} s")
-
-
-def cmd(i: int, v: tuple[float, float, float]) -> VelocityCommand:
-    return VelocityCommand(i, 1, 0, 0.0, v, 0, (0.0,) * 3, (0.0,) * 3, 0.0)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
@@ -366,79 +361,6 @@ def test_vehicle_sequences_put_both_flavours_in_the_shared_frame(flavour: str) -
         finally:
             for v in vs:
                 v.close()
-
-
-def test_a_refused_command_is_a_clear_error_and_the_agent_is_degraded() -> None:
-    with autopilots(["ardupilot"], reject={0: frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM})}) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
-        try:
-            with pytest.raises(VehicleCommandError) as err:
-                prepare(v)
-            assert str(err.value) == "MAV_CMD_COMPONENT_ARM_DISARM to system 1: MAV_RESULT_FAILED"
-            v.degrade(str(err.value))
-            assert v.status == "degraded"
-            before = sim.ap().counts.get("setpoints", 0)
-            v.command(cmd(0, (1.0, 0.0, 0.0)))
-            time.sleep(0.2)
-            assert sim.ap().counts.get("setpoints", 0) == before  # never flies blind
-        finally:
-            v.close()
-
-
-def test_an_unanswered_command_times_out_with_its_name() -> None:
-    with autopilots(["px4"]) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
-        try:
-            v.wait("heartbeat", lambda: v.heartbeat is not None, 5.0, lambda: None)
-            sim.link_down.set()
-            with pytest.raises(
-                VehicleCommandError,
-                match="MAV_CMD_COMPONENT_ARM_DISARM to system 1: no COMMAND_ACK after 3 tries",
-            ):
-                v.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        finally:
-            v.close()
-
-
-@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
-def test_link_loss_stops_commanding_and_recovery_resumes(flavour: str) -> None:
-    with autopilots([flavour]) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
-        try:
-            prepare(v)
-
-            def fly(seconds: float) -> None:
-                end = time.monotonic() + seconds
-                while time.monotonic() < end:
-                    v.poll()
-                    v.command(cmd(0, (1.0, 0.0, 0.0)))
-                    time.sleep(0.02)
-
-            fly(0.5)
-            assert sim.ap().setpoint_enu is not None and sim.ap().setpoint_enu[0] == 1.0
-            sim.link_down.set()
-            fly(3.0)
-            assert v.status == "lost"
-            sent = v.link.mav.seq
-            fly(0.5)
-            assert (v.link.mav.seq - sent) % 256 <= 2  # heartbeats only: no setpoints
-            # The autopilot's own failsafe has acted meanwhile.
-            want = GUIDED if flavour == "ardupilot" else PX4_AUTO_LOITER
-            assert sim.ap().custom_mode == want
-            speed = float(np.linalg.norm(sim.ap().control(1e9, sim.pos[0])[0]))
-            assert speed < 1.0
-            sim.link_down.clear()
-            deadline = time.monotonic() + 8.0
-            while time.monotonic() < deadline and not (
-                v.phase is Phase.FLYING and sim.ap().in_flight_mode()
-            ):
-                fly(0.1)
-            assert v.status == "ok" and sim.ap().in_flight_mode()
-            x0 = sim.pos[0, 0]
-            fly(1.0)
-            assert sim.pos[0, 0] - x0 > 0.5  # flying the agent's commands again
-        finally:
-            v.close()
 
 
 def test_several_vehicles_on_one_port_are_told_apart_by_system_id() -> None:
@@ -501,52 +423,8 @@ def test_garbage_and_malformed_commands_never_stop_an_autopilot(
         ack = c.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_COMPONENT_ARM_DISARM)
         assert ack.result == M.MAV_RESULT_DENIED and not sim.ap().armed
         c.conn.mav.set_position_target_local_ned_send(
-            0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3527, 0, 0, 0, nan, 0, 0, 0, 0, 0, 0, 0
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, VELOCITY_TYPE_MASK, *(0, 0, 0, nan, 0, 0, 0, 0, 0, 0, 0)
         )
         assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
         assert sim.fleet.links[0].bad_data > 0
         assert sim.ap().counts.get("setpoint_refused") == 1
-
-
-def test_home_from_global_position_when_home_position_is_refused() -> None:
-    with autopilots(["ardupilot"], [[25.0, -40.0, 0.0]], reject={0: frozenset({512})}) as sim:
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, scenario(), clock=REALTIME)
-        try:
-            prepare(v)
-            state = first_state(v)
-            assert np.allclose(state.pos_m, sim.pos[0], atol=0.05)
-        finally:
-            v.close()
-
-
-def test_a_degraded_agent_tells_its_peers_and_commands_nothing() -> None:
-    from agent.node import AgentNode
-    from protocol.bus import MemoryHub
-    from protocol.keys import Keys
-    from protocol.messages import AgentBroadcast, decode
-
-    hub = MemoryHub()
-    watcher = hub.client().subscribe(Keys("t").peer_all())
-    reject = {0: frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM})}
-    with autopilots(["px4"], [[0.0, 0.0, 0.0]], reject=reject) as sim:
-        s = scenario()
-        v = MavlinkVehicle(f"udpin:127.0.0.1:{sim.ports[0]}", 0, s, clock=REALTIME)
-        node = AgentNode(0, s, hub.client(), swarm="t", clock=REALTIME, vehicle=v)
-        runner = threading.Thread(target=node.run, kwargs={"idle_timeout_s": 5.0}, daemon=True)
-        runner.start()
-        try:
-            deadline = time.monotonic() + 15.0
-            seen: list[AgentBroadcast] = []
-            while time.monotonic() < deadline and len(seen) < 5:
-                seen += [decode(d, AgentBroadcast) for _, d in watcher.drain()]
-                time.sleep(0.05)
-            assert len(seen) >= 5 and {b.status for b in seen} == {"degraded"}
-            assert sim.ap().counts.get("setpoints", 0) > 0  # the PX4 stream before OFFBOARD ...
-            before = sim.ap().counts["setpoints"]
-            time.sleep(0.5)
-            assert sim.ap().counts["setpoints"] == before  # ... and nothing since
-            assert not sim.ap().armed
-        finally:
-            node.done = True
-            runner.join(10.0)
-            v.close()

@@ -18,7 +18,16 @@ import pytest
 
 from protocol.clock import FakeClock
 from protocol.frames import GeodeticOrigin
-from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, PX4_OFFBOARD, M, memory_pair
+from protocol.mavlink import (
+    COPTER_MODES,
+    PX4,
+    PX4_AUTO_LOITER,
+    PX4_OFFBOARD,
+    VELOCITY_TYPE_MASK,
+    M,
+    memory_pair,
+    set_mode_params,
+)
 from protocol.scenario import VehicleConfig
 from world.autopilot import ARDUPILOT_PROFILE, PX4_PROFILE, Autopilot, Fleet, FleetFlight, serve
 from world.kinematics import VehicleLimits
@@ -44,7 +53,13 @@ def command(command: int, *params: float) -> Any:
 def velocity(vn: float, ve: float, vd: float, boot_ms: int = 0) -> Any:
     return received(
         GCS.set_position_target_local_ned_encode(
-            boot_ms, 1, 1, M.MAV_FRAME_LOCAL_NED, 3527, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0
+            boot_ms,
+            1,
+            1,
+            M.MAV_FRAME_LOCAL_NED,
+            VELOCITY_TYPE_MASK,
+            *(0, 0, 0, vn, ve, vd),
+            *(0, 0, 0, 0, 0),
         )
     )
 
@@ -109,7 +124,9 @@ def test_ardupilot_refusals_answer_failed() -> None:
 
 
 def offboard(ap: Autopilot, now_s: float) -> dict[str, Any]:
-    [reply] = replies(ap, command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0), now_s)
+    [reply] = replies(
+        ap, command(M.MAV_CMD_DO_SET_MODE, *set_mode_params(PX4, PX4_OFFBOARD)), now_s
+    )
     return reply
 
 
@@ -265,7 +282,10 @@ def memory_fleet(flavours: list[str]) -> tuple[Fleet, list[Any]]:
 def test_telemetry_keeps_the_asked_rate_exactly() -> None:
     fleet, [companion] = memory_fleet(["ardupilot"])
     flight = FleetFlight(fleet, VehicleLimits.from_config(VehicleConfig()), 0.01)
-    companion.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 32, 50_000, *[0] * 5)
+    local = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    companion.mav.command_long_send(
+        1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, local, 50_000, *[0] * 5
+    )
     flight.step()
     assert [m.result for m in companion.drain() if m.get_type() == "COMMAND_ACK"] == [0]
     counts: dict[str, int] = {}

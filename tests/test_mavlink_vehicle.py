@@ -16,11 +16,17 @@ import pytest
 
 from agent.mavlink_phase import Event, Phase, status_of, transition
 from agent.mavlink_profiles import VEHICLE_PROFILES, Takeoff, profile_of
-from agent.mavlink_vehicle import LINK_TIMEOUT_S, MavlinkVehicle
+from agent.mavlink_vehicle import (
+    ACK_TIMEOUT_S,
+    ACK_TRIES,
+    LINK_TIMEOUT_S,
+    MavlinkVehicle,
+    VehicleCommandError,
+)
 from protocol.clock import FakeClock, Pacing
 from protocol.frames import GeodeticOrigin
 from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, PX4_OFFBOARD, M, memory_pair
-from protocol.messages import VelocityCommand
+from protocol.messages import AgentBroadcast, VehicleState, VelocityCommand, decode
 from protocol.scenario import Scenario, VehicleConfig
 from world.autopilot import PROFILES, Fleet, FleetFlight
 from world.kinematics import VehicleLimits
@@ -38,14 +44,22 @@ def scenario() -> Scenario:
 class Rig:
     """One simulated autopilot and one MAVLink vehicle on a fake clock, over memory links."""
 
-    def __init__(self, flavour: str) -> None:
+    def __init__(
+        self,
+        flavour: str,
+        home_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        reject: frozenset[int] = frozenset(),
+    ) -> None:
         s = scenario()
         m = s.mavlink
         origin = GeodeticOrigin(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m)
         self.ap_link, self.v_link = memory_pair(
             (1, M.MAV_COMP_ID_AUTOPILOT1), (1, M.MAV_COMP_ID_ONBOARD_COMPUTER)
         )
-        fleet = Fleet([flavour], [self.ap_link], origin, np.zeros((1, 3)), sensor_range_m=15.0)
+        home = np.array([home_enu_m])
+        fleet = Fleet(
+            [flavour], [self.ap_link], origin, home, sensor_range_m=15.0, reject={0: reject}
+        )
         self.flight = FleetFlight(fleet, VehicleLimits.from_config(VehicleConfig()), STEP_S)
         self.ap = fleet.autopilots[0]
         self.clock = FakeClock(Pacing.REALTIME)
@@ -93,6 +107,16 @@ class Rig:
 
     def cut(self, lost: bool) -> None:
         self.ap_link.lost = self.v_link.lost = lost
+
+    def first_state(self, timeout_s: float = 2.0) -> VehicleState:
+        """The vehicle's first state, polled once a tick for `timeout_s` of fake time at most."""
+        end = self.t() + timeout_s
+        while self.t() < end:
+            state = self.v.poll()
+            if state is not None:
+                return state
+            self.clock.sleep(self.v.dt_s)
+        raise AssertionError(f"no vehicle state within {timeout_s} s")
 
     def setpoint_times(self, since: float = 0.0) -> list[float]:
         return [
@@ -270,3 +294,73 @@ def test_the_vehicle_profiles_match_the_simulated_autopilots() -> None:
         assert climbs == autopilot.lifts_off_on_setpoint
         assert profile_of(autopilot.autopilot_type) is vehicle
     assert profile_of(M.MAV_AUTOPILOT_GENERIC) is None
+
+
+def test_a_refused_command_is_a_clear_error_and_the_vehicle_is_degraded() -> None:
+    rig = Rig("ardupilot", reject=frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM}))
+    with pytest.raises(VehicleCommandError) as err:
+        rig.prepare()
+    assert str(err.value) == "MAV_CMD_COMPONENT_ARM_DISARM to system 1: MAV_RESULT_FAILED"
+    rig.v.degrade(str(err.value))
+    assert rig.v.status == "degraded" and rig.v.phase is Phase.DEGRADED
+    start, before = rig.t(), rig.ap.counts.get("setpoints", 0)
+    rig.fly(2.0)
+    assert rig.setpoint_times(start) == []  # never flies blind ...
+    assert rig.ap.counts.get("setpoints", 0) == before  # ... and the autopilot got none
+    assert not rig.ap.armed
+
+
+def test_an_unanswered_command_times_out_with_its_name() -> None:
+    rig = Rig("px4")
+    rig.v.wait("heartbeat", lambda: rig.v.heartbeat is not None, 5.0, lambda: None)
+    rig.cut(True)
+    start = rig.t()
+    with pytest.raises(
+        VehicleCommandError,
+        match="MAV_CMD_COMPONENT_ARM_DISARM to system 1: no COMMAND_ACK after 3 tries",
+    ):
+        rig.v.command_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    tries = [t for t, kind in rig.sent if kind == "COMMAND_LONG" and t >= start]
+    assert len(tries) == ACK_TRIES == 3
+    assert rig.t() - start == pytest.approx(ACK_TRIES * ACK_TIMEOUT_S, abs=0.05)
+    assert not rig.ap.armed
+
+
+def test_home_from_global_position_when_home_position_is_refused() -> None:
+    rig = Rig(
+        "ardupilot", home_enu_m=(25.0, -40.0, 0.0), reject=frozenset({M.MAV_CMD_REQUEST_MESSAGE})
+    )
+    rig.prepare()
+    assert (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_FAILED) in rig.ap.acks
+    state = rig.first_state()
+    # The world frame from GLOBAL_POSITION_INT: centimetres (its 1e-7 degrees).
+    np.testing.assert_allclose(state.pos_m, rig.flight.pos[0], atol=0.05)
+    assert state.pos_m[0] == pytest.approx(25.0, abs=0.05)
+
+
+def test_a_degraded_agent_tells_its_peers_and_commands_nothing() -> None:
+    from agent.node import AgentNode
+    from protocol.bus import MemoryHub
+    from protocol.keys import Keys
+
+    rig = Rig("px4", reject=frozenset({M.MAV_CMD_COMPONENT_ARM_DISARM}))
+    hub = MemoryHub()
+    watcher = hub.client().subscribe(Keys("t").peer_all())
+    node = AgentNode(0, scenario(), hub.client(), swarm="t", clock=rig.clock, vehicle=rig.v)
+    seen: list[tuple[float, AgentBroadcast]] = []
+
+    def listen(_: float) -> None:  # a peer, on the same clock; it ends the run after 2 s
+        seen.extend((rig.t(), decode(d, AgentBroadcast)) for _, d in watcher.drain())
+        if seen and rig.t() - seen[0][0] >= 2.0:
+            node.done = True
+
+    rig.clock.on_sleep(listen)
+    try:
+        node.run(idle_timeout_s=5.0)
+    finally:
+        node.close()
+    degraded_at = seen[0][0]
+    assert len(seen) >= 10 and {b.status for _, b in seen} == {"degraded"}
+    # PX4's stream before OFFBOARD went out during the preflight, and nothing since it failed.
+    assert rig.setpoint_times() and max(rig.setpoint_times()) < degraded_at
+    assert not rig.ap.armed
