@@ -349,9 +349,11 @@ class AlgorithmConfig:
 class RunConfig:
     """Rates and length: one frame is one control tick of `1 / control_rate_hz` seconds.
 
-    A run ends at `max_duration_s`, or earlier: on arrival (`stop_on_arrival`), when the formation
-    is first complete (`stop_on_formation`), or when it is complete again after every agent has
-    left the obstacles' boundaries (`stop_after_recovery`; the experiments use these).
+    A run ends at `max_duration_s` (frame `Scenario.frames`), or earlier: on arrival
+    (`stop_on_arrival`), when the formation is first complete (`stop_on_formation`), or when it
+    has recovered from an encounter with an obstacle, complete again after the last agent left
+    that obstacle's boundary (`stop_after_recovery`, `world.rules.Recovery`; the experiments use
+    these).
     """
 
     control_rate_hz: Positive = 50.0
