@@ -8,6 +8,7 @@ state and answers with a velocity command after a chosen delay, or not at all.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -111,7 +112,7 @@ def test_realtime_ticks_advance_at_the_control_rate_whatever_arrives() -> None:
     s = tiny(duration_s=1.0)
     t_start = FakeClock().monotonic()
     result, agents, _, clock = fly(s, Pacing.REALTIME, [0.0, None, None])  # two never answer
-    frames = round(s.run.max_duration_s * s.run.control_rate_hz)
+    frames = s.frames
     assert result.recording.frames == frames
     assert result.outcome is Outcome.TIMED_OUT
     assert result.wall_s == pytest.approx((frames + 1) * s.dt_s, abs=1e-6)
@@ -150,7 +151,7 @@ def test_lockstep_waits_for_slow_answers_and_counts_misses_after_the_timeout() -
     result, agents, node, clock = fly(
         s, Pacing.LOCKSTEP, [slow, 0.0, None], lockstep_timeout_s=timeout
     )
-    frames = round(s.run.max_duration_s * s.run.control_rate_hz)
+    frames = s.frames
     rec = result.recording
     assert rec.frames == frames
     assert node.misses.tolist() == [0, 0, MAX_MISSES]  # then no longer waited for
@@ -184,3 +185,49 @@ def test_agents_leaving_end_the_run_as_agents_lost() -> None:
     assert result.outcome is Outcome.AGENTS_LOST
     assert 20 < result.recording.frames < 30
     assert not result.recording.alive[-1].any()
+
+
+def test_close_closes_every_handle_it_opened() -> None:
+    hub = MemoryHub()
+    bus = hub.client()
+    node = WorldNode(tiny(), bus, clock=FakeClock(Pacing.LOCKSTEP), swarm=SWARM)
+    opened = bus.open_handles()
+    keys = Keys(SWARM)
+    assert ("subscription", keys.vehicle_cmd_all()) in opened
+    assert ("watch", keys.alive_all()) in opened
+    assert ("publisher", keys.control()) in opened
+    assert sum(kind == "publisher" for kind, _ in opened) == 3 + 1  # a state per vehicle
+    node.close()
+    assert bus.open_handles() == []
+    assert hub.subs == [] and hub.watches == []
+    node.close()  # again: nothing happens
+    assert bus.open_handles() == []
+
+
+@dataclass
+class KeptFleet:
+    """A fleet the node is given: it flies it, but its owner closes it."""
+
+    autopilots: list[Any]
+    closed: bool = False
+
+    def __len__(self) -> int:
+        return len(self.autopilots)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@dataclass
+class Home:
+    home_enu_m: tuple[float, float, float]
+
+
+def test_close_leaves_a_fleet_it_was_given_to_its_owner() -> None:
+    bus = MemoryHub().client()
+    fleet = KeptFleet([Home((10.0 * i, 0.0, 0.0)) for i in range(3)])
+    node = WorldNode(tiny(), bus, clock=FakeClock(Pacing.LOCKSTEP), swarm=SWARM, fleet=fleet)  # type: ignore[arg-type]
+    assert node.world.pos[:, 0].tolist() == [0.0, 10.0, 20.0]  # at the autopilots' homes
+    node.close()
+    assert not fleet.closed
+    assert bus.open_handles() == []
