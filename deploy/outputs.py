@@ -39,7 +39,7 @@ def fly(
     """Fly `scenario` on `backend` and return the run (recording, obstacles, outcome).
 
     `processes` needs `out_dir` (logs, the resolved scenario, the world's recording)."""
-    frames = int(round(scenario.run.max_duration_s * scenario.run.control_rate_hz))
+    frames = scenario.frames
     label = f"{scenario.name} ({scenario.agents.count} agents, {backend})"
     if backend == "inproc":
         refuse_for_inproc(clock=clock, vehicles=vehicles)  # and run_inproc refuses impairment
