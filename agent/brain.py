@@ -13,7 +13,7 @@ Virtual structure (section 3, readings in docs/algorithm.md):
   positions table) once it knows every member or `init_wait_s` has passed.
 - Eq 18 mended (docs/algorithm.md, note 7): V_c = clamp(V_dest - W_restore * mean(D_j)), with
   V_dest = W_destination (target - centre): the structure is pulled toward its target and waits
-  for agents that lag.
+  for agents that lag (`structure_feedback = "sum"`: the printed sum and sign).
 - Leaderless consistency: each agent nudges its centre and heading toward the mean of its
   peers' estimates by `consensus_gain` per tick (peers broadcast their estimates).
 - Section 3.2: until the formation is first complete the target is a virtual point circling the
@@ -42,6 +42,7 @@ from protocol.scenario import (
     RouteConfig,
     RouteKind,
     Shape,
+    StructureFeedback,
 )
 from protocol.types import Mode
 
@@ -296,7 +297,12 @@ class Brains:
         mean_err = (peer_err * n[:, None] + own_error_m) / (n + 1)[:, None]
         target = self._target(now_s)
         v_dest = _clamp_norm(cfg.w_destination * (target - st.centre_m), cfg.structure_speed_m_s)
-        v_c = _clamp_norm(v_dest - cfg.w_restore * mean_err, cfg.structure_speed_m_s)  # Eq 18
+        if cfg.structure_feedback == StructureFeedback.SUM:  # Eq 18 as printed: sum, its sign
+            v_c = _clamp_norm(
+                v_dest + cfg.w_restore * mean_err * (n + 1)[:, None], cfg.structure_speed_m_s
+            )
+        else:
+            v_c = _clamp_norm(v_dest - cfg.w_restore * mean_err, cfg.structure_speed_m_s)  # Eq 18
         has = (n > 0)[:, None]
         # Predict our own centre to now, then nudge it toward the peers' (also carried to now).
         centre = st.centre_m + v_c * dt

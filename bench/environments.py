@@ -14,8 +14,9 @@ agent-seconds (world.stuck), the minimum obstacle clearance and agent separation
 Writes OUT/results.json (one record per environment and preset; environments already there are
 skipped, so an interrupted run resumes) and OUT/plots/FAMILY.png. `--write-toml DIR` writes
 each environment as DIR/ID.toml, which `skyflock run DIR/ID.toml --backend inproc` flies alone.
-`--algorithm-preset` names an `[algorithm]` preset (`PRESETS`: today only `defaults`, the
-shipped defaults); a new preset is one entry there.
+`--algorithm-preset` names an `[algorithm]` preset (`protocol.scenario.ALGORITHM_PRESETS`:
+`defaults`, the shipped defaults; `printed`, the paper's algorithm as printed), applied to every
+environment with `with_overrides` as `skyflock run --algorithm-preset` does.
 """
 
 from __future__ import annotations
@@ -41,18 +42,19 @@ from bench.env_generator import (  # noqa: E402
     environment,
     environments,
     scenario_toml,
-    with_algorithm,
 )
 from deploy.outputs import fly, outcome_text, scenario_metrics  # noqa: E402
-from protocol.scenario import Scenario  # noqa: E402
-from protocol.scenario_file import load_scenario  # noqa: E402
+from protocol.scenario import AlgorithmPreset, Scenario  # noqa: E402
+from protocol.scenario_file import load_scenario, with_overrides  # noqa: E402
 
-PRESETS: dict[str, dict[str, Any]] = {"defaults": {}}
-"""`[algorithm]` changes per preset name, applied to every environment before it flies."""
+PRESETS: tuple[str, ...] = tuple(p.value for p in AlgorithmPreset)
+"""The `[algorithm]` presets an environment can fly with."""
 
 
 def apply_preset(s: Scenario, preset: str) -> Scenario:
-    return with_algorithm(s, **PRESETS[preset]) if PRESETS[preset] else s
+    """`s` with the preset's `[algorithm]` fields (the generator writes defaults: `defaults`
+    leaves a generated environment as it is)."""
+    return with_overrides(s, algorithm_preset=preset)
 
 
 def _flight(s: Scenario) -> tuple[dict[str, Any], float]:

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from protocol.errors import ConfigError, SkyflockError
-from protocol.scenario import Shape
+from protocol.scenario import AlgorithmPreset, Shape
 
 __all__ = ["main"]
 
@@ -66,9 +66,19 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--agents", type=int, help="number of agents (overrides the scenario)")
     p.add_argument("--formation", choices=[s.value for s in Shape], help="formation shape")
     p.add_argument("--seed", type=int, help="random seed (overrides the scenario)")
+    _add_preset(p)
     p.add_argument("--out", type=Path, help="output folder (default: out/SCENARIO)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_preset(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--algorithm-preset",
+        choices=[x.value for x in AlgorithmPreset],
+        help="set the [algorithm] fields this preset names over the scenario's (printed: the "
+        "paper's algorithm as printed, docs/algorithm.md)",
+    )
 
 
 def _add_paper(sub: argparse._SubParsersAction) -> None:
@@ -81,6 +91,7 @@ def _add_paper(sub: argparse._SubParsersAction) -> None:
     p.add_argument("experiment", choices=[*EXPERIMENT_NAMES, "all"])
     p.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder")
     p.add_argument("--seeds", type=int, help="seeds per configuration (default: the paper's 10)")
+    _add_preset(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -291,6 +302,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 agents=args.agents,
                 formation=args.formation,
                 seed=args.seed,
+                algorithm_preset=args.algorithm_preset,
                 out=args.out,
                 plots=not args.no_plots,
                 quiet=args.quiet,
@@ -302,7 +314,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _run_process(args)
         if args.command == "paper":
             return commands.run_paper(
-                args.experiment, out=args.out, seeds=args.seeds, quiet=args.quiet
+                args.experiment,
+                out=args.out,
+                seeds=args.seeds,
+                quiet=args.quiet,
+                algorithm_preset=args.algorithm_preset,
             )
     except ConfigError as exc:
         print(f"skyflock: {exc}", file=sys.stderr)

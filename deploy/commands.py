@@ -106,6 +106,7 @@ def run_run(
     clock: str = "lockstep",
     impairment: Mapping[str, float] | None = None,
     vehicles: str = "bus",
+    algorithm_preset: str | None = None,
 ) -> int:
     from dataclasses import replace
 
@@ -114,7 +115,11 @@ def run_run(
 
     impairment = dict(impairment or {})
     scenario = with_overrides(
-        load_scenario(scenario_ref), agents=agents, shape=formation, seed=seed
+        load_scenario(scenario_ref),
+        agents=agents,
+        shape=formation,
+        seed=seed,
+        algorithm_preset=algorithm_preset,
     )
     if vehicles == "mavlink" and backend != "processes":
         raise ConfigError(
@@ -138,8 +143,15 @@ def run_run(
     return 0
 
 
-def run_paper(experiment: str, *, out: Path, seeds: int | None, quiet: bool) -> int:
+def run_paper(
+    experiment: str,
+    *,
+    out: Path,
+    seeds: int | None,
+    quiet: bool,
+    algorithm_preset: str | None = None,
+) -> int:
     from deploy.paper import run_experiments
 
-    run_experiments(experiment, out, seeds=seeds, quiet=quiet)
+    run_experiments(experiment, out, seeds=seeds, quiet=quiet, algorithm_preset=algorithm_preset)
     return 0

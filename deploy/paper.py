@@ -325,8 +325,11 @@ def _print_table(name: str, table: dict[str, Any]) -> None:
             print("    N:frames " + " ".join(cells))
 
 
-def run_experiments(name: str, out: Path, *, seeds: int | None, quiet: bool) -> None:
-    """Run one experiment or `all`; write OUT/NAME.json and plots; print the tables."""
+def run_experiments(
+    name: str, out: Path, *, seeds: int | None, quiet: bool, algorithm_preset: str | None = None
+) -> None:
+    """Run one experiment or `all`; write OUT/NAME.json and plots; print the tables.
+    `algorithm_preset` (an `[algorithm]` preset name) is applied to every run's scenario."""
     from deploy.paper_plots import PLOTTERS
 
     names = list(EXPERIMENTS) if name == "all" else [name]
@@ -334,11 +337,17 @@ def run_experiments(name: str, out: Path, *, seeds: int | None, quiet: bool) -> 
     for n in names:
         exp = EXPERIMENTS[n]
         jobs = exp.jobs(10 if seeds is None else seeds)
+        if algorithm_preset is not None:
+            jobs = [
+                replace(j, scenario=with_overrides(j.scenario, algorithm_preset=algorithm_preset))
+                for j in jobs
+            ]
         rows = _run_all(jobs, f"paper {n}", quiet)
         table = exp.table(rows)
         doc = {
             "experiment": n,
             "paper": PAPER_RESULTS[n],
+            "algorithm_preset": algorithm_preset or "scenario",
             "table": table,
             "settings": rows[0]["metrics"]["settings"] if rows else {},
             "runs": [{k: v for k, v in r.items() if k != "series"} for r in rows],

@@ -28,7 +28,9 @@ from protocol.limits import FLOAT_MAX
 
 __all__ = [
     "AgentsConfig",
+    "ALGORITHM_PRESETS",
     "AlgorithmConfig",
+    "AlgorithmPreset",
     "AutopilotKind",
     "MavlinkConfig",
     "AvoidanceLaw",
@@ -49,6 +51,7 @@ __all__ = [
     "Scenario",
     "SensorConfig",
     "Shape",
+    "StructureFeedback",
     "VehicleConfig",
     "WindAxis",
     "WindConfig",
@@ -123,6 +126,28 @@ class ObstacleRepulsion(enum.StrEnum):
 
     MEAN = "mean"
     SUM = "sum"
+
+
+class StructureFeedback(enum.StrEnum):
+    """Reading of Eq 18 (docs/algorithm.md, note 7).
+
+    `mean`: V_c = V_dest - W_restore * mean_j(D_j): the structure waits for agents that lag.
+    `sum`: V_c = V_dest + W_restore * sum_j(D_j), as printed (no 1/N, the printed sign).
+    """
+
+    MEAN = "mean"
+    SUM = "sum"
+
+
+class AlgorithmPreset(enum.StrEnum):
+    """Named sets of `[algorithm]` fields (`ALGORITHM_PRESETS`; docs/algorithm.md).
+
+    `defaults`: the schema's defaults; `printed`: the paper's algorithm as printed, with only
+    the readings without which an equation cannot be evaluated, and none of the additions.
+    """
+
+    DEFAULTS = "defaults"
+    PRINTED = "printed"
 
 
 class InitialFormation(enum.StrEnum):
@@ -309,8 +334,12 @@ class AlgorithmConfig:
     collision-risk agents, and obstacles), `obstacle_radius_m` (obstacle boundary R of Eq 21).
     Weights of Table 1 (`w_obstacle`, `w_separation`, `w_cohesion`, `w_alignment`) and the ones
     the paper leaves open. Gains that multiply a distance have unit 1/s.
+    `preset` names the `ALGORITHM_PRESETS` entry a file's `[algorithm]` table started from: the
+    preset sets every field it names, a field the file also gives wins (`protocol.scenario_check`
+    resolves it when a file is read; here it only records the name).
     """
 
+    preset: AlgorithmPreset = AlgorithmPreset.DEFAULTS
     neighbour_radius_m: Positive = 20.0
     exclusion_radius_m: Positive = 3.0
     obstacle_radius_m: Positive = 6.0
@@ -328,6 +357,7 @@ class AlgorithmConfig:
     v_max_m_s: Positive = 10.0
     structure_speed_m_s: Positive = 4.0
     formation_law: FormationLaw = FormationLaw.STRUCTURE
+    structure_feedback: StructureFeedback = StructureFeedback.MEAN
     obstacle_repulsion: ObstacleRepulsion = ObstacleRepulsion.SUM
     avoidance_law: AvoidanceLaw = AvoidanceLaw.DAMPED
     initial_formation: InitialFormation = InitialFormation.VIRTUAL_TARGET
@@ -340,6 +370,26 @@ class AlgorithmConfig:
     brake_margin_m: Number = 1.5
     brake_margin_agent_m: Number = 1.5
     init_wait_s: NonNegative = 0.5
+
+
+# What each preset sets (docs/algorithm.md, "The paper's algorithm as printed", says why). Both
+# name the same fields: the readings of the printed equations and the additions. A field not
+# named is a value the paper leaves open, or a reading without which the printed equation cannot
+# be evaluated (Eq 21's direction, Eq 13's interpolation): no preset changes it.
+_PRINTED: dict[str, Any] = {
+    "formation_law": FormationLaw.PAPER,  # Eqs 15-17 as printed: undamped
+    "structure_feedback": StructureFeedback.SUM,  # Eq 18 as printed
+    "obstacle_repulsion": ObstacleRepulsion.MEAN,  # Eq 19: one mean obstacle point
+    "avoidance_law": AvoidanceLaw.MOMENTUM,  # Eqs 22-23: V_i counted twice
+    "initial_formation": InitialFormation.VIRTUAL_TARGET,  # section 3.2
+    "consensus_gain": 0.0,  # addition off: no consensus of the structure estimates
+    "w_escape": 0.0,  # addition off: no tangential escape
+    "brake_accel_m_s2": 0.0,  # addition off: no braking-distance limit
+}
+ALGORITHM_PRESETS: dict[AlgorithmPreset, dict[str, Any]] = {
+    AlgorithmPreset.DEFAULTS: {k: getattr(AlgorithmConfig(), k) for k in _PRINTED},
+    AlgorithmPreset.PRINTED: _PRINTED,
+}
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,10 @@ import msgspec
 from protocol.errors import ConfigError
 from protocol.limits import FLOAT_MAX, MAX_OBSTACLE_PARTS, max_bursty_dropout
 from protocol.scenario import (
+    ALGORITHM_PRESETS,
     OBSTACLE_KIND_FIELDS,
     AlgorithmConfig,
+    AlgorithmPreset,
     CommsConfig,
     ObstacleConfig,
     ObstacleKind,
@@ -47,6 +49,7 @@ __all__ = [
     "convert_scenario",
     "describe",
     "message_error",
+    "resolve_preset",
     "to_plain",
 ]
 
@@ -349,8 +352,20 @@ _CHECKS: dict[type, Callable[[Any, str], None]] = {
 }
 
 
+def resolve_preset(algorithm: object, path: str) -> object:
+    """An `[algorithm]` table as written, with its `preset`'s fields filled in: the preset sets
+    every field it names, a field the table also gives wins. `path` names the table."""
+    if not isinstance(algorithm, Mapping) or "preset" not in algorithm:
+        return algorithm
+    preset = check_value(f"{path}.preset", algorithm["preset"], AlgorithmPreset)
+    return {**to_plain(ALGORITHM_PRESETS[preset]), **algorithm}
+
+
 def convert_scenario(data: object, path: str = "scenario") -> Scenario:
-    """Decode and validate parsed scenario data (a TOML or JSON object)."""
+    """Decode and validate parsed scenario data (a TOML or JSON object); an `[algorithm]`
+    table's `preset` is resolved first (`resolve_preset`)."""
+    if isinstance(data, Mapping) and "algorithm" in data:
+        data = {**data, "algorithm": resolve_preset(data["algorithm"], f"{path}.algorithm")}
     scenario: Scenario = check_value(path, data, Scenario)
     _check_scenario(scenario, path, data)
     return scenario

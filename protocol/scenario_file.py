@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from protocol.errors import ConfigError
-from protocol.scenario import Scenario
-from protocol.scenario_check import convert_scenario, message_error, to_plain
+from protocol.scenario import ALGORITHM_PRESETS, AlgorithmPreset, Scenario
+from protocol.scenario_check import check_value, convert_scenario, message_error, to_plain
 
 __all__ = [
     "describe_scenarios",
@@ -126,11 +126,15 @@ def with_overrides(
     agents: int | None = None,
     shape: str | None = None,
     seed: int | None = None,
+    algorithm_preset: str | None = None,
 ) -> Scenario:
     """The scenario with command-line overrides applied, each checked like the file's field:
-    `agents` is `scenario.agents.count`, `shape` `scenario.formation.shape`, `seed` `scenario.seed`.
+    `agents` is `scenario.agents.count`, `shape` `scenario.formation.shape`, `seed` `scenario.seed`,
+    `algorithm_preset` `scenario.algorithm.preset`. A preset given here sets every field it names
+    over the scenario's own values (the command line wins over the file); the other fields of
+    `[algorithm]` stay as the scenario has them.
     """
-    if agents is None and shape is None and seed is None:
+    if agents is None and shape is None and seed is None and algorithm_preset is None:
         return scenario
     data = scenario_to_dict(scenario)
     if agents is not None:
@@ -139,4 +143,8 @@ def with_overrides(
         data["formation"]["shape"] = shape
     if seed is not None:
         data["seed"] = seed
+    if algorithm_preset is not None:
+        preset = check_value(f"{_ROOT}.algorithm.preset", algorithm_preset, AlgorithmPreset)
+        named = to_plain(ALGORITHM_PRESETS[preset])
+        data["algorithm"] = {**data["algorithm"], **named, "preset": preset.value}
     return scenario_from_dict(data)

@@ -43,6 +43,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "agents": (["--agents", "7"], "agents", 7),
         "formation": (["--formation", "circle"], "formation", "circle"),
         "seed": (["--seed", "42"], "seed", 42),
+        "algorithm_preset": (["--algorithm-preset", "printed"], "algorithm_preset", "printed"),
         "out": (["--out", "o/x"], "out", Path("o/x")),
         "no_plots": (["--no-plots"], "plots", False),
         "quiet": (["--quiet"], "quiet", True),
@@ -51,6 +52,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "experiment": (["wind"], 0, "wind"),
         "out": (["--out", "o/p"], "out", Path("o/p")),
         "seeds": (["--seeds", "3"], "seeds", 3),
+        "algorithm_preset": (["--algorithm-preset", "printed"], "algorithm_preset", "printed"),
         "quiet": (["--quiet"], "quiet", True),
     },
     "router": {
