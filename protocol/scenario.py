@@ -379,6 +379,7 @@ class AlgorithmConfig:
 _PRINTED: dict[str, Any] = {
     "formation_law": FormationLaw.PAPER,  # Eqs 15-17 as printed: undamped
     "structure_feedback": StructureFeedback.SUM,  # Eq 18 as printed
+    "w_restore": -0.5,  # Eq 18's open weight, its sign as the text asks (the others wait)
     "obstacle_repulsion": ObstacleRepulsion.MEAN,  # Eq 19: one mean obstacle point
     "avoidance_law": AvoidanceLaw.MOMENTUM,  # Eqs 22-23: V_i counted twice
     "initial_formation": InitialFormation.VIRTUAL_TARGET,  # section 3.2

@@ -49,6 +49,7 @@ SECTION = "## The paper's algorithm as printed"
 PRINTED_CHANGES: dict[str, Any] = {
     "formation_law": "paper",
     "structure_feedback": "sum",
+    "w_restore": -0.5,
     "obstacle_repulsion": "mean",
     "avoidance_law": "momentum",
     "consensus_gain": 0.0,
