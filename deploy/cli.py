@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from protocol.errors import ConfigError, SkyflockError
-from protocol.scenario import AlgorithmPreset, Shape
+from protocol.scenario import Shape
 
 __all__ = ["main"]
 
@@ -73,6 +73,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_preset(p: argparse.ArgumentParser) -> None:
+    from protocol.scenario import AlgorithmPreset
+
     p.add_argument(
         "--algorithm-preset",
         choices=[x.value for x in AlgorithmPreset],
