@@ -14,9 +14,9 @@ agent-seconds (world.stuck), the minimum obstacle clearance and agent separation
 Writes OUT/results.json (one record per environment and preset; environments already there are
 skipped, so an interrupted run resumes) and OUT/plots/FAMILY.png. `--write-toml DIR` writes
 each environment as DIR/ID.toml, which `skyflock run DIR/ID.toml --backend inproc` flies alone.
-`--algorithm-preset` names an `[algorithm]` preset (`protocol.scenario.ALGORITHM_PRESETS`:
-`defaults`, the shipped defaults; `printed`, the paper's algorithm as printed), applied to every
-environment with `with_overrides` as `skyflock run --algorithm-preset` does.
+`--algorithm-preset` names an `[algorithm]` preset (`PRESETS`: `defaults`, the shipped
+defaults; `printed`, the paper's algorithm as printed, `protocol.scenario.ALGORITHM_PRESETS`);
+a new preset is one entry there.
 """
 
 from __future__ import annotations
@@ -42,19 +42,20 @@ from bench.env_generator import (  # noqa: E402
     environment,
     environments,
     scenario_toml,
+    with_algorithm,
 )
 from deploy.outputs import fly, outcome_text, scenario_metrics  # noqa: E402
-from protocol.scenario import AlgorithmPreset, Scenario  # noqa: E402
-from protocol.scenario_file import load_scenario, with_overrides  # noqa: E402
+from protocol.scenario import ALGORITHM_PRESETS, AlgorithmPreset, Scenario  # noqa: E402
+from protocol.scenario_file import load_scenario  # noqa: E402
 
-PRESETS: tuple[str, ...] = tuple(p.value for p in AlgorithmPreset)
-"""The `[algorithm]` presets an environment can fly with."""
+PRESETS: dict[str, dict[str, Any]] = {"defaults": {}}
+"""`[algorithm]` changes per preset name, applied to every environment before it flies."""
+PRINTED = AlgorithmPreset.PRINTED
+PRESETS[PRINTED.value] = {**ALGORITHM_PRESETS[PRINTED], "preset": PRINTED}
 
 
 def apply_preset(s: Scenario, preset: str) -> Scenario:
-    """`s` with the preset's `[algorithm]` fields (the generator writes defaults: `defaults`
-    leaves a generated environment as it is)."""
-    return with_overrides(s, algorithm_preset=preset)
+    return with_algorithm(s, **PRESETS[preset]) if PRESETS[preset] else s
 
 
 def _flight(s: Scenario) -> tuple[dict[str, Any], float]:

@@ -213,3 +213,11 @@ def test_a_short_flight_with_the_printed_preset_stays_finite() -> None:
     assert rec.positions_m.shape == (101, 3, 3)  # frame 0 and 100 ticks
     assert np.isfinite(rec.positions_m).all() and np.isfinite(rec.ideal_m).all()
     assert (rec.modes == Mode.AVOIDANCE).any() and (rec.modes == Mode.FORMATION).any()
+
+
+def test_the_benchmark_flies_the_same_printed_preset() -> None:
+    from bench.environments import apply_preset
+
+    s = load_scenario("demo")
+    assert apply_preset(s, "printed") == with_overrides(s, algorithm_preset="printed")
+    assert apply_preset(s, "defaults") == s
