@@ -297,13 +297,12 @@ class Brains:
         mean_err = (peer_err * n[:, None] + own_error_m) / (n + 1)[:, None]
         target = self._target(now_s)
         v_dest = _clamp_norm(cfg.w_destination * (target - st.centre_m), cfg.structure_speed_m_s)
-        if cfg.structure_feedback == StructureFeedback.SUM:  # Eq 18 as printed: sum, its sign
+        v_c = _clamp_norm(v_dest - cfg.w_restore * mean_err, cfg.structure_speed_m_s)  # Eq 18
+        has = (n > 0)[:, None]
+        if cfg.structure_feedback == StructureFeedback.SUM:  # Eq 18 as printed: the sum, its sign
             v_c = _clamp_norm(
                 v_dest + cfg.w_restore * mean_err * (n + 1)[:, None], cfg.structure_speed_m_s
             )
-        else:
-            v_c = _clamp_norm(v_dest - cfg.w_restore * mean_err, cfg.structure_speed_m_s)  # Eq 18
-        has = (n > 0)[:, None]
         # Predict our own centre to now, then nudge it toward the peers' (also carried to now).
         centre = st.centre_m + v_c * dt
         centre = centre + np.where(has, cfg.consensus_gain * (peer_centre - centre), 0.0)
