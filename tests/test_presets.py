@@ -97,7 +97,9 @@ def _plain(cfg: AlgorithmConfig) -> dict[str, Any]:
 
 def test_the_docs_table_names_every_field_once() -> None:
     fields = {f.name for f in dataclasses.fields(AlgorithmConfig)} - {"preset"}
-    assert set(_docs_table()) == fields
+    missing, extra = fields - set(_docs_table()), set(_docs_table()) - fields
+    assert not missing, f"fields without a row in {DOCS.name}'s printed table: {sorted(missing)}"
+    assert not extra, f"rows for no field of AlgorithmConfig: {sorted(extra)}"
 
 
 def test_docs_defaults_are_the_schema_defaults() -> None:
