@@ -14,8 +14,9 @@ agent-seconds (world.stuck), the minimum obstacle clearance and agent separation
 Writes OUT/results.json (one record per environment and preset; environments already there are
 skipped, so an interrupted run resumes) and OUT/plots/FAMILY.png. `--write-toml DIR` writes
 each environment as DIR/ID.toml, which `skyflock run DIR/ID.toml --backend inproc` flies alone.
-`--algorithm-preset` names an `[algorithm]` preset (`PRESETS`: today only `defaults`, the
-shipped defaults); a new preset is one entry there.
+`--algorithm-preset` names an `[algorithm]` preset (`PRESETS`: `defaults`, the shipped
+defaults; `printed`, the paper's algorithm as printed, `protocol.scenario.ALGORITHM_PRESETS`);
+a new preset is one entry there.
 """
 
 from __future__ import annotations
@@ -44,11 +45,13 @@ from bench.env_generator import (  # noqa: E402
     with_algorithm,
 )
 from deploy.outputs import fly, outcome_text, scenario_metrics  # noqa: E402
-from protocol.scenario import Scenario  # noqa: E402
+from protocol.scenario import ALGORITHM_PRESETS, AlgorithmPreset, Scenario  # noqa: E402
 from protocol.scenario_file import load_scenario  # noqa: E402
 
 PRESETS: dict[str, dict[str, Any]] = {"defaults": {}}
 """`[algorithm]` changes per preset name, applied to every environment before it flies."""
+PRINTED = AlgorithmPreset.PRINTED
+PRESETS[PRINTED.value] = {**ALGORITHM_PRESETS[PRINTED], "preset": PRINTED}
 
 
 def apply_preset(s: Scenario, preset: str) -> Scenario:
