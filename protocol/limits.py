@@ -13,6 +13,8 @@ __all__ = [
     "INT64_MAX",
     "MAX_AGENTS",
     "MAX_ARRAY_LEN",
+    "MAX_FRAMES",
+    "MAX_LAPS",
     "MAX_MAP_LEN",
     "MAX_MESSAGE_BYTES",
     "MAX_OBSTACLE_PARTS",
@@ -30,6 +32,12 @@ INT64_MAX: Final = 2**63 - 1
 # (frames, agents) recording, the agents' tables), so a count beyond this is refused as a config
 # error before anything is allocated.
 MAX_AGENTS: Final = 100_000
+
+# The longest run, in frames (ticks): the recording holds (frames, agents) rows, so a duration
+# and a control rate whose product is beyond this are refused (10^7 frames: 55 h at 50 Hz).
+MAX_FRAMES: Final = 10_000_000
+# The most laps of a figure-eight route (its polyline is built whole).
+MAX_LAPS: Final = 1000
 
 # The largest wire message, bytes; a payload beyond it is dropped unread.
 MAX_MESSAGE_BYTES: Final = 65536

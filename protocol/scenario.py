@@ -25,7 +25,7 @@ from typing import Annotated, Any
 
 from msgspec import Meta
 
-from protocol.limits import FLOAT_MAX, INT64_MAX, MAX_AGENTS
+from protocol.limits import FLOAT_MAX, INT64_MAX, MAX_AGENTS, MAX_LAPS
 
 __all__ = [
     "AgentsConfig",
@@ -220,7 +220,7 @@ class RouteConfig:
     waypoints_m: tuple[Vec3, ...] = ()
     centre_m: Vec3 = (0.0, 0.0, 20.0)
     radius_m: Positive = 65.0
-    laps: AtLeastOne = 1
+    laps: Annotated[int, Meta(ge=1, le=MAX_LAPS)] = 1
     arrive_radius_m: Positive = 2.0
     waypoint_radius_m: Positive = 8.0
 

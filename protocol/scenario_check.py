@@ -29,7 +29,13 @@ from typing import Annotated, Any, TypeVar, get_args, get_origin, get_type_hints
 import msgspec
 
 from protocol.errors import ConfigError
-from protocol.limits import FLOAT_MAX, INT64_MAX, MAX_OBSTACLE_PARTS, max_bursty_dropout
+from protocol.limits import (
+    FLOAT_MAX,
+    INT64_MAX,
+    MAX_FRAMES,
+    MAX_OBSTACLE_PARTS,
+    max_bursty_dropout,
+)
 from protocol.scenario import (
     ALGORITHM_PRESETS,
     OBSTACLE_KIND_FIELDS,
@@ -342,6 +348,12 @@ def _check_scenario(s: Scenario, path: str, raw: object = None) -> None:
             f"{path}.obstacles",
             f"at most {MAX_OBSTACLE_PARTS} convex parts (a union counts its parts)",
             s.obstacle_parts,
+        )
+    if not s.run.max_duration_s * s.run.control_rate_hz <= MAX_FRAMES:  # inf and NaN fail too
+        raise ConfigError(
+            f"{path}.run.max_duration_s",
+            f"at most {MAX_FRAMES} frames at control_rate_hz = {s.run.control_rate_hz}",
+            s.run.max_duration_s,
         )
 
 

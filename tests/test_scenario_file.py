@@ -564,3 +564,19 @@ def test_bursty_loss_beyond_what_the_burst_length_allows_is_rejected() -> None:
     assert (
         str(err.value) == "scenario.comms.dropout: expected number <= 0.667 with burst = 2, got 0.7"
     )
+
+
+@pytest.mark.parametrize(
+    ("text", "path"),
+    [
+        ("[run]\nmax_duration_s = 1e300\n", "scenario.run.max_duration_s"),
+        ("[run]\nmax_duration_s = 300000.0\n", "scenario.run.max_duration_s"),
+        ("[run]\ncontrol_rate_hz = 1e300\n", "scenario.run.max_duration_s"),
+        ('[route]\nkind = "figure-eight"\nlaps = 1000000000\n', "scenario.route.laps"),
+    ],
+)
+def test_a_run_too_long_to_record_is_a_config_error(text: str, path: str) -> None:
+    """Frames and laps are allocated whole: a size beyond the limits is refused, by its path."""
+    with pytest.raises(ConfigError) as info:
+        parse_scenario(text)
+    assert info.value.path == path
