@@ -30,6 +30,17 @@ import numpy as np
 
 from agent.formation import slot_offsets, to_world
 from agent.kernel import ControlInput, control
+from agent.liveness import (
+    LEAVE_COS,
+    EscapeState,
+    WaitState,
+    choose_side,
+    escape_command,
+    nearest_point,
+    restore_error,
+    update_escape,
+    update_wait,
+)
 from agent.records import Structure, TickInput, TickOutput
 from agent.route import Route
 from agent.tables import ObstacleTable, PeerState, PeerTable, classify, compact
@@ -92,6 +103,8 @@ class Brains:
         self.vel_state_m_s = np.zeros((b, 3))
         self.seq = np.zeros(b, dtype=np.int64)
         self.first_tick_s: float | None = None
+        self.wait = WaitState.empty(b)
+        self.escape = EscapeState.empty(b)
         self.set_members(self.ids)
 
     # Membership ---------------------------------------------------------------------------
@@ -223,12 +236,16 @@ class Brains:
             peer_ids=e.sender[take],
         )
         cmd, mode = control(kernel_in, cfg)
+        if cfg.stuck_escape:
+            cmd, mode = self._escape(kernel_in, cmd, mode)
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
         idle = ~st.initialised & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)
         self.vel_state_m_s = cmd
         self.seq = self.seq + 1
         self._update_formed(error)
+        if cfg.bounded_wait:
+            self._bounded_formation_wait(now_s)
         st = self.structure
         broadcast = PeerState(
             sender=self.ids.copy(),
@@ -297,6 +314,8 @@ class Brains:
         target = self._target(now_s)
         v_dest = _clamp_norm(cfg.w_destination * (target - st.centre_m), cfg.structure_speed_m_s)
         v_c = _clamp_norm(v_dest - cfg.w_restore * mean_err, cfg.structure_speed_m_s)  # Eq 18
+        if cfg.bounded_wait:
+            v_c = self._bounded_wait(v_dest, v_c, own_error_m, known)
         has = (n > 0)[:, None]
         # Predict our own centre to now, then nudge it toward the peers' (also carried to now).
         centre = st.centre_m + v_c * dt
@@ -315,6 +334,74 @@ class Brains:
             heading_rad=np.where(on, heading, st.heading_rad),
             turn_rate_rad_s=np.where(on, turn_rate, 0.0),
             route_s_m=route_s,
+        )
+
+    def _bounded_wait(
+        self, v_dest: np.ndarray, v_c: np.ndarray, own_error_m: np.ndarray, known: np.ndarray
+    ) -> np.ndarray:
+        """Eq 18 with the bounded wait (agent.liveness): V_c once the wait has ended."""
+        cfg, st = self.cfg, self.structure
+        speed_dest = np.linalg.norm(v_dest, axis=-1)
+        held = st.formed & (speed_dest > 0.5) & (np.linalg.norm(v_c, axis=-1) < 0.5 * speed_dest)
+        _, lagging = restore_error(
+            self.peers.entries.error_m, known, own_error_m, np.ones_like(held), cfg.lag_m
+        )
+        self.wait = update_wait(self.wait, held, lagging, self.dt_s, cfg.bounded_wait_s)
+        mean_err, _ = restore_error(
+            self.peers.entries.error_m, known, own_error_m, self.wait.released, cfg.lag_m
+        )
+        released = _clamp_norm(v_dest - cfg.w_restore * mean_err, cfg.structure_speed_m_s)
+        return np.where(self.wait.released[:, None], released, v_c)
+
+    def _bounded_formation_wait(self, now_s: float) -> None:
+        """Section 3.2 with a bound: the route's target replaces the virtual one `form_wait_s`
+        after the structure exists, formation complete or not (agent.liveness)."""
+        st = self.structure
+        late = st.initialised & (now_s - st.start_s >= self.cfg.form_wait_s)
+        self.structure = replace(st, formed=st.formed | late)
+
+    def _escape(
+        self, k: ControlInput, cmd: np.ndarray, mode: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Stuck detection and escape (agent.liveness) after Algorithm 1's command."""
+        cfg = self.cfg
+        point, d_obs = nearest_point(k.pos_m, k.obstacle_points_m, k.sensed_obstacles)
+        near = d_obs <= cfg.obstacle_radius_m
+        dist = np.linalg.norm(k.error_m, axis=-1)
+        away = k.pos_m - point
+        away[:, 2] = 0.0
+        goal_h = k.error_m.copy()
+        goal_h[:, 2] = 0.0
+        cos = (away * goal_h).sum(-1) / np.maximum(
+            np.linalg.norm(away, axis=-1) * np.linalg.norm(goal_h, axis=-1), 1e-9
+        )
+        open_side = ~np.isfinite(d_obs) | (cos > LEAVE_COS)
+        start_side = choose_side(k.pos_m, point, k.error_m, k.escape_preference)
+        self.escape = update_escape(
+            self.escape,
+            dist,
+            near,
+            open_side,
+            start_side,
+            self.structure.initialised,
+            self.dt_s,
+            cfg,
+        )
+        return escape_command(
+            cmd,
+            mode,
+            self.escape.side,
+            k.vel_m_s,
+            k.pos_m,
+            point,
+            k.error_m,
+            k.peer_pos_m,
+            k.peer_vel_m_s,
+            k.neighbours,
+            k.risk_agents,
+            k.obstacle_points_m,
+            k.sensed_obstacles,
+            cfg,
         )
 
     def _turn(

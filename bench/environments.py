@@ -47,7 +47,12 @@ from deploy.outputs import fly, outcome_text, scenario_metrics  # noqa: E402
 from protocol.scenario import Scenario  # noqa: E402
 from protocol.scenario_file import load_scenario  # noqa: E402
 
-PRESETS: dict[str, dict[str, Any]] = {"defaults": {}}
+PRESETS: dict[str, dict[str, Any]] = {
+    "defaults": {},
+    "bounded-wait": {"bounded_wait": True},
+    "escape": {"stuck_escape": True},
+    "liveness": {"bounded_wait": True, "stuck_escape": True},
+}
 """`[algorithm]` changes per preset name, applied to every environment before it flies."""
 
 

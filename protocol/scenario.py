@@ -340,6 +340,17 @@ class AlgorithmConfig:
     brake_margin_m: Number = 1.5
     brake_margin_agent_m: Number = 1.5
     init_wait_s: NonNegative = 0.5
+    # Liveness (agent.liveness, docs/algorithm.md "Liveness"); off by default.
+    bounded_wait: bool = False
+    bounded_wait_s: Positive = 10.0
+    lag_m: Positive = 3.0
+    form_wait_s: Positive = 60.0
+    stuck_escape: bool = False
+    stuck_after_s: Positive = 5.0
+    stuck_progress_m: Positive = 1.0
+    escape_max_s: Positive = 60.0
+    escape_speed_m_s: Positive = 5.0
+    escape_standoff_m: Positive = 5.0
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,279 @@
+"""Liveness rules (documented additions, docs/algorithm.md "Liveness"): batch-first and pure.
+
+- The structure's bounded wait (`[algorithm] bounded_wait`): Eq 18's restore term holds the
+  virtual structure back for agents that lag. Once it has been held for `bounded_wait_s`, the
+  agents whose formation error exceeds `lag_m` no longer count in the mean error: the
+  structure advances with those formed and the others catch up. The wait ends (and its clock
+  restarts) when no known agent lags any more. Likewise the first formation: `form_wait_s`
+  after the structure exists, the route's target replaces the virtual one (section 3.2) even
+  if the formation has not been complete yet.
+- Stuck detection and escape (`[algorithm] stuck_escape`): an agent near an obstacle whose
+  distance to its slot has not shrunk by `stuck_progress_m` for `stuck_after_s` follows the
+  boundary of the nearest known obstacle point (Bug family): horizontally along the surface on
+  one turning side, at `escape_standoff_m` from it, at `escape_speed_m_s`. It leaves when its
+  slot lies on the open side of that surface (the direction to the slot points away from the
+  obstacle), or after `escape_max_s`; an episode that ended on the bound makes the next one turn
+  the other way.
+
+Shapes: ego arrays (B,) and (B, 3); peer arrays (B, K, 3) with a (B, K) mask; obstacle points
+(B, O, 3) with a (B, O) mask. No I/O, no clocks, no logging.
+
+This module imports numpy, the standard library and protocol's pure type modules only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.kernel import brake, clamp_speed, separation, smooth
+from protocol.scenario import AlgorithmConfig
+from protocol.types import Mode
+
+__all__ = [
+    "LEAVE_COS",
+    "EscapeState",
+    "WaitState",
+    "boundary_velocity",
+    "choose_side",
+    "escape_command",
+    "nearest_point",
+    "restore_error",
+    "update_escape",
+    "update_wait",
+]
+
+_EPS = 1e-9
+LEAVE_COS = 0.7
+"""An escape ends when the direction to the slot is within acos(0.7) = 46 degrees of the
+surface's outward normal: the slot lies clearly on the open side, and the straight way to it
+leaves the surface (with 0.3, 73 degrees, agents leaving at a corner cut back past it at 0.9 m)."""
+_Z = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class WaitState:
+    """Per row: how long the structure has been held (s), and whether it has stopped waiting."""
+
+    held_s: np.ndarray
+    released: np.ndarray
+
+    @classmethod
+    def empty(cls, rows: int) -> WaitState:
+        return cls(held_s=np.zeros(rows), released=np.zeros(rows, dtype=np.bool_))
+
+
+@dataclass(frozen=True)
+class EscapeState:
+    """Per row: the stuck detector (best distance to the slot since the last progress, time
+    without progress near an obstacle) and the escape episode (side +1 left / -1 right / 0
+    none, its age, the side the next episode must take, 0 for the geometry's choice)."""
+
+    best_m: np.ndarray
+    since_s: np.ndarray
+    side: np.ndarray
+    elapsed_s: np.ndarray
+    next_side: np.ndarray
+
+    @classmethod
+    def empty(cls, rows: int) -> EscapeState:
+        return cls(
+            best_m=np.full(rows, np.inf),
+            since_s=np.zeros(rows),
+            side=np.zeros(rows, dtype=np.int8),
+            elapsed_s=np.zeros(rows),
+            next_side=np.zeros(rows, dtype=np.int8),
+        )
+
+
+# The bounded wait ----------------------------------------------------------------------------
+def restore_error(
+    peer_error_m: np.ndarray,
+    known: np.ndarray,
+    own_error_m: np.ndarray,
+    released: np.ndarray,
+    lag_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(mean formation error Eq 18 restores, whether any counted agent lags): (B, 3), (B,).
+
+    The mean is over the own error and the `known` peers' errors; in a `released` row the
+    agents whose error exceeds `lag_m` are left out (the mean of none is zero)."""
+    lag2 = lag_m**2
+    peer_lag = known & (np.einsum("bki,bki->bk", peer_error_m, peer_error_m) > lag2)
+    own_lag = np.einsum("bi,bi->b", own_error_m, own_error_m) > lag2
+    count_peer = known & ~(released[:, None] & peer_lag)
+    count_own = ~(released & own_lag)
+    w = count_peer.astype(np.float64)
+    total = np.einsum("bk,bki->bi", w, peer_error_m) + np.where(
+        count_own[:, None], own_error_m, 0.0
+    )
+    n = w.sum(axis=1) + count_own
+    mean = total / np.maximum(n, 1.0)[:, None]
+    return mean, peer_lag.any(axis=1) | own_lag
+
+
+def update_wait(
+    state: WaitState, held: np.ndarray, lagging: np.ndarray, dt_s: float, bound_s: float
+) -> WaitState:
+    """One tick of the wait clock. `held` (B,): the structure moves at under half the speed
+    its target asks; `lagging` (B,): some known agent's error exceeds the lag bound. A row is
+    released once it has been held for `bound_s` while agents lag, and stays released until
+    none lags; the clock runs only while held and restarts whenever it is not."""
+    held_s = np.where(held & lagging, state.held_s + dt_s, 0.0)
+    released = (state.released | (held_s >= bound_s)) & lagging
+    held_s = np.where(released, 0.0, held_s)
+    return WaitState(held_s=held_s, released=released)
+
+
+# Stuck detection and escape --------------------------------------------------------------------
+def nearest_point(
+    pos_m: np.ndarray, points_m: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(nearest masked point (B, 3), its distance (B,), inf where there is none)."""
+    if points_m.shape[1] == 0:
+        return np.zeros_like(pos_m), np.full(pos_m.shape[0], np.inf)
+    d2 = np.where(mask, ((points_m - pos_m[:, None, :]) ** 2).sum(-1), np.inf)
+    k = np.argmin(d2, axis=1)
+    rows = np.arange(pos_m.shape[0])
+    return points_m[rows, k], np.sqrt(d2[rows, k])
+
+
+def _surface_frame(pos_m: np.ndarray, point_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(horizontal unit normal away from the surface point, horizontal distance to it)."""
+    diff = pos_m - point_m
+    diff[:, 2] = 0.0
+    d = np.linalg.norm(diff, axis=-1)
+    return diff / np.maximum(d, _EPS)[:, None], d
+
+
+def choose_side(
+    pos_m: np.ndarray, point_m: np.ndarray, goal_m: np.ndarray, preferred: np.ndarray
+) -> np.ndarray:
+    """The turning side (B,) int8, +1 left (counter-clockwise seen from above around the
+    obstacle) or -1 right: the side on which the tangent leads toward the goal vector
+    `goal_m`; head on (tangent component under a fifth of it), the side of `preferred`."""
+    n, _ = _surface_frame(pos_m, point_m)
+    left = np.stack([-n[:, 1], n[:, 0], np.zeros_like(n[:, 0])], -1)
+    g = goal_m.copy()
+    g[:, 2] = 0.0
+    along = (left * g).sum(-1)
+    head_on = np.abs(along) < 0.2 * np.linalg.norm(g, axis=-1)
+    along = np.where(head_on, (left * preferred).sum(-1), along)
+    return np.where(along >= 0.0, 1, -1).astype(np.int8)
+
+
+def boundary_velocity(
+    pos_m: np.ndarray,
+    point_m: np.ndarray,
+    goal_m: np.ndarray,
+    side: np.ndarray,
+    speed_m_s: float,
+    standoff_m: float,
+    gain: float,
+) -> np.ndarray:
+    """Boundary following (B, 3): `speed_m_s` along the surface's horizontal tangent on `side`,
+    plus `gain` (standoff - distance) along the normal (clamped to the speed) to keep the
+    standoff; vertically `gain` times the goal vector's height, clamped to the speed. A row
+    right above or below its point (no horizontal normal) heads for the goal instead."""
+    n, d = _surface_frame(pos_m, point_m)
+    left = np.stack([-n[:, 1], n[:, 0], np.zeros_like(n[:, 0])], -1)
+    radial = np.clip(gain * (standoff_m - d), -speed_m_s, speed_m_s)
+    v = speed_m_s * side[:, None] * left + radial[:, None] * n
+    v[:, 2] = np.clip(gain * goal_m[:, 2], -speed_m_s, speed_m_s)
+    g_norm = np.linalg.norm(goal_m, axis=-1)
+    toward = goal_m * (speed_m_s / np.maximum(g_norm, _EPS))[:, None]
+    return np.where((d > 1e-3)[:, None], v, toward)
+
+
+def update_escape(
+    state: EscapeState,
+    dist_m: np.ndarray,
+    near: np.ndarray,
+    open_side: np.ndarray,
+    start_side: np.ndarray,
+    active: np.ndarray,
+    dt_s: float,
+    cfg: AlgorithmConfig,
+) -> EscapeState:
+    """One tick of the stuck detector and the escape episodes.
+
+    `dist_m` (B,): distance to the slot; `near` (B,): an obstacle point within the obstacle
+    boundary; `open_side` (B,): the slot lies on the open side of the nearest surface;
+    `start_side` (B,): the side an episode starting now takes (its geometry's choice);
+    `active` (B,): rows with a structure. Progress is a distance `stuck_progress_m` below the
+    best since the last progress; an agent within twice the formation tolerance of its slot,
+    or away from obstacles, is never stuck."""
+    progress = dist_m < state.best_m - cfg.stuck_progress_m
+    calm = ~near | (dist_m <= 2.0 * cfg.formation_tolerance_m) | ~active
+    best = np.where(progress | calm, dist_m, state.best_m)
+    since = np.where(progress | calm, 0.0, state.since_s + dt_s)
+    escaping = state.side != 0
+    elapsed = np.where(escaping, state.elapsed_s + dt_s, 0.0)
+    timed_out = escaping & (elapsed >= cfg.escape_max_s)
+    done = escaping & (open_side | timed_out | ~np.isfinite(dist_m) | ~active)
+    next_side = np.where(timed_out, -state.side, np.where(done, 0, state.next_side))
+    start = ~escaping & (since >= cfg.stuck_after_s) & near & ~open_side
+    chosen = np.where(state.next_side != 0, state.next_side, start_side)
+    side = np.where(start, chosen, np.where(done, 0, state.side))
+    reset = start | done
+    return EscapeState(
+        best_m=np.where(reset, dist_m, best),
+        since_s=np.where(reset, 0.0, since),
+        side=side.astype(np.int8),
+        elapsed_s=np.where(reset, 0.0, elapsed),
+        next_side=np.where(start, 0, next_side).astype(np.int8),
+    )
+
+
+def escape_command(
+    cmd_m_s: np.ndarray,
+    mode: np.ndarray,
+    side: np.ndarray,
+    vel_m_s: np.ndarray,
+    pos_m: np.ndarray,
+    point_m: np.ndarray,
+    goal_m: np.ndarray,
+    peer_pos_m: np.ndarray,
+    peer_vel_m_s: np.ndarray,
+    neighbours: np.ndarray,
+    risk_agents: np.ndarray,
+    obstacle_points_m: np.ndarray,
+    sensed: np.ndarray,
+    cfg: AlgorithmConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Replace the command of escaping rows (side != 0) by boundary following plus Boids
+    separation, smoothed, clamped and braked as Algorithm 1's own command; their mode is
+    avoidance. Other rows keep `cmd_m_s` and `mode`."""
+    on = side != 0
+    if not on.any():
+        return cmd_m_s, mode
+    v_new = boundary_velocity(
+        pos_m,
+        point_m,
+        goal_m,
+        side,
+        cfg.escape_speed_m_s,
+        cfg.escape_standoff_m,
+        cfg.w_from,
+    )
+    v_new = v_new + separation(
+        pos_m, peer_pos_m, risk_agents, cfg.exclusion_radius_m, cfg.w_separation
+    )
+    v = clamp_speed(smooth(vel_m_s, v_new, cfg.alpha), cfg.v_min_m_s, cfg.v_max_m_s)
+    if cfg.brake_accel_m_s2 > 0.0:
+        v = brake(
+            v,
+            pos_m,
+            peer_pos_m,
+            neighbours,
+            peer_vel_m_s,
+            cfg.brake_accel_m_s2,
+            cfg.brake_margin_agent_m,
+        )
+        v = brake(
+            v, pos_m, obstacle_points_m, sensed, None, cfg.brake_accel_m_s2, cfg.brake_margin_m
+        )
+        v = clamp_speed(v, 0.0, cfg.v_max_m_s)
+    out_mode = np.where(on, np.int8(Mode.AVOIDANCE), mode).astype(np.int8)
+    return np.where(on[:, None], v, cmd_m_s), out_mode
