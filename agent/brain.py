@@ -19,6 +19,10 @@ Virtual structure (section 3, readings in docs/algorithm.md):
 - Section 3.2: until the formation is first complete the target is a virtual point circling the
   initial centre; then the route's target replaces it (`InitialFormation`).
 
+Liveness (agent.liveness, off by default): the structure's bounded wait and the first
+formation's bound (`_bounded_wait`, `_bounded_formation_wait`), stuck detection and escape
+(`_escape`). This module is a little over 400 lines for their state glue; their rules live there.
+
 This module imports numpy, the standard library and protocol's pure type modules only.
 """
 
@@ -31,14 +35,10 @@ import numpy as np
 from agent.formation import slot_offsets, to_world
 from agent.kernel import ControlInput, control
 from agent.liveness import (
-    LEAVE_COS,
     EscapeState,
     WaitState,
-    choose_side,
-    escape_command,
-    nearest_point,
+    escape_tick,
     restore_error,
-    update_escape,
     update_wait,
 )
 from agent.records import Structure, TickInput, TickOutput
@@ -364,45 +364,10 @@ class Brains:
         self, k: ControlInput, cmd: np.ndarray, mode: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Stuck detection and escape (agent.liveness) after Algorithm 1's command."""
-        cfg = self.cfg
-        point, d_obs = nearest_point(k.pos_m, k.obstacle_points_m, k.sensed_obstacles)
-        near = d_obs <= cfg.obstacle_radius_m
-        dist = np.linalg.norm(k.error_m, axis=-1)
-        away = k.pos_m - point
-        away[:, 2] = 0.0
-        goal_h = k.error_m.copy()
-        goal_h[:, 2] = 0.0
-        cos = (away * goal_h).sum(-1) / np.maximum(
-            np.linalg.norm(away, axis=-1) * np.linalg.norm(goal_h, axis=-1), 1e-9
+        self.escape, cmd, mode = escape_tick(
+            self.escape, k, cmd, mode, self.structure.initialised, self.dt_s, self.cfg
         )
-        open_side = ~np.isfinite(d_obs) | (cos > LEAVE_COS)
-        start_side = choose_side(k.pos_m, point, k.error_m, k.escape_preference)
-        self.escape = update_escape(
-            self.escape,
-            dist,
-            near,
-            open_side,
-            start_side,
-            self.structure.initialised,
-            self.dt_s,
-            cfg,
-        )
-        return escape_command(
-            cmd,
-            mode,
-            self.escape.side,
-            k.vel_m_s,
-            k.pos_m,
-            point,
-            k.error_m,
-            k.peer_pos_m,
-            k.peer_vel_m_s,
-            k.neighbours,
-            k.risk_agents,
-            k.obstacle_points_m,
-            k.sensed_obstacles,
-            cfg,
-        )
+        return cmd, mode
 
     def _turn(
         self, st: Structure, v_dest: np.ndarray, known: np.ndarray

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.kernel import brake, clamp_speed, separation, smooth
+from agent.kernel import ControlInput, brake, clamp_speed, separation, smooth
 from protocol.scenario import AlgorithmConfig
 from protocol.types import Mode
 
@@ -38,6 +38,7 @@ __all__ = [
     "boundary_velocity",
     "choose_side",
     "escape_command",
+    "escape_tick",
     "nearest_point",
     "restore_error",
     "update_escape",
@@ -277,3 +278,46 @@ def escape_command(
         v = clamp_speed(v, 0.0, cfg.v_max_m_s)
     out_mode = np.where(on, np.int8(Mode.AVOIDANCE), mode).astype(np.int8)
     return np.where(on[:, None], v, cmd_m_s), out_mode
+
+
+def escape_tick(
+    state: EscapeState,
+    k: ControlInput,
+    cmd_m_s: np.ndarray,
+    mode: np.ndarray,
+    active: np.ndarray,
+    dt_s: float,
+    cfg: AlgorithmConfig,
+) -> tuple[EscapeState, np.ndarray, np.ndarray]:
+    """One tick of the rule for the rows of `k` (Algorithm 1's input; `cmd_m_s`, `mode` its
+    output): the new state, and the commands and modes with the escaping rows replaced."""
+    point, d_obs = nearest_point(k.pos_m, k.obstacle_points_m, k.sensed_obstacles)
+    near = d_obs <= cfg.obstacle_radius_m
+    dist = np.linalg.norm(k.error_m, axis=-1)
+    away = k.pos_m - point
+    away[:, 2] = 0.0
+    goal_h = k.error_m.copy()
+    goal_h[:, 2] = 0.0
+    cos = (away * goal_h).sum(-1) / np.maximum(
+        np.linalg.norm(away, axis=-1) * np.linalg.norm(goal_h, axis=-1), _EPS
+    )
+    open_side = ~np.isfinite(d_obs) | (cos > LEAVE_COS)
+    start_side = choose_side(k.pos_m, point, k.error_m, k.escape_preference)
+    state = update_escape(state, dist, near, open_side, start_side, active, dt_s, cfg)
+    cmd, out_mode = escape_command(
+        cmd_m_s,
+        mode,
+        state.side,
+        k.vel_m_s,
+        k.pos_m,
+        point,
+        k.error_m,
+        k.peer_pos_m,
+        k.peer_vel_m_s,
+        k.neighbours,
+        k.risk_agents,
+        k.obstacle_points_m,
+        k.sensed_obstacles,
+        cfg,
+    )
+    return state, cmd, out_mode

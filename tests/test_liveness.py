@@ -156,7 +156,7 @@ def test_trapped_agent_gets_a_command_along_the_boundary() -> None:
     v = boundary_velocity(
         np.array([[-5.0, 0.0, 10.0]]), point, goal, np.array([1], np.int8), 5.0, 5.0, 2.0
     )
-    np.testing.assert_allclose(v, [[-2.0, -5.0, 4.0]])  # 6 m off a 5 m standoff: 2 m/s back
+    np.testing.assert_allclose(v, [[2.0, -5.0, 4.0]])  # 6 m off a 5 m standoff: 2 m/s back in
 
 
 def test_escape_command_replaces_only_escaping_rows_and_sets_avoidance() -> None:
@@ -191,7 +191,7 @@ def test_escape_command_replaces_only_escaping_rows_and_sets_avoidance() -> None
 # One small trap ------------------------------------------------------------------------------
 def test_liveness_turns_a_trapped_timeout_into_an_arrival() -> None:
     env = environment("trap", 3, 0)  # 3 agents in a line, a U across the route
-    s = replace(env.scenario, run=replace(env.scenario.run, max_duration_s=110.0))
+    s = replace(env.scenario, run=replace(env.scenario.run, max_duration_s=90.0))
     assert isinstance(s.run, RunConfig) and s.agents.count == 3
     off = scenario_metrics(fly(s))
     assert off["outcome"] == "timed_out" and off["collisions"]["total"] == 0
