@@ -15,10 +15,9 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.axes import Axes
-from matplotlib.patches import Circle, Polygon
 
-from world.obstacles import Box, Cylinder, Obstacle, ObstacleField, Sphere, Union
+from deploy.plot_obstacles import footprint_patches
+from world.obstacles import ObstacleField
 from world.recording import Recording
 from world.stuck import stuck_agents
 
@@ -26,22 +25,6 @@ __all__ = ["plot_stuck_top"]
 
 _DPI = 120
 _MAX_LINE_POINTS = 1500
-
-
-def _footprint(ax: Axes, obstacle: Obstacle) -> None:
-    if isinstance(obstacle, Union):
-        for part in obstacle.parts:
-            _footprint(ax, part)
-        return
-    style = {"facecolor": "tab:gray", "alpha": 0.35, "edgecolor": "dimgray"}
-    if isinstance(obstacle, Box):
-        hx, hy = obstacle.size_m[0] / 2.0, obstacle.size_m[1] / 2.0
-        yaw = np.radians(obstacle.yaw_deg)
-        rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-        corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]]) @ rot.T
-        ax.add_patch(Polygon(corners + np.asarray(obstacle.centre_m[:2]), closed=True, **style))
-    elif isinstance(obstacle, Sphere | Cylinder):
-        ax.add_patch(Circle(obstacle.centre_m[:2], obstacle.radius_m, **style))
 
 
 def plot_stuck_top(
@@ -54,7 +37,8 @@ def plot_stuck_top(
     fig, ax = plt.subplots(figsize=(10, 7))
     try:
         for obstacle in field.obstacles:
-            _footprint(ax, obstacle)
+            for patch in footprint_patches(obstacle):
+                ax.add_patch(patch)
         for i in range(rec.agents):
             ax.plot(pos[::stride, i, 0], pos[::stride, i, 1], color="gray", lw=0.6, alpha=0.6)
         end = rec.meta.get("route_end_m")

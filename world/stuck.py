@@ -115,19 +115,9 @@ def _longest_run(flags: np.ndarray) -> tuple[int, int]:
     return int(starts[j]), int(stops[j] - starts[j])
 
 
-def stuck_agents(
-    rec: Recording,
-    tolerance_m: float,
-    *,
-    window_s: float = STUCK_WINDOW_S,
-    margin_m: float = STUCK_MARGIN_M,
-    lag_m: float = STUCK_LAG_M,
-    creep_m_s: float = STUCK_CREEP_M_S,
-) -> list[StuckAgent]:
-    """Every agent with at least one stuck frame, by agent index."""
-    stuck = stuck_frames(
-        rec, tolerance_m, window_s=window_s, margin_m=margin_m, lag_m=lag_m, creep_m_s=creep_m_s
-    )
+def stuck_agents(rec: Recording, tolerance_m: float) -> list[StuckAgent]:
+    """Every agent with at least one stuck frame (by `stuck_frames`' rule), by agent index."""
+    stuck = stuck_frames(rec, tolerance_m)
     out: list[StuckAgent] = []
     for i in np.flatnonzero(stuck.any(axis=0)):
         col = stuck[:, i]
