@@ -3,7 +3,8 @@
 The node owns one row of `agent.brain.Brains` (its six tables, its structure estimate and its
 mission) and talks only through the bus seam and the vehicle seam. Per tick it drains what
 arrived since the last tick (peer broadcasts through the impairment model, its vehicle's state,
-missions, membership changes), runs the kernel with B = 1, broadcasts its own state on its
+missions, membership changes), merges its obstacle map's readings into its vehicle's
+(`agent.chart`), runs the kernel with B = 1, broadcasts its own state on its
 spatial cell's key and sends its velocity command to its vehicle. This module owns the run state
 (start, hold, resume, done), the tick and the loop; `agent.peers` owns the peer side of the bus
 (cells, membership, the receive path and its radius rule), `agent.report` what the node tells
@@ -26,6 +27,7 @@ from dataclasses import replace
 import numpy as np
 
 from agent.brain import Brains, TickInput
+from agent.chart import Chart
 from agent.peers import PeerLink, peer_state, readings
 from agent.report import NodeStats, StatusReporter, to_broadcast, worse_status
 from agent.vehicle import BusVehicle, Vehicle, VehicleError
@@ -72,6 +74,7 @@ class AgentNode:
         self.clock: Clock = system_clock() if clock is None else clock
         self.dt_s = s.dt_s
         self.capacity = obstacle_capacity
+        self.chart = Chart.from_scenario(s)  # the mission's obstacle map (agent.chart)
         self.brains = Brains(
             np.array([agent_id]),
             s.algorithm,
@@ -207,12 +210,13 @@ class AgentNode:
             if p.obstacles:  # most peers see none: their rows stay empty
                 pts[k], pmask[k] = readings(p.obstacles, self.capacity)
         own_pts, own_mask = readings(state.obstacles, self.capacity)
+        own_pts, own_mask = self.chart.merge(pos[None], own_pts[None], own_mask[None])
         inp = TickInput(
             now_s=sim_now,
             pos_m=pos[None],
             vel_m_s=np.asarray(state.vel_m_s, dtype=np.float64)[None],
-            sensed_points_m=own_pts[None],
-            sensed_mask=own_mask[None],
+            sensed_points_m=own_pts,
+            sensed_mask=own_mask,
             inbox_rows=np.zeros(len(peers), dtype=np.int64),
             inbox=peer_state(peers),
             inbox_points_m=pts,

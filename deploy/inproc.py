@@ -1,10 +1,11 @@
 """The in-process runner: the whole swarm in one process, each agent fed only what it would
 receive in the distributed runtime.
 
-Per frame: every vehicle's sensor is read; every agent receives the broadcasts its peers sent in
-the previous frame from within the broadcast radius R (a KD-tree over the senders' broadcast
-positions; the same rule the transport applies); the agents' logic runs once for all N rows
-(`agent.brain.Brains`, the same code an agent process runs with one row); the world integrates
+Per frame: every vehicle's sensor is read and every agent's obstacle map merged in (`agent.chart`,
+as an agent process does with its vehicle's readings); every agent receives the broadcasts its
+peers sent in the previous frame from within the broadcast radius R (a KD-tree over the senders'
+broadcast positions; the same rule the transport applies); the agents' logic runs once for all N
+rows (`agent.brain.Brains`, the same code an agent process runs with one row); the world integrates
 the commands, the obstacles and the wind (`world.world.World`, the same world the world node
 drives, with the same stop rules). Deterministic for a given scenario and seed.
 """
@@ -17,6 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from agent.brain import Brains, TickInput, TickOutput
+from agent.chart import Chart
 from agent.tables import PeerState
 from protocol.errors import ConfigError
 from protocol.impairment import impairing_fields
@@ -60,10 +62,11 @@ def _tick(
     world: World,
     sensed: tuple[np.ndarray, np.ndarray],
     outbox: TickOutput | None,
+    chart: Chart,
 ) -> TickOutput:
-    """One tick of every agent: its own vehicle and sensor, and the broadcasts its peers sent in
-    the previous tick from within the broadcast radius."""
-    points, mask = sensed
+    """One tick of every agent: its own vehicle, sensor and obstacle map, and the broadcasts its
+    peers sent in the previous tick from within the broadcast radius."""
+    points, mask = chart.merge(world.pos, *sensed)
     if outbox is None:
         rows = cols = np.zeros(0, dtype=np.int64)
         inbox = PeerState.none()
@@ -99,10 +102,11 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResul
         np.arange(n), s.algorithm, s.formation, s.route, s.comms, s.dt_s, len(world.sensed_field)
     )
     alive = np.ones(n, dtype=np.bool_)
+    chart = Chart.from_scenario(s)
     outbox: TickOutput | None = None
     t0 = time.perf_counter()
     while True:
-        out = _tick(brains, (world.tick + 1) * s.dt_s, world, world.sense(), outbox)
+        out = _tick(brains, (world.tick + 1) * s.dt_s, world, world.sense(), outbox, chart)
         st = brains.structure
         ended = world.record(
             commands_m_s=out.command_m_s,

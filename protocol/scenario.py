@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from msgspec import Meta
 
@@ -44,6 +44,7 @@ __all__ = [
     "OBSTACLE_KIND_FIELDS",
     "ObstacleConfig",
     "ObstacleKind",
+    "ObstacleMapConfig",
     "ObstacleRepulsion",
     "Orientation",
     "RouteConfig",
@@ -304,6 +305,26 @@ class SensorConfig:
     range_m: Positive = 15.0
 
 
+Charted = Annotated[
+    Literal["all", "none"] | tuple[NonNegativeInt, ...],
+    Meta(description="'all', 'none' or an array of obstacle indices"),
+]
+
+
+@dataclass(frozen=True)
+class ObstacleMapConfig:
+    """The obstacle map every agent carries with its mission (`agent.chart`, docs/algorithm.md,
+    "Obstacle map"): which of the scenario's `obstacles` are charted, `"all"` (the default: an
+    obstacle written in the mission is known to every agent), `"none"` (every obstacle is known
+    only through the sensor) or their indices in `obstacles`. Each agent reads the charted ones
+    around its own position, as far as `range_m`, with the sensor's geometry; an uncharted
+    obstacle is seen only by the sensor. With the default range (the sensor's default) and every
+    obstacle charted, a simulated agent reads exactly what its sensor reads."""
+
+    charted: Charted = "all"
+    range_m: Positive = 15.0
+
+
 @dataclass(frozen=True)
 class CommsConfig:
     """Broadcast radius R and message staleness, and the impairment of each receive path.
@@ -468,6 +489,7 @@ class Scenario:
     formation: FormationConfig = field(default_factory=FormationConfig)
     route: RouteConfig = field(default_factory=RouteConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()
+    obstacle_map: ObstacleMapConfig = field(default_factory=ObstacleMapConfig)
     wind: WindConfig = field(default_factory=WindConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
@@ -491,3 +513,13 @@ class Scenario:
     def obstacle_parts(self) -> int:
         """Convex parts the sensor reads (a union counts its parts): the obstacle table's size."""
         return sum(len(o.parts) if o.kind == ObstacleKind.UNION else 1 for o in self.obstacles)
+
+    @property
+    def charted(self) -> tuple[int, ...]:
+        """The indices in `obstacles` of the charted obstacles (`obstacle_map.charted`)."""
+        c = self.obstacle_map.charted
+        if c == "all":
+            return tuple(range(len(self.obstacles)))
+        if c == "none":
+            return ()
+        return tuple(c)

@@ -23,8 +23,9 @@ import enum
 import functools
 import math
 import re
+import types
 from collections.abc import Callable, Mapping
-from typing import Annotated, Any, TypeVar, get_args, get_origin, get_type_hints
+from typing import Annotated, Any, TypeVar, Union, get_args, get_origin, get_type_hints
 
 import msgspec
 
@@ -111,6 +112,11 @@ def _variadic_item(tp: object) -> object | None:
 def _child(tp: Any, step: str | int) -> Any:
     """The type one step (a field name or an array index) below `tp`, or None."""
     base, _ = _unwrap(tp)
+    if get_origin(base) in (
+        Union,
+        types.UnionType,
+    ):  # e.g. "all" | [indices]: the member that has steps
+        return next((c for c in (_child(a, step) for a in get_args(base)) if c is not None), None)
     if isinstance(step, str):
         return _hints(base).get(step) if _is_table(base) else None
     item = _variadic_item(base)
@@ -337,10 +343,25 @@ def _check_obstacle(
         _check_obstacle(part, f"{path}.parts[{i}]", _raw_at(written, ["parts", i]), True)
 
 
+def _check_obstacle_map(s: Scenario, path: str) -> None:
+    """Charted indices name obstacles of the scenario, each once."""
+    charted = s.obstacle_map.charted
+    if isinstance(charted, str):
+        return
+    n = len(s.obstacles)
+    for i, index in enumerate(charted):
+        if index >= n:
+            expected = f"an index into obstacles (0..{n - 1})" if n else "no index: no obstacles"
+            raise ConfigError(f"{path}.charted[{i}]", expected, index)
+        if index in charted[:i]:
+            raise ConfigError(f"{path}.charted[{i}]", "each obstacle charted once", index)
+
+
 def _check_scenario(s: Scenario, path: str, raw: object = None) -> None:
     _check_route(s.route, f"{path}.route")
     for i, o in enumerate(s.obstacles):
         _check_obstacle(o, f"{path}.obstacles[{i}]", _raw_at(raw, ["obstacles", i]))
+    _check_obstacle_map(s, f"{path}.obstacle_map")
     _check_comms(s.comms, f"{path}.comms")
     _check_algorithm(s.algorithm, f"{path}.algorithm")
     if s.obstacle_parts > MAX_OBSTACLE_PARTS:

@@ -23,7 +23,7 @@ PURE_KERNELS = (
     "agent/route.py",
     "agent/brain.py",
     "world/kinematics.py",
-    "world/obstacles.py",
+    "protocol/obstacles.py",
     "world/sensor.py",
     "world/wind.py",
     "protocol/frames.py",

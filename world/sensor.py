@@ -1,9 +1,11 @@
 """The range-limited obstacle sensor of the simulated vehicles.
 
-This module owns what a vehicle may know of the obstacles: for each vehicle and each obstacle, the
-obstacle's closest surface point, valid only where that point is within `range_m` (a whole obstacle
-is one reading: its closest point, docs/algorithm.md, notes). Entries out
+This module owns what a vehicle may know of the obstacles: `sense`, for each vehicle and each
+obstacle, the obstacle's closest surface point, valid only where that point is within `range_m`
+(a whole obstacle is one reading: its closest point, docs/algorithm.md, notes). Entries out
 of range are masked and zero-filled, so nothing beyond the sensor's reach leaks to an agent.
+The rule itself is `protocol.obstacles.sense`, re-exported here: an agent reads the charted
+obstacles of its map (`agent.chart`) with the same function, so both readings agree exactly.
 A pure kernel: numpy and the standard library only, no I/O, no clocks; it must not import `agent`
 or `deploy`.
 """
@@ -15,26 +17,9 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from world.obstacles import ObstacleField
+from protocol.obstacles import ObstacleField, sense
 
 __all__ = ["horizontal_scan", "sense"]
-
-
-def sense(
-    field: ObstacleField, pos_m: npt.ArrayLike, range_m: float
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
-    """Read the obstacle sensor of N vehicles at once.
-
-    pos_m (N, 3) metres ENU; `range_m` >= 0 (may be +inf). Returns `(points_m, mask)`:
-    points_m (N, n_obs, 3), the closest surface point of obstacle j seen from vehicle i, and
-    mask (N, n_obs) bool, True where that point's signed distance is <= `range_m` (a vehicle inside
-    an obstacle always sees it). Masked-out points are 0.0.
-    """
-    if math.isnan(range_m) or range_m < 0.0:
-        raise ValueError(f"range_m must be >= 0, got {range_m!r}")
-    points_m = field.closest_points(pos_m)
-    mask = field.signed_distance(pos_m) <= range_m
-    return np.where(mask[..., None], points_m, 0.0), mask
 
 
 def horizontal_scan(
