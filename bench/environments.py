@@ -2,18 +2,25 @@
 
 Run: python bench/environments.py [--count 60] [--families forest,wall,...] [--seed 0]
                                   [--jobs 2] [--out out/environments] [--write-toml DIR]
-                                  [--algorithm-preset defaults] [--dry-run]
+                                  [--algorithm-preset defaults] [--obstacles map|sensor|both]
+                                  [--dry-run] [--quiet]
 
 Environments come from bench/env_generator.py (seeded; each keeps a passage 3 D wide from start
-to destination). Each is flown in-process (deploy.inproc through deploy.outputs.fly) and, once,
-without its obstacles (same route, start, wind and seed) for the obstacle-free time. Success is
-arriving (world.rules.arrived) with zero collisions. Prints per family and overall: success rate,
-the median and 90th percentile of arrival time over obstacle-free time (arrived runs), stuck
-agent-seconds (world.stuck), the minimum obstacle clearance and agent separation, and wall time.
+to destination). Each is flown in-process (deploy.inproc through deploy.outputs.fly) in each
+obstacle mode (`OBSTACLE_MODES`: `map`, every obstacle charted in `[obstacle_map]` and read as
+far as `MAP_RANGE_M`; `sensor`, none charted, every obstacle known only through the sensor,
+today's flights) and, once, without its obstacles (same route, start, wind and seed) for the
+obstacle-free time. Success is arriving (world.rules.arrived) with zero collisions. Prints per
+mode, family and overall: success rate, the median and 90th percentile of arrival time over
+obstacle-free time (arrived runs), stuck agent-seconds (world.stuck), the minimum obstacle
+clearance and agent separation, and wall time; with both modes, their headline figures side by
+side (bench/env_report.py).
 
-Writes OUT/results.json (one record per environment and preset; environments already there are
-skipped, so an interrupted run resumes) and OUT/plots/FAMILY.png. `--write-toml DIR` writes
-each environment as DIR/ID.toml, which `skyflock run DIR/ID.toml --backend inproc` flies alone.
+Writes OUT/results.json (one record per environment, preset and mode, saved after each
+environment; those already there are skipped, so an interrupted run resumes with the same
+command) and OUT/plots/FAMILY.png (success, T/T_free and clearance, per mode). A progress line
+per environment goes to stderr (a bar on a terminal). `--write-toml DIR` writes each environment
+as flown, DIR/ID-MODE.toml, which `skyflock run DIR/ID-MODE.toml --backend inproc` flies alone.
 `--algorithm-preset` names an `[algorithm]` preset (`PRESETS`: `defaults`, the shipped
 defaults; `printed`, the paper's algorithm as printed, `protocol.scenario.ALGORITHM_PRESETS`);
 a new preset is one entry there.
@@ -39,14 +46,21 @@ if __package__ in (None, ""):  # run as a script: the repository root, not bench
 
 from bench.env_generator import (  # noqa: E402
     FAMILIES,
+    Environment,
     environment,
     environments,
     scenario_toml,
     with_algorithm,
 )
+from bench.env_report import mode_of, plot_family, side_by_side, table  # noqa: E402
 from deploy.outputs import fly, outcome_text, scenario_metrics  # noqa: E402
-from protocol.scenario import ALGORITHM_PRESETS, AlgorithmPreset, Scenario  # noqa: E402
-from protocol.scenario_file import load_scenario  # noqa: E402
+from protocol.scenario import (  # noqa: E402
+    ALGORITHM_PRESETS,
+    AlgorithmPreset,
+    ObstacleMapConfig,
+    Scenario,
+)
+from protocol.scenario_file import load_scenario, validate_scenario  # noqa: E402
 
 PRESETS: dict[str, dict[str, Any]] = {
     "defaults": {},
@@ -59,6 +73,18 @@ PRINTED = AlgorithmPreset.PRINTED
 PRESETS[PRINTED.value] = {**ALGORITHM_PRESETS[PRINTED], "preset": PRINTED}
 
 
+MAP_RANGE_M = 30.0
+"""How far around itself an agent reads its map in the `map` mode: twice the sensor's 15 m (a map
+has no physical reach; 30 m covers an agent's braking distance and the obstacle boundary with room
+to spare, and keeps the obstacle table small)."""
+OBSTACLE_MODES: dict[str, ObstacleMapConfig] = {
+    "map": ObstacleMapConfig(charted="all", range_m=MAP_RANGE_M),
+    "sensor": ObstacleMapConfig(charted="none"),
+}
+"""`[obstacle_map]` per obstacle mode: `map`, every obstacle charted (with the sensor on, as in
+every simulated flight); `sensor`, none, every obstacle known only through the sensor."""
+
+
 def apply_preset(s: Scenario, preset: str) -> Scenario:
     return with_algorithm(s, **PRESETS[preset]) if PRESETS[preset] else s
 
@@ -69,24 +95,46 @@ def _flight(s: Scenario) -> tuple[dict[str, Any], float]:
     return m, time.perf_counter() - t0
 
 
-def fly_environment(job: tuple[str, int, int, str]) -> dict[str, Any]:
-    """Fly one environment (family, index, seed, preset) and its obstacle-free twin; the record."""
-    family, index, seed, preset = job
-    env = environment(family, index, seed)
+def flown_scenario(env: Environment, preset: str, mode: str) -> Scenario:
+    """The scenario an environment is flown as: its preset and its obstacle mode applied."""
     s = apply_preset(env.scenario, preset)
-    m, wall = _flight(s)
+    return validate_scenario(replace(s, obstacle_map=OBSTACLE_MODES[mode]))
+
+
+def fly_environment(job: tuple[str, int, int, str, tuple[str, ...]]) -> list[dict[str, Any]]:
+    """Fly one environment (family, index, seed, preset) in each of its obstacle modes, and its
+    obstacle-free twin once (no obstacles, so the same flight in every mode); one record each."""
+    family, index, seed, preset, modes = job
+    env = environment(family, index, seed)
+    flights = {mode: _flight(flown_scenario(env, preset, mode)) for mode in modes}
+    s = flown_scenario(env, preset, modes[0])
     if s.obstacles:
-        free, free_wall = _flight(replace(s, obstacles=()))
+        free, free_wall = _flight(replace(s, obstacles=(), obstacle_map=OBSTACLE_MODES["sensor"]))
     else:
-        free, free_wall = m, 0.0
+        free, free_wall = flights[modes[0]]
+    return [_record(env, seed, s, preset, mode, *flights[mode], free, free_wall) for mode in modes]
+
+
+def _record(
+    env: Environment,
+    seed: int,
+    s: Scenario,
+    preset: str,
+    mode: str,
+    m: dict[str, Any],
+    wall: float,
+    free: dict[str, Any],
+    free_wall: float,
+) -> dict[str, Any]:
     t = m["duration_s"] if m["arrived"] else None
     t_free = free["duration_s"] if free["arrived"] else None
     collisions = m["collisions"]["total"]
     return {
         "id": env.id,
         "preset": preset,
-        "family": family,
-        "index": index,
+        "obstacles": mode,
+        "family": env.family,
+        "index": env.index,
         "seed": seed,
         "difficulty": env.difficulty,
         "params": env.params,
@@ -135,76 +183,44 @@ def save_results(path: Path, records: list[dict[str, Any]]) -> None:
     tmp.replace(path)
 
 
-def _fmt(x: float | None, digits: int = 2) -> str:
-    return "-" if x is None else f"{x:.{digits}f}"
+# --- command line ------------------------------------------------------------------------------
 
 
-def _row(name: str, rs: list[dict[str, Any]]) -> str:
-    ratios = [r["time_ratio"] for r in rs if r["time_ratio"] is not None]
-    clr = [r["min_clearance_m"] for r in rs if r["min_clearance_m"] is not None]
-    sep = [r["min_separation_m"] for r in rs if r["min_separation_m"] is not None]
-    ok = sum(r["success"] for r in rs)
+def write_tomls(
+    envs: list[Environment], out: Path, preset: str, modes: list[str], seed: int
+) -> None:
+    """Each environment as flown, OUT/ID-MODE.toml, checked to load back to that scenario."""
+    out.mkdir(parents=True, exist_ok=True)
+    for e in envs:
+        for mode in modes:
+            s = flown_scenario(e, preset, mode)
+            header = (
+                f"{e.id}: generated by bench/environments.py --seed {seed} "
+                f"--algorithm-preset {preset} --obstacles {mode}\n{e.params}"
+            )
+            toml = out / f"{e.id}-{mode}.toml"
+            toml.write_text(scenario_toml(s, header))
+            if load_scenario(toml) != s:
+                raise AssertionError(f"{toml} does not load to the scenario it was written from")
+    print(f"wrote {len(envs) * len(modes)} scenario files to {out}", file=sys.stderr)
+
+
+def progress_line(done: int, total: int, elapsed_s: float, recs: list[dict[str, Any]]) -> str:
+    """`[12/300] wall-0-3: map ok 1.21, sensor timed_out; 2 min, about 48 min left`."""
+    left = elapsed_s / done * (total - done) if done else 0.0
+    said = ", ".join(
+        f"{r['obstacles']} "
+        + (f"ok {_ratio(r)}" if r["success"] else f"{r['outcome']}, {r['collisions']} collisions")
+        for r in recs
+    )
     return (
-        f"| {name} | {len(rs)} | {ok}/{len(rs)} ({100.0 * ok / len(rs):.0f} %) | "
-        f"{sum(r['arrived'] for r in rs)} | {sum(r['collisions'] > 0 for r in rs)} | "
-        f"{_fmt(float(np.median(ratios)) if ratios else None)} | "
-        f"{_fmt(float(np.percentile(ratios, 90)) if ratios else None)} | "
-        f"{sum(r['stuck_agent_s'] for r in rs):.0f} | {sum(r['stuck_agents'] > 0 for r in rs)} | "
-        f"{_fmt(min(clr) if clr else None)} | {_fmt(min(sep) if sep else None)} | "
-        f"{np.median([r['wall_s'] + r['free_wall_s'] for r in rs]):.0f} |"
+        f"[{done}/{total}] {recs[0]['id']}: {said}; "
+        f"{elapsed_s / 60.0:.0f} min, about {left / 60.0:.0f} min left"
     )
 
 
-def table(records: list[dict[str, Any]], families: tuple[str, ...]) -> str:
-    """The markdown table: one row per family and one overall."""
-    lines = [
-        "| family | envs | success | arrived | runs with collisions | median T/T_free | "
-        "p90 T/T_free | stuck agent-s | runs with stuck agents | min clearance m | "
-        "min separation m | median wall s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for fam in families:
-        rs = [r for r in records if r["family"] == fam]
-        if rs:
-            lines.append(_row(fam, rs))
-    if records:
-        lines.append(_row("**all**", records))
-    return "\n".join(lines)
-
-
-def plot_family(records: list[dict[str, Any]], family: str, path: Path) -> None:
-    """T/T_free against difficulty (failures as red crosses on top) and stuck agent-seconds
-    against the number of agents."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rs = [r for r in records if r["family"] == family]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
-    try:
-        ok = [r for r in rs if r["success"] and r["time_ratio"] is not None]
-        bad = [r for r in rs if not r["success"]]
-        top = max([r["time_ratio"] for r in ok] + [1.5]) * 1.1
-        a.scatter([r["difficulty"] for r in ok], [r["time_ratio"] for r in ok], c="tab:blue")
-        a.scatter([r["difficulty"] for r in bad], [top] * len(bad), c="tab:red", marker="x")
-        a.axhline(1.5, color="gray", ls="--", lw=0.8)
-        a.set(xlabel="difficulty u", ylabel="arrival time / obstacle-free time")
-        a.set_title(f"{family}: {len(ok)}/{len(rs)} succeed (failures at top)")
-        b.scatter(
-            [r["agents"] for r in rs],
-            [r["stuck_agent_s"] for r in rs],
-            c=["tab:blue" if r["success"] else "tab:red" for r in rs],
-        )
-        b.set_xscale("log")
-        b.set(xlabel="agents", ylabel="stuck agent-seconds", title="stuck time (red: failed)")
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-    finally:
-        plt.close(fig)
-
-
-# --- command line ------------------------------------------------------------------------------
+def _ratio(r: dict[str, Any]) -> str:
+    return "-" if r["time_ratio"] is None else f"{r['time_ratio']:.2f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -214,62 +230,81 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2, help="worker processes")
     ap.add_argument("--out", type=Path, default=Path("out/environments"))
-    ap.add_argument("--write-toml", type=Path, metavar="DIR", help="write DIR/ID.toml")
+    ap.add_argument("--write-toml", type=Path, metavar="DIR", help="write DIR/ID-MODE.toml")
     ap.add_argument("--algorithm-preset", choices=sorted(PRESETS), default="defaults")
+    ap.add_argument(
+        "--obstacles",
+        choices=("map", "sensor", "both"),
+        default="both",
+        help="map: every obstacle charted; sensor: none (sensor only); both (default)",
+    )
     ap.add_argument("--dry-run", action="store_true", help="generate (and write) only")
-    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--quiet", action="store_true", help="no progress")
     args = ap.parse_args(argv)
     families = tuple(f for f in args.families.split(",") if f)
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:
         ap.error(f"--families: unknown {unknown}; expected some of {', '.join(FAMILIES)}")
+    if args.count < 1 or args.jobs < 1:
+        ap.error("--count and --jobs: at least 1")
+    modes = list(OBSTACLE_MODES) if args.obstacles == "both" else [args.obstacles]
+    preset = args.algorithm_preset
     envs = environments(args.count, families, args.seed)
     if args.write_toml is not None:
-        args.write_toml.mkdir(parents=True, exist_ok=True)
-        for e in envs:
-            header = f"{e.id}: generated by bench/environments.py --seed {args.seed}\n{e.params}"
-            toml = args.write_toml / f"{e.id}.toml"
-            toml.write_text(scenario_toml(e.scenario, header))
-            if load_scenario(toml) != e.scenario:
-                raise AssertionError(f"{toml} does not load to the scenario it was written from")
-        print(f"wrote {len(envs)} scenario files to {args.write_toml}", file=sys.stderr)
+        write_tomls(envs, args.write_toml, preset, modes, args.seed)
     if args.dry_run:
         return 0
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "results.json"
     records = load_results(path)
-    done = {(r["id"], r["preset"]) for r in records}
-    jobs = [
-        (e.family, e.index, args.seed, args.algorithm_preset)
-        for e in envs
-        if (e.id, args.algorithm_preset) not in done
-    ]
-    print(f"{len(envs)} environments, {len(jobs)} to fly ({args.jobs} jobs)", file=sys.stderr)
+    done = {(r["id"], r["preset"], mode_of(r)) for r in records}
+    jobs = []
+    for e in envs:
+        todo = tuple(m for m in modes if (e.id, preset, m) not in done)
+        if todo:
+            jobs.append((e.family, e.index, args.seed, preset, todo))
+    print(
+        f"{len(envs)} environments x {'/'.join(modes)}, {len(jobs)} to fly ({args.jobs} jobs); "
+        f"records in {path} (rerun the same command to resume)",
+        file=sys.stderr,
+    )
     t0 = time.perf_counter()
     if jobs:
         from tqdm import tqdm
 
-        quiet = args.quiet or not sys.stderr.isatty()
+        bar_on = not args.quiet and sys.stderr.isatty()
         with (
             Pool(args.jobs) as pool,
-            tqdm(total=len(jobs), unit="env", disable=quiet, file=sys.stderr) as bar,
+            tqdm(total=len(jobs), unit="env", disable=not bar_on, file=sys.stderr) as bar,
         ):
-            for rec in pool.imap_unordered(fly_environment, jobs):
-                records.append(rec)
+            for k, recs in enumerate(pool.imap_unordered(fly_environment, jobs), 1):
+                records.extend(recs)
                 save_results(path, records)
                 bar.update(1)
-                if not rec["success"]:
-                    bar.write(f"{rec['id']}: {rec['summary']}", file=sys.stderr)
+                line = progress_line(k, len(jobs), time.perf_counter() - t0, recs)
+                if bar_on:
+                    bar.set_postfix_str(line.split("] ", 1)[1][:60])
+                    for r in recs:
+                        if not r["success"]:
+                            bar.write(f"{r['id']} ({r['obstacles']}): {r['summary']}")
+                elif not args.quiet:
+                    print(line, file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
     ids = {e.id for e in envs}
-    mine = [r for r in records if r["id"] in ids and r["preset"] == args.algorithm_preset]
-    print(f"\npreset {args.algorithm_preset}, seed {args.seed}, {len(mine)} environments")
-    print(table(mine, families))
+    mine = [r for r in records if r["id"] in ids and r["preset"] == preset and mode_of(r) in modes]
+    for mode in modes:
+        rs = [r for r in mine if mode_of(r) == mode]
+        print(f"\npreset {preset}, obstacles {mode}, seed {args.seed}, {len(rs)} environments")
+        print(table(rs, families))
+    if len(modes) > 1:
+        print(f"\npreset {preset}, seed {args.seed}: {' / '.join(modes)} side by side")
+        print(side_by_side(mine, families, modes))
     print(f"\nflown in {wall:.0f} s wall with {args.jobs} jobs", file=sys.stderr)
     (args.out / "plots").mkdir(exist_ok=True)
     for fam in families:
         if any(r["family"] == fam for r in mine):
             plot_family(mine, fam, args.out / "plots" / f"{fam}.png")
+    print(f"plots in {args.out / 'plots'}", file=sys.stderr)
     return 0
 
 

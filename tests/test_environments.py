@@ -110,3 +110,69 @@ def test_a_tiny_flight_reports_its_outcome_and_no_stuck_agent() -> None:
     m = scenario_metrics(fly(s))
     assert m["outcome"] == "arrived"
     assert m["stuck"] == []
+
+
+def _record(env_id: str, family: str, mode: str, success: bool) -> dict[str, object]:
+    return {
+        "id": env_id,
+        "preset": "defaults",
+        "obstacles": mode,
+        "family": family,
+        "difficulty": 0.3,
+        "outcome": "arrived" if success else "timed_out",
+        "arrived": success,
+        "collisions": 0,
+        "success": success,
+        "time_ratio": 1.2 if success else None,
+        "stuck_agent_s": 0.0 if success else 40.0,
+        "stuck_agents": 0 if success else 2,
+        "min_clearance_m": 2.5,
+        "min_separation_m": 3.0,
+        "wall_s": 1.0,
+        "free_wall_s": 1.0,
+        "summary": "arrived" if success else "did not arrive (timed_out)",
+    }
+
+
+def test_each_obstacle_mode_flies_its_map_and_the_toml_says_so(tmp_path: Path) -> None:
+    from bench.environments import MAP_RANGE_M, flown_scenario, write_tomls
+
+    env = environment("trap", 0, 0)
+    charted = flown_scenario(env, "defaults", "map")
+    blind = flown_scenario(env, "defaults", "sensor")
+    assert charted.charted == tuple(range(len(env.scenario.obstacles))) and blind.charted == ()
+    assert charted.obstacle_map.range_m == MAP_RANGE_M
+    assert replace(charted, obstacle_map=blind.obstacle_map) == blind  # nothing else differs
+    write_tomls([env], tmp_path, "defaults", ["map", "sensor"], 0)
+    assert load_scenario(tmp_path / f"{env.id}-sensor.toml") == blind
+    assert load_scenario(tmp_path / f"{env.id}-map.toml") == charted
+
+
+def test_a_finished_run_resumes_to_its_tables_and_plots_without_flying(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from bench.environments import main, save_results
+
+    ids = [("wall-0-0", "wall"), ("trap-0-0", "trap")]
+    records = [
+        _record(i, f, m, m == "map" or f == "wall") for i, f in ids for m in ("map", "sensor")
+    ]
+    save_results(tmp_path / "results.json", records)
+    assert main(["--count", "2", "--families", "wall,trap", "--out", str(tmp_path)]) == 0
+    out, err = capsys.readouterr()
+    assert "0 to fly" in err
+    assert "obstacles map" in out and "obstacles sensor" in out
+    side = out.split("side by side")[1]
+    assert "| trap | 1 | 1/1 (100 %) / 0/1 (0 %) |" in side
+    assert "| **all** | 2 | 2/2 (100 %) / 1/2 (50 %) |" in side
+    assert (tmp_path / "plots" / "wall.png").stat().st_size > 0
+    assert (tmp_path / "plots" / "trap.png").stat().st_size > 0
+
+
+def test_the_progress_line_counts_and_names_each_mode() -> None:
+    from bench.environments import progress_line
+
+    recs = [_record("wall-0-3", "wall", "map", True), _record("wall-0-3", "wall", "sensor", False)]
+    line = progress_line(12, 300, 120.0, recs)
+    assert line.startswith("[12/300] wall-0-3: map ok 1.20, sensor timed_out, 0 collisions;")
+    assert line.endswith("2 min, about 48 min left")
