@@ -119,17 +119,31 @@ def plot_family(records: list[dict[str, Any]], family: str, path: Path) -> None:
             rate = 100.0 * sum(r["success"] for r in mine) / len(mine)
             a.bar(k, rate, color=colour)
             a.text(k, rate + 1.0, f"{sum(r['success'] for r in mine)}/{len(mine)}", ha="center")
+            # The map's marks are large rings, the sensor's small dots: equal results overlap
+            # visibly instead of hiding one mode.
+            mark = (
+                {"s": 70, "facecolors": "none", "edgecolors": colour}
+                if k == 0
+                else {
+                    "s": 16,
+                    "c": colour,
+                }
+            )
             x = [r["difficulty"] for r in ok]
-            b.scatter(x, [r["time_ratio"] for r in ok], c=colour, s=18, label=mode)
-            b.scatter([r["difficulty"] for r in bad], [top] * len(bad), c=colour, marker="x")
+            b.scatter(x, [r["time_ratio"] for r in ok], label=mode, **mark)
+            b.scatter(
+                [r["difficulty"] for r in bad],
+                [top] * len(bad),
+                c=colour,
+                marker="x",
+                s=70 if k == 0 else 30,
+            )
             clr = [r for r in mine if r["min_clearance_m"] is not None]
             c.scatter(
                 [r["difficulty"] for r in clr],
                 [r["min_clearance_m"] for r in clr],
-                c=colour,
-                s=18,
-                marker="o" if mode == "map" else "^",
                 label=mode,
+                **mark,
             )
         a.set_xticks(range(len(modes)), modes)
         a.set(ylim=(0, 110), ylabel="success %", title=f"{family}: success (arrived, 0 collisions)")
@@ -140,6 +154,7 @@ def plot_family(records: list[dict[str, Any]], family: str, path: Path) -> None:
         c.set(xlabel="difficulty u", ylabel="min obstacle clearance m", title="clearance")
         if modes:
             b.legend(loc="upper left")
+            c.legend(loc="best")
         fig.tight_layout()
         fig.savefig(path, dpi=110)
     finally:
