@@ -115,6 +115,30 @@ def test_the_map_changes_no_trajectory_when_it_reads_what_the_sensor_reads() -> 
     np.testing.assert_array_equal(a, b)
 
 
+def test_with_the_map_alone_a_swarm_flies_as_with_the_sensor(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """An aircraft's autopilot streams no obstacle readings: with every obstacle charted, its
+    agents fly exactly as the simulated ones with their sensor and no map."""
+    base = replace(
+        load_scenario("obstacles"),
+        agents=AgentsConfig(count=4, start_centre_m=(40.0, 0.0, 20.0)),
+        run=RunConfig(max_duration_s=6.0),
+    )
+    sensor_only = run_inproc(replace(base, obstacle_map=ObstacleMapConfig(charted="none")))
+
+    def blind(self: World) -> tuple[np.ndarray, np.ndarray]:
+        n, p = self.pos.shape[0], len(self.sensed_field)
+        return np.zeros((n, p, 3)), np.zeros((n, p), dtype=np.bool_)
+
+    monkeypatch.setattr(World, "sense", blind)
+    map_only = run_inproc(replace(base, obstacle_map=ObstacleMapConfig(charted="all")))
+    unmapped = run_inproc(replace(base, obstacle_map=ObstacleMapConfig(charted="none")))
+    a, b, c = (r.recording.positions_m for r in (sensor_only, map_only, unmapped))
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)  # blind and unmapped, the swarm flies another path
+
+
 def test_the_map_reaches_an_agent_process_with_its_resolved_scenario(tmp_path: Path) -> None:
     """The launcher hands every agent OUT/scenario.json; the agent's node reads its map from it
     and flies with it although its vehicle reports no obstacle at all."""
