@@ -75,8 +75,8 @@ PRESETS[PRINTED.value] = {**ALGORITHM_PRESETS[PRINTED], "preset": PRINTED}
 
 MAP_RANGE_M = 30.0
 """How far around itself an agent reads its map in the `map` mode: twice the sensor's 15 m (a map
-has no physical reach; 30 m covers an agent's braking distance and the obstacle boundary with room
-to spare, and keeps the obstacle table small)."""
+has no physical reach; 30 m covers the obstacle boundary and the braking distance at v_max, 14 m
+with its margin, with room to spare). docs/results.md, "Obstacle map", measures it."""
 OBSTACLE_MODES: dict[str, ObstacleMapConfig] = {
     "map": ObstacleMapConfig(charted="all", range_m=MAP_RANGE_M),
     "sensor": ObstacleMapConfig(charted="none"),
