@@ -38,6 +38,8 @@ from agent.liveness import (
     EscapeState,
     WaitState,
     escape_tick,
+    never_heard,
+    rally_input,
     restore_error,
     update_wait,
 )
@@ -89,7 +91,10 @@ class Brains:
         comms: CommsConfig,
         dt_s: float,
         obstacle_capacity: int,
+        rally_m: tuple[float, float, float] | None = None,
     ) -> None:
+        """`rally_m`: the mission's rally point for agents that hear no peer (agent.liveness);
+        None: no rally point, such an agent starts a structure of its own (Eq 3)."""
         self.ids = np.asarray(ids, dtype=np.int64)
         self.cfg = algorithm
         self.formation = formation
@@ -106,6 +111,8 @@ class Brains:
         self.first_tick_s: float | None = None
         self.wait = WaitState.empty(b)
         self.escape = EscapeState.empty(b)
+        self.rally_m = None if rally_m is None else np.asarray(rally_m, dtype=np.float64)
+        self.heard = np.zeros(b, dtype=np.bool_)  # any peer since the start: sticky
         self.set_members(self.ids)
 
     # Membership ---------------------------------------------------------------------------
@@ -179,6 +186,7 @@ class Brains:
             self.first_tick_s = now_s
         stale = self.comms.stale_after_s
         self.peers = self.peers.merge(inbox_rows, inp.inbox, now_s, stale, inp.inbox_index)
+        self.heard = self.heard | (self.peers.count() > 0)
         own_rows = np.arange(self.ids.shape[0])
         obs = self.obstacles.update(pos_m, own_rows, sensed_points_m, sensed_mask, now_s, stale)
         if len(inbox_rows):
@@ -206,6 +214,12 @@ class Brains:
         slot_vel = st.vel_m_s + st.turn_rate_rad_s[:, None] * np.stack(
             [-lever[:, 1], lever[:, 0], np.zeros_like(lever[:, 0])], -1
         )
+        rally = self._rallying(now_s)
+        if rally.any():
+            assert self.rally_m is not None
+            error_k, slot_vel = rally_input(pos_m, error, slot_vel, rally, self.rally_m)
+        else:
+            error_k = error
         private = classify(
             pos_m,
             self.peers,
@@ -222,7 +236,7 @@ class Brains:
         kernel_in = ControlInput(
             pos_m=pos_m,
             vel_m_s=self.vel_state_m_s,
-            error_m=error,
+            error_m=error_k,
             structure_vel_m_s=slot_vel,
             dest_error_m=target - pos_m,
             peer_pos_m=e.pos_m[take],
@@ -240,7 +254,7 @@ class Brains:
         if cfg.stuck_escape:
             cmd, mode = self._escape(kernel_in, cmd, mode)
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
-        idle = ~st.initialised & (mode == Mode.FORMATION)
+        idle = ~st.initialised & ~rally & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)
         self.vel_state_m_s = cmd
         self.seq = self.seq + 1
@@ -268,7 +282,8 @@ class Brains:
         st = self.structure
         first = now_s if self.first_tick_s is None else self.first_tick_s
         waited = now_s - first >= self.cfg.init_wait_s
-        ready = ~st.initialised & ((self.peers.count() + 1 >= self.count) | waited)
+        alone = self._alone()
+        ready = ~st.initialised & ((self.peers.count() + 1 >= self.count) | (waited & ~alone))
         if not ready.any():
             return
         mean_pos, n = _masked_mean(self.peers.entries.pos_m, self.peers.valid)
@@ -287,6 +302,19 @@ class Brains:
             heading_rad=np.where(ready, heading, st.heading_rad),
             start_s=np.where(ready, now_s, st.start_s),
         )
+
+    def _alone(self) -> np.ndarray:
+        """(B,) rows that have heard no peer since the start and wait for one (agent.liveness);
+        a row that has heard peers and lost them is not alone: it keeps its structure."""
+        return never_heard(
+            self.heard, self.count, self.cfg.rally_point and self.rally_m is not None
+        )
+
+    def _rallying(self, now_s: float) -> np.ndarray:
+        """(B,) alone rows past `init_wait_s`: they head for the rally point."""
+        first = now_s if self.first_tick_s is None else self.first_tick_s
+        waited = now_s - first >= self.cfg.init_wait_s
+        return self._alone() & ~self.structure.initialised & waited
 
     def _target(self, now_s: float) -> np.ndarray:
         st = self.structure

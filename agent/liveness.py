@@ -7,13 +7,30 @@
   restarts) when no known agent lags any more. Likewise the first formation: `form_wait_s`
   after the structure exists, the route's target replaces the virtual one (section 3.2) even
   if the formation has not been complete yet.
-- Stuck detection and escape (`[algorithm] stuck_escape`): an agent near an obstacle whose
-  distance to its slot has not shrunk by `stuck_progress_m` for `stuck_after_s` follows the
+- Stuck detection and escape (`[algorithm] stuck_escape`): an agent is stuck when, for
+  `stuck_after_s`, it has been near an obstacle (a known point within the obstacle boundary)
+  without progress towards its slot. Progress is either its distance to the slot dropping
+  `stuck_progress_m` below the best since the last progress, or its own displacement since then,
+  along the direction to the slot, reaching `stuck_progress_m` (it follows a slot that moves on).
+  An agent whose slot is itself blocked, within the obstacle boundary of a known obstacle point
+  while the structure carries it on (the slot moves at over `SLOT_MOVING_M_S`), is not stuck:
+  the structure moves the slot out and the paper's modes resolve it. A stuck agent follows the
   boundary of the nearest known obstacle point (Bug family): horizontally along the surface on
   one turning side, at `escape_standoff_m` from it, at `escape_speed_m_s`. It leaves when its
   slot lies on the open side of that surface (the direction to the slot points away from the
-  obstacle), or after `escape_max_s`; an episode that ended on the bound makes the next one turn
-  the other way.
+  obstacle, and into none of the other known surfaces within the obstacle boundary) and the
+  face where the episode started no longer stands between the agent and its slot. An
+  episode that has followed one side for its bound (`escape_max_s` at first) turns round at
+  once and follows the other side for twice as long (a doubling search along the boundary, so
+  each turn reaches past the farthest point of the one before); it does not hand the agent
+  back to the paper's modes in between, since those have already failed there.
+- Joining from a wide start (`[algorithm] rally_point`): an agent that has heard no peer since
+  its start, once `init_wait_s` has passed (when Eq 3 would otherwise start a structure of its
+  own), keeps no structure and heads for the rally point every agent knows from the mission
+  (the centre of the start area, `[agents] start_centre_m`), with Algorithm 1's avoidance as
+  usual, until it hears a peer; then Eq 3 starts its structure and consensus joins it to the
+  group's. An agent that has heard a peer before and loses them keeps its structure and flies
+  on as before: the rally point is for the never-heard only (`never_heard`).
 
 Shapes: ego arrays (B,) and (B, 3); peer arrays (B, K, 3) with a (B, K) mask; obstacle points
 (B, O, 3) with a (B, O) mask. No I/O, no clocks, no logging.
@@ -23,7 +40,7 @@ This module imports numpy, the standard library and protocol's pure type modules
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -33,6 +50,7 @@ from protocol.types import Mode
 
 __all__ = [
     "LEAVE_COS",
+    "SLOT_MOVING_M_S",
     "EscapeState",
     "WaitState",
     "boundary_velocity",
@@ -40,6 +58,10 @@ __all__ = [
     "escape_command",
     "escape_tick",
     "nearest_point",
+    "open_toward",
+    "past_hit",
+    "never_heard",
+    "rally_input",
     "restore_error",
     "update_escape",
     "update_wait",
@@ -50,7 +72,9 @@ LEAVE_COS = 0.7
 """An escape ends when the direction to the slot is within acos(0.7) = 46 degrees of the
 surface's outward normal: the slot lies clearly on the open side, and the straight way to it
 leaves the surface (with 0.3, 73 degrees, agents leaving at a corner cut back past it at 0.9 m)."""
-_Z = np.array([0.0, 0.0, 1.0])
+SLOT_MOVING_M_S = 0.5
+"""A slot moving faster than this is carried on by the structure (the bounded wait's own
+threshold for a structure that is not held)."""
 
 
 @dataclass(frozen=True)
@@ -67,24 +91,32 @@ class WaitState:
 
 @dataclass(frozen=True)
 class EscapeState:
-    """Per row: the stuck detector (best distance to the slot since the last progress, time
-    without progress near an obstacle) and the escape episode (side +1 left / -1 right / 0
-    none, its age, the side the next episode must take, 0 for the geometry's choice)."""
+    """Per row: the stuck detector (best distance to the slot since the last progress, the
+    agent's position at the last progress, NaN before the first tick, time without progress
+    near an obstacle) and the escape episode (side +1 left / -1 right / 0 none, the time on
+    that side, the bound after which it turns round, and the hit point where it started with
+    that surface's horizontal outward normal)."""
 
     best_m: np.ndarray
+    anchor_m: np.ndarray
     since_s: np.ndarray
     side: np.ndarray
     elapsed_s: np.ndarray
-    next_side: np.ndarray
+    limit_s: np.ndarray
+    hit_m: np.ndarray
+    hit_normal: np.ndarray
 
     @classmethod
     def empty(cls, rows: int) -> EscapeState:
         return cls(
             best_m=np.full(rows, np.inf),
+            anchor_m=np.full((rows, 3), np.nan),
             since_s=np.zeros(rows),
             side=np.zeros(rows, dtype=np.int8),
             elapsed_s=np.zeros(rows),
-            next_side=np.zeros(rows, dtype=np.int8),
+            limit_s=np.zeros(rows),
+            hit_m=np.zeros((rows, 3)),
+            hit_normal=np.zeros((rows, 3)),
         )
 
 
@@ -125,6 +157,27 @@ def update_wait(
     released = (state.released | (held_s >= bound_s)) & lagging
     held_s = np.where(released, 0.0, held_s)
     return WaitState(held_s=held_s, released=released)
+
+
+# Joining from a wide start ---------------------------------------------------------------------
+def never_heard(heard: np.ndarray, members: np.ndarray, enabled: bool) -> np.ndarray:
+    """(B,) rows that wait for a peer before starting a structure: the rule is `enabled`, the
+    row has heard no peer since its start (`heard` is sticky: a peer lost in mid-flight does
+    not clear it) and its formation has other members."""
+    return enabled & ~heard & (members > 1)
+
+
+def rally_input(
+    pos_m: np.ndarray,
+    error_m: np.ndarray,
+    slot_vel_m_s: np.ndarray,
+    rallying: np.ndarray,
+    rally_m: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(D_i, V_i) for Algorithm 1: for `rallying` rows the rally point stands in for the slot,
+    still (the agent flies Eq 15 to it and avoids as usual); other rows keep theirs."""
+    r = rallying[:, None]
+    return np.where(r, rally_m - pos_m, error_m), np.where(r, 0.0, slot_vel_m_s)
 
 
 # Stuck detection and escape --------------------------------------------------------------------
@@ -187,43 +240,95 @@ def boundary_velocity(
     return np.where((d > 1e-3)[:, None], v, toward)
 
 
+def open_toward(
+    pos_m: np.ndarray, goal_m: np.ndarray, points_m: np.ndarray, mask: np.ndarray, radius_m: float
+) -> np.ndarray:
+    """(B,) whether the goal vector `goal_m` leaves the obstacles: horizontally, it lies within
+    acos(LEAVE_COS) of the nearest known point's outward normal and heads into none of the
+    other known points within `radius_m` (in a concave corner the nearest face alone would
+    call the way into the other face open). True where no point is known."""
+    _, d_near = nearest_point(pos_m, points_m, mask)
+    away = pos_m[:, None, :] - points_m
+    away[..., 2] = 0.0
+    g = goal_m.copy()
+    g[:, 2] = 0.0
+    d = np.linalg.norm(away, axis=-1)
+    cos = np.einsum("bki,bi->bk", away, g) / np.maximum(
+        d * np.linalg.norm(g, axis=-1)[:, None], _EPS
+    )
+    d3 = np.linalg.norm(pos_m[:, None, :] - points_m, axis=-1)
+    nearest = mask & (d3 <= d_near[:, None])
+    around = mask & (d3 <= radius_m)
+    leaves = (nearest & (cos > LEAVE_COS)).any(axis=1)
+    into = (around & (cos < 0.0)).any(axis=1)
+    return ~np.isfinite(d_near) | (leaves & ~into)
+
+
+def past_hit(state: EscapeState, pos_m: np.ndarray, goal_m: np.ndarray) -> np.ndarray:
+    """(B,) for escaping rows, whether the surface that stopped the agent (its hit point and
+    normal) no longer stands between it and its slot: the goal vector `goal_m` no longer points
+    into that face (horizontally), or the agent has passed beyond the face's plane. True for
+    rows that are not escaping. Without it, a face met in a concave corner, or a wall a little
+    farther than the obstacle boundary, would let the agent leave towards the face it came from."""
+    n = state.hit_normal
+    g = goal_m.copy()
+    g[:, 2] = 0.0
+    clear = np.einsum("bi,bi->b", g, n) >= 0.0
+    beyond = np.einsum("bi,bi->b", pos_m - state.hit_m, n) <= 0.0
+    return (state.side == 0) | clear | beyond
+
+
 def update_escape(
     state: EscapeState,
-    dist_m: np.ndarray,
+    pos_m: np.ndarray,
+    error_m: np.ndarray,
     near: np.ndarray,
     open_side: np.ndarray,
     start_side: np.ndarray,
     active: np.ndarray,
+    slot_blocked: np.ndarray,
     dt_s: float,
     cfg: AlgorithmConfig,
 ) -> EscapeState:
     """One tick of the stuck detector and the escape episodes.
 
-    `dist_m` (B,): distance to the slot; `near` (B,): an obstacle point within the obstacle
-    boundary; `open_side` (B,): the slot lies on the open side of the nearest surface;
-    `start_side` (B,): the side an episode starting now takes (its geometry's choice);
-    `active` (B,): rows with a structure. Progress is a distance `stuck_progress_m` below the
-    best since the last progress; an agent within twice the formation tolerance of its slot,
-    or away from obstacles, is never stuck."""
-    progress = dist_m < state.best_m - cfg.stuck_progress_m
-    calm = ~near | (dist_m <= 2.0 * cfg.formation_tolerance_m) | ~active
-    best = np.where(progress | calm, dist_m, state.best_m)
-    since = np.where(progress | calm, 0.0, state.since_s + dt_s)
+    `pos_m` (B, 3): the agent's position; `error_m` (B, 3): from it to its slot; `near` (B,):
+    an obstacle point within the obstacle boundary; `open_side` (B,): the slot lies on the open
+    side of the nearest surface; `start_side` (B,): the side an episode starting now takes (its
+    geometry's choice); `active` (B,): rows with a structure; `slot_blocked` (B,): the slot is
+    itself within an obstacle's boundary and moving on. Progress (module docstring): the
+    distance to the slot `stuck_progress_m` below the best since the last progress, or the
+    displacement since then along the direction to the slot `stuck_progress_m` or more. An
+    agent within twice the formation tolerance of its slot, away from obstacles, or with a
+    blocked slot, is never stuck."""
+    dist_m = np.linalg.norm(error_m, axis=-1)
+    toward = error_m / np.maximum(dist_m, _EPS)[:, None]
+    advance = np.einsum("bi,bi->b", pos_m - state.anchor_m, toward)
+    progress = (dist_m < state.best_m - cfg.stuck_progress_m) | ~(
+        advance < cfg.stuck_progress_m  # NaN before the first tick: progress
+    )
+    calm = ~near | (dist_m <= 2.0 * cfg.formation_tolerance_m) | ~active | slot_blocked
+    fresh = progress | calm
+    best = np.where(fresh, dist_m, state.best_m)
+    anchor = np.where(fresh[:, None], pos_m, state.anchor_m)
+    since = np.where(fresh, 0.0, state.since_s + dt_s)
     escaping = state.side != 0
     elapsed = np.where(escaping, state.elapsed_s + dt_s, 0.0)
-    timed_out = escaping & (elapsed >= cfg.escape_max_s)
-    done = escaping & (open_side | timed_out | ~np.isfinite(dist_m) | ~active)
-    next_side = np.where(timed_out, -state.side, np.where(done, 0, state.next_side))
+    done = escaping & (open_side | ~np.isfinite(dist_m) | ~active)
+    turn = escaping & ~done & (elapsed >= state.limit_s)
     start = ~escaping & (since >= cfg.stuck_after_s) & near & ~open_side
-    chosen = np.where(state.next_side != 0, state.next_side, start_side)
-    side = np.where(start, chosen, np.where(done, 0, state.side))
+    side = np.where(start, start_side, np.where(done, 0, np.where(turn, -state.side, state.side)))
+    limit = np.where(start, cfg.escape_max_s, np.where(turn, 2.0 * state.limit_s, state.limit_s))
     reset = start | done
     return EscapeState(
         best_m=np.where(reset, dist_m, best),
+        anchor_m=np.where(reset[:, None], pos_m, anchor),
         since_s=np.where(reset, 0.0, since),
         side=side.astype(np.int8),
-        elapsed_s=np.where(reset, 0.0, elapsed),
-        next_side=np.where(start, 0, next_side).astype(np.int8),
+        elapsed_s=np.where(reset | turn, 0.0, elapsed),
+        limit_s=np.where(done, 0.0, limit),
+        hit_m=state.hit_m,
+        hit_normal=state.hit_normal,
     )
 
 
@@ -293,17 +398,25 @@ def escape_tick(
     output): the new state, and the commands and modes with the escaping rows replaced."""
     point, d_obs = nearest_point(k.pos_m, k.obstacle_points_m, k.sensed_obstacles)
     near = d_obs <= cfg.obstacle_radius_m
-    dist = np.linalg.norm(k.error_m, axis=-1)
-    away = k.pos_m - point
-    away[:, 2] = 0.0
-    goal_h = k.error_m.copy()
-    goal_h[:, 2] = 0.0
-    cos = (away * goal_h).sum(-1) / np.maximum(
-        np.linalg.norm(away, axis=-1) * np.linalg.norm(goal_h, axis=-1), _EPS
-    )
-    open_side = ~np.isfinite(d_obs) | (cos > LEAVE_COS)
+    _, d_slot = nearest_point(k.pos_m + k.error_m, k.obstacle_points_m, k.sensed_obstacles)
+    moving = np.linalg.norm(k.structure_vel_m_s, axis=-1) > SLOT_MOVING_M_S
+    slot_blocked = (d_slot <= cfg.obstacle_radius_m) & moving
+    open_side = open_toward(
+        k.pos_m, k.error_m, k.obstacle_points_m, k.sensed_obstacles, cfg.obstacle_radius_m
+    ) & past_hit(state, k.pos_m, k.error_m)
+    was = state.side != 0
     start_side = choose_side(k.pos_m, point, k.error_m, k.escape_preference)
-    state = update_escape(state, dist, near, open_side, start_side, active, dt_s, cfg)
+    state = update_escape(
+        state, k.pos_m, k.error_m, near, open_side, start_side, active, slot_blocked, dt_s, cfg
+    )
+    started = (~was & (state.side != 0))[:, None]
+    if started.any():
+        normal, _ = _surface_frame(k.pos_m, point)
+        state = replace(
+            state,
+            hit_m=np.where(started, point, state.hit_m),
+            hit_normal=np.where(started, normal, state.hit_normal),
+        )
     cmd, out_mode = escape_command(
         cmd_m_s,
         mode,

@@ -80,6 +80,7 @@ class AgentNode:
             s.comms,
             self.dt_s,
             obstacle_capacity,
+            rally_m=s.agents.start_centre_m,
         )
         self.stats = NodeStats()
         self.status = "ok"

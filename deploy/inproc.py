@@ -96,7 +96,14 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResul
     world = World(s, {"scenario": s.name, "seed": s.seed, "backend": "inproc"}, progress=progress)
     n = s.agents.count
     brains = Brains(
-        np.arange(n), s.algorithm, s.formation, s.route, s.comms, s.dt_s, len(world.sensed_field)
+        np.arange(n),
+        s.algorithm,
+        s.formation,
+        s.route,
+        s.comms,
+        s.dt_s,
+        len(world.sensed_field),
+        rally_m=s.agents.start_centre_m,
     )
     alive = np.ones(n, dtype=np.bool_)
     outbox: TickOutput | None = None

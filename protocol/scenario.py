@@ -384,6 +384,7 @@ class AlgorithmConfig:
     escape_max_s: Positive = 60.0
     escape_speed_m_s: Positive = 5.0
     escape_standoff_m: Positive = 5.0
+    rally_point: bool = True
 
 
 # What each preset sets (docs/algorithm.md, "The paper's algorithm as printed", says why). Both
@@ -400,6 +401,9 @@ _PRINTED: dict[str, Any] = {
     "consensus_gain": 0.0,  # addition off: no consensus of the structure estimates
     "w_escape": 0.0,  # addition off: no tangential escape
     "brake_accel_m_s2": 0.0,  # addition off: no braking-distance limit
+    "bounded_wait": False,  # addition off: the structure waits as long as Eq 18 says
+    "stuck_escape": False,  # addition off: no stuck detection, no boundary following
+    "rally_point": False,  # addition off: an agent that hears nobody starts its own structure
 }
 ALGORITHM_PRESETS: dict[AlgorithmPreset, dict[str, Any]] = {
     AlgorithmPreset.DEFAULTS: {k: getattr(AlgorithmConfig(), k) for k in _PRINTED},

@@ -1,6 +1,7 @@
 """agent.liveness: the structure's bounded wait, stuck detection and the boundary-following
 escape, each kernel with exact expectations; both rules off by default; one small trap that
-times out without them and arrives with them."""
+times out without them and arrives with them; the rally point for agents that never heard a
+peer against the kept structure of one that lost its peers in flight."""
 
 from __future__ import annotations
 
@@ -8,20 +9,35 @@ from dataclasses import replace
 
 import numpy as np
 
+from agent.brain import Brains, TickInput
 from agent.liveness import (
     EscapeState,
     WaitState,
     boundary_velocity,
     choose_side,
     escape_command,
+    never_heard,
+    open_toward,
+    past_hit,
+    rally_input,
     restore_error,
     update_escape,
     update_wait,
 )
+from agent.tables import PeerState
 from bench.env_generator import environment, with_algorithm
+from deploy.inproc import radius_pairs
 from deploy.outputs import fly, scenario_metrics
-from protocol.scenario import AlgorithmConfig, RunConfig
+from protocol.scenario import (
+    AlgorithmConfig,
+    CommsConfig,
+    FormationConfig,
+    RouteConfig,
+    RunConfig,
+    VehicleConfig,
+)
 from protocol.types import Mode
+from world.kinematics import VehicleLimits, step_vehicles
 
 CFG = AlgorithmConfig()
 
@@ -81,15 +97,24 @@ def _escape_cfg() -> AlgorithmConfig:
 
 
 def _step(
-    st: EscapeState, dist: float, near: bool = True, open_side: bool = False, side: int = 1
+    st: EscapeState,
+    dist: float,
+    near: bool = True,
+    open_side: bool = False,
+    side: int = 1,
+    x: float = 0.0,
+    blocked: bool = False,
 ) -> EscapeState:
+    """One tick of an agent at (x, 0, 0) whose slot lies `dist` ahead along +y."""
     return update_escape(
         st,
-        np.array([dist]),
+        np.array([[x, 0.0, 0.0]]),
+        np.array([[0.0, dist, 0.0]]),
         np.array([near]),
         np.array([open_side]),
         np.array([side], np.int8),
         np.array([True]),
+        np.array([blocked]),
         0.5,
         _escape_cfg(),
     )
@@ -101,38 +126,101 @@ def test_an_agent_without_progress_near_an_obstacle_starts_an_escape_after_the_b
     assert st.side[0] == 0 and st.since_s[0] == 0.5
     st = _step(st, 9.5, side=-1)  # less than stuck_progress_m (1 m): no progress; 1 s
     assert st.side[0] == -1 and st.since_s[0] == 0.0 and st.elapsed_s[0] == 0.0
-    assert st.best_m[0] == 9.5
+    assert st.best_m[0] == 9.5 and st.limit_s[0] == 3.0
 
 
-def test_progress_or_open_space_or_a_near_slot_is_never_stuck() -> None:
+def test_progress_or_open_space_or_a_near_slot_or_a_blocked_slot_is_never_stuck() -> None:
     st = _step(EscapeState.empty(1), 10.0)
     st = _step(st, 10.0)
     assert _step(st, 8.9).since_s[0] == 0.0  # progress
     assert _step(st, 10.0, near=False).since_s[0] == 0.0  # away from obstacles
     assert _step(st, 2.0).since_s[0] == 0.0  # within twice the tolerance of its slot
+    assert _step(st, 10.0, blocked=True).since_s[0] == 0.0  # its slot is in an obstacle
+    assert _step(st, 10.0).side[0] == 1  # none of these: 1 s without progress, escaping
 
 
-def test_escape_ends_on_the_open_side_and_a_timed_out_one_makes_the_next_turn_the_other_way() -> (
-    None
-):
+def test_an_agent_that_follows_a_receding_slot_makes_progress() -> None:
+    # The slot recedes as fast as the agent goes (the distance stays 10 m), but the agent
+    # moves towards it: 0.6 m along +y per tick, 1.2 m in two, progress; sideways it is not.
+    st = _step(EscapeState.empty(1), 10.0)
+    ahead = st
+    for k in range(8):
+        ahead = update_escape(
+            ahead,
+            np.array([[0.0, 0.6 * (k + 1), 0.0]]),
+            np.array([[0.0, 10.0, 0.0]]),
+            np.array([True]),
+            np.array([False]),
+            np.array([1], np.int8),
+            np.array([True]),
+            np.array([False]),
+            0.5,
+            _escape_cfg(),
+        )
+        assert ahead.side[0] == 0 and ahead.since_s[0] <= 0.5
+    sideways = st
+    for k in range(3):
+        sideways = _step(sideways, 10.0, x=0.6 * (k + 1))
+    assert sideways.side[0] == 1  # 1 s without progress: escaping
+
+
+def test_a_timed_out_escape_turns_round_at_once_for_twice_as_long() -> None:
     st = EscapeState(
         best_m=np.array([10.0]),
+        anchor_m=np.zeros((1, 3)),
         since_s=np.array([0.0]),
         side=np.array([1], np.int8),
         elapsed_s=np.array([0.0]),
-        next_side=np.array([0], np.int8),
+        limit_s=np.array([3.0]),
+        hit_m=np.zeros((1, 3)),
+        hit_normal=np.zeros((1, 3)),
     )
     done = _step(st, 12.0, open_side=True)
-    assert done.side[0] == 0 and done.next_side[0] == 0
+    assert done.side[0] == 0 and done.limit_s[0] == 0.0
     for _ in range(5):
         st = _step(st, 12.0)
         assert st.side[0] == 1
-    st = _step(st, 12.0)  # 3 s: the bound
-    assert st.side[0] == 0 and st.next_side[0] == -1
+    st = _step(st, 12.0)  # 3 s: the bound; the other side at once, for 6 s
+    assert st.side[0] == -1 and st.elapsed_s[0] == 0.0 and st.limit_s[0] == 6.0
+    for _ in range(11):
+        st = _step(st, 12.0)
+        assert st.side[0] == -1
     st = _step(st, 12.0)
-    st = _step(st, 12.0)
-    st = _step(st, 12.0, side=1)
-    assert st.side[0] == -1 and st.next_side[0] == 0
+    assert st.side[0] == 1 and st.limit_s[0] == 12.0
+
+
+def test_an_escape_does_not_leave_towards_the_face_it_started_from() -> None:
+    # The episode started at a face at x = 5 (outward normal -x); the slot lies beyond it.
+    st = replace(
+        EscapeState.empty(3),
+        side=np.array([1, 1, 0], np.int8),
+        hit_m=np.array([[5.0, 0.0, 10.0]] * 3),
+        hit_normal=np.array([[-1.0, 0.0, 0.0]] * 3),
+    )
+    pos = np.array([[0.0, -8.0, 10.0], [9.0, -8.0, 10.0], [0.0, -8.0, 10.0]])
+    goal = np.array([[50.0, 20.0, 0.0]] * 3)
+    # Row 0: still in front of the face, the slot behind it: the face stands in the way.
+    # Row 1: beyond the face's plane (it went round the end): past. Row 2: not escaping.
+    assert past_hit(st, pos, goal).tolist() == [False, True, True]
+    assert past_hit(st, pos, -goal).tolist() == [True, True, True]  # the slot in front of it
+
+
+def test_the_open_side_must_lead_away_from_every_near_surface() -> None:
+    pos = np.array([[0.0, 0.0, 10.0]] * 3)
+    goal = np.array([[0.6, -0.8, 0.0]] * 3)
+    # Row 0: one face north of the agent, the slot south-east: open.
+    # Row 1: the same face and, 5 m east, another one (a concave corner): the way into it is
+    # not open. Row 2: that second face is beyond the obstacle boundary (6 m): open.
+    points = np.array(
+        [
+            [[0.0, 4.0, 10.0], [0.0, 4.0, 10.0]],
+            [[0.0, 4.0, 10.0], [5.0, 0.0, 10.0]],
+            [[0.0, 4.0, 10.0], [7.0, 0.0, 10.0]],
+        ]
+    )
+    mask = np.array([[True, False], [True, True], [True, True]])
+    assert open_toward(pos, goal, points, mask, 6.0).tolist() == [True, False, True]
+    assert open_toward(pos, goal, points, np.zeros_like(mask), 6.0).tolist() == [True] * 3
 
 
 def test_head_on_the_side_is_the_preferred_one_otherwise_the_one_toward_the_goal() -> None:
@@ -198,3 +286,165 @@ def test_liveness_turns_a_trapped_timeout_into_an_arrival() -> None:
     on = scenario_metrics(fly(with_algorithm(s, bounded_wait=True, stuck_escape=True)))
     assert on["arrived"] and on["collisions"]["total"] == 0
     assert on["min_obstacle_clearance_m"] >= 1.0
+
+
+# Joining from a wide start: the rally point --------------------------------------------------
+DT = 0.125  # exact in binary
+RALLY = (100.0, 0.0, 20.0)
+
+
+def _nobody() -> PeerState:
+    return PeerState.none()
+
+
+def _heard(pos: tuple[float, float, float]) -> PeerState:
+    """One message from peer 1 at `pos`, with no structure yet."""
+    none = PeerState.none()
+    return replace(
+        none,
+        sender=np.array([1], np.int64),
+        seq=np.array([1], np.int64),
+        stamp_s=np.zeros(1),
+        pos_m=np.array([pos]),
+        vel_m_s=np.zeros((1, 3)),
+        error_m=np.zeros((1, 3)),
+        centre_m=np.zeros((1, 3)),
+        heading_rad=np.zeros(1),
+        mode=np.zeros(1, np.int8),
+        structure_ok=np.zeros(1, bool),
+        formed=np.zeros(1, bool),
+    )
+
+
+def _one(rally: bool = True, members: int = 3) -> Brains:
+    cfg = replace(CFG, rally_point=rally)
+    b = Brains(
+        np.array([0]), cfg, FormationConfig(), RouteConfig(), CommsConfig(), DT, 1, rally_m=RALLY
+    )
+    b.set_members(np.arange(members))
+    return b
+
+
+def _tick(b: Brains, now_s: float, pos: np.ndarray, inbox: PeerState) -> np.ndarray:
+    m = len(inbox)
+    out = b.tick(
+        TickInput(
+            now_s=now_s,
+            pos_m=pos,
+            vel_m_s=np.zeros((1, 3)),
+            sensed_points_m=np.zeros((1, 1, 3)),
+            sensed_mask=np.zeros((1, 1), bool),
+            inbox_rows=np.zeros(m, np.int64),
+            inbox=inbox,
+            inbox_points_m=np.zeros((m, 1, 3)),
+            inbox_mask=np.zeros((m, 1), bool),
+        )
+    )
+    return out.command_m_s[0]
+
+
+def test_never_heard_is_sticky_and_needs_other_members() -> None:
+    heard = np.array([False, True, False])
+    members = np.array([3, 3, 1])
+    assert never_heard(heard, members, True).tolist() == [True, False, False]
+    assert not never_heard(heard, members, False).any()
+    pos = np.zeros((2, 3))
+    err, vel = rally_input(pos, np.ones((2, 3)), np.ones((2, 3)), np.array([True, False]), 5.0)
+    np.testing.assert_array_equal(err, [[5.0, 5.0, 5.0], [1.0, 1.0, 1.0]])
+    np.testing.assert_array_equal(vel, [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+
+
+def test_an_agent_that_never_heard_a_peer_heads_for_the_rally_point_until_it_hears_one() -> None:
+    b = _one()
+    pos = np.array([[0.0, 0.0, 20.0]])
+    cmds = [_tick(b, k * DT, pos, _nobody()) for k in range(12)]
+    # init_wait_s (0.5 s, 4 ticks) as before: still; then toward (100, 0, 20), no structure.
+    for c in cmds[:4]:
+        np.testing.assert_array_equal(c, [0.0, 0.0, 0.0])
+    assert cmds[-1][0] > 1.0 and abs(cmds[-1][1]) < 1e-9 and abs(cmds[-1][2]) < 1e-9
+    assert not b.structure.initialised[0]
+    # It hears a peer: Eq 3 starts its structure at once and the rally point is over.
+    _tick(b, 12 * DT, pos, _heard((10.0, 0.0, 20.0)))
+    assert b.structure.initialised[0]
+    np.testing.assert_allclose(b.structure.anchor_m, [[5.0, 0.0, 20.0]])
+
+
+def test_without_the_rule_a_lone_agent_starts_its_own_structure() -> None:
+    b = _one(rally=False)
+    for k in range(6):
+        _tick(b, k * DT, np.array([[0.0, 0.0, 20.0]]), _nobody())
+    assert b.structure.initialised[0]
+    alone = _one(members=1)  # a formation of one: nobody to wait for
+    _tick(alone, 0.0, np.array([[0.0, 0.0, 20.0]]), _nobody())
+    assert alone.structure.initialised[0]
+
+
+def test_an_agent_that_loses_its_peers_in_flight_keeps_its_structure_not_the_rally_point() -> None:
+    on, off = _one(rally=True), _one(rally=False)
+    pos = np.array([[0.0, 0.0, 20.0]])
+    for k in range(40):  # heard for 1 s, then nothing for 4 s (stale after 1 s)
+        inbox = _heard((10.0, 0.0, 20.0)) if k < 8 else _nobody()
+        c_on, c_off = _tick(on, k * DT, pos, inbox), _tick(off, k * DT, pos, inbox)
+        np.testing.assert_array_equal(c_on, c_off)  # today's behaviour, tick for tick
+    assert on.peers.count()[0] == 0 and on.structure.initialised[0]
+    assert on.heard[0]
+
+
+def _fly_three(rally: bool, seconds: float) -> tuple[list[np.ndarray], list[np.ndarray], Brains]:
+    """Two agents at the start centre (0, 0, 20), a third 95 m east, out of the 60 m broadcast
+    radius; every agent in one `Brains`, messages within the radius, the world's kinematics.
+    Returns per tick the positions and the centre estimates, and the brains."""
+    cfg = replace(CFG, rally_point=rally)
+    route = RouteConfig(destination_m=(300.0, 0.0, 20.0))
+    b = Brains(
+        np.arange(3), cfg, FormationConfig(), route, CommsConfig(), DT, 1, rally_m=(0, 0, 20)
+    )
+    pos = np.array([[-4.0, 0.0, 20.0], [4.0, 0.0, 20.0], [95.0, 0.0, 20.0]])
+    vel = np.zeros((3, 3))
+    limits = VehicleLimits.from_config(VehicleConfig())
+    outbox = None
+    track, centres = [], []
+    for k in range(int(seconds / DT)):
+        if outbox is None:
+            rows = cols = np.zeros(0, np.int64)
+            inbox = PeerState.none()
+        else:
+            rows, cols = radius_pairs(outbox.broadcast.pos_m, pos, 60.0)
+            inbox = outbox.broadcast
+        out = b.tick(
+            TickInput(
+                now_s=k * DT,
+                pos_m=pos,
+                vel_m_s=vel,
+                sensed_points_m=np.zeros((3, 1, 3)),
+                sensed_mask=np.zeros((3, 1), bool),
+                inbox_rows=rows,
+                inbox=inbox,
+                inbox_points_m=np.zeros((len(cols), 1, 3)),
+                inbox_mask=np.zeros((len(cols), 1), bool),
+                inbox_index=cols,
+            )
+        )
+        track.append(pos.copy())
+        centres.append(b.structure.centre_m.copy())
+        pos, vel = step_vehicles(pos, vel, out.command_m_s, np.zeros_like(pos), limits, DT)
+        outbox = out
+    return track, centres, b
+
+
+def test_a_far_agent_rallies_joins_and_the_centre_estimates_settle() -> None:
+    track, centres, b = _fly_three(rally=True, seconds=30.0)
+    assert track[16][2, 0] < 94.0  # after 2 s it has left its start westward, toward the rally
+    assert b.heard.all() and b.structure.initialised.all()
+    spread = [float(np.ptp(c, axis=0).max()) for c in centres]
+    assert spread[-1] < 0.05  # one estimate of the structure among the three
+    joined = next(k for k in range(len(centres)) if b.structure.initialised.all() and k > 0)
+    assert max(spread[-40:]) <= max(spread[joined : joined + 40])
+
+
+def test_without_the_rally_point_the_far_agent_keeps_a_structure_of_its_own() -> None:
+    track, centres, b = _fly_three(rally=False, seconds=6.0)
+    # It started its own structure where it stood and flies that one, east, away from the
+    # others' (they do not hear it): two estimates tens of metres apart.
+    assert track[-1][2, 0] > 95.0
+    assert np.linalg.norm(centres[-1][2] - centres[-1][0]) > 50.0
