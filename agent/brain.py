@@ -19,9 +19,10 @@ Virtual structure (section 3, readings in docs/algorithm.md):
 - Section 3.2: until the formation is first complete the target is a virtual point circling the
   initial centre; then the route's target replaces it (`InitialFormation`).
 
-Liveness (agent.liveness, off by default): the structure's bounded wait and the first
-formation's bound (`_bounded_wait`, `_bounded_formation_wait`), stuck detection and escape
-(`_escape`). This module is a little over 400 lines for their state glue; their rules live there.
+Liveness (agent.liveness): the structure's bounded wait and the first formation's bound
+(`_bounded_wait`, `_bounded_formation_wait`), stuck detection and escape (`_escape`), the rally
+point of agents that never heard a peer (`_alone`, `_rallying`). This module is a little over
+400 lines for their state glue; their rules live there.
 
 This module imports numpy, the standard library and protocol's pure type modules only.
 """
@@ -113,6 +114,7 @@ class Brains:
         self.escape = EscapeState.empty(b)
         self.rally_m = None if rally_m is None else np.asarray(rally_m, dtype=np.float64)
         self.heard = np.zeros(b, dtype=np.bool_)  # any peer since the start: sticky
+        self.rallied = np.zeros(b, dtype=np.bool_)  # reached the rally point hearing nobody
         self.set_members(self.ids)
 
     # Membership ---------------------------------------------------------------------------
@@ -218,6 +220,8 @@ class Brains:
         if rally.any():
             assert self.rally_m is not None
             error_k, slot_vel = rally_input(pos_m, error, slot_vel, rally, self.rally_m)
+            there = np.linalg.norm(error_k, axis=-1) <= 2.0 * cfg.formation_tolerance_m
+            self.rallied = self.rallied | (rally & there)
         else:
             error_k = error
         private = classify(
@@ -305,10 +309,11 @@ class Brains:
 
     def _alone(self) -> np.ndarray:
         """(B,) rows that have heard no peer since the start and wait for one (agent.liveness);
-        a row that has heard peers and lost them is not alone: it keeps its structure."""
-        return never_heard(
-            self.heard, self.count, self.cfg.rally_point and self.rally_m is not None
-        )
+        a row that has heard peers and lost them is not alone: it keeps its structure. One
+        that reached the rally point and still heard nobody stops waiting: Eq 3 starts its own
+        structure there and it flies the route, to meet the others on it."""
+        enabled = self.cfg.rally_point and self.rally_m is not None
+        return never_heard(self.heard | self.rallied, self.count, enabled)
 
     def _rallying(self, now_s: float) -> np.ndarray:
         """(B,) alone rows past `init_wait_s`: they head for the rally point."""

@@ -29,13 +29,16 @@
   own), keeps no structure and heads for the rally point every agent knows from the mission
   (the centre of the start area, `[agents] start_centre_m`), with Algorithm 1's avoidance as
   usual, until it hears a peer; then Eq 3 starts its structure and consensus joins it to the
-  group's. An agent that has heard a peer before and loses them keeps its structure and flies
-  on as before: the rally point is for the never-heard only (`never_heard`).
+  group's. If it reaches the rally point (within twice the formation tolerance) and still hears
+  nobody, the others have left: it starts its own structure there and flies the route. An
+  agent that has heard a peer before and loses them keeps its structure and flies on as
+  before: the rally point is for the never-heard only (`never_heard`).
 
 Shapes: ego arrays (B,) and (B, 3); peer arrays (B, K, 3) with a (B, K) mask; obstacle points
 (B, O, 3) with a (B, O) mask. No I/O, no clocks, no logging.
 
-This module imports numpy, the standard library and protocol's pure type modules only.
+This module imports numpy, the standard library and protocol's pure type modules only. It is a
+little over 400 lines: the three rules share their geometry (nearest points, surface frames).
 """
 
 from __future__ import annotations

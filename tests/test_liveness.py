@@ -369,6 +369,17 @@ def test_an_agent_that_never_heard_a_peer_heads_for_the_rally_point_until_it_hea
     np.testing.assert_allclose(b.structure.anchor_m, [[5.0, 0.0, 20.0]])
 
 
+def test_at_the_rally_point_hearing_nobody_it_starts_its_own_structure_there() -> None:
+    b = _one()
+    pos = np.array([RALLY])
+    for k in range(5):  # 4 ticks of init_wait_s, then one at the rally point
+        _tick(b, k * DT, pos, _nobody())
+    assert not b.structure.initialised[0] and b.rallied[0]
+    _tick(b, 5 * DT, pos, _nobody())
+    assert b.structure.initialised[0] and not b.heard[0]
+    np.testing.assert_allclose(b.structure.anchor_m, [RALLY])
+
+
 def test_without_the_rule_a_lone_agent_starts_its_own_structure() -> None:
     b = _one(rally=False)
     for k in range(6):
