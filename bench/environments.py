@@ -15,7 +15,8 @@ Writes OUT/results.json (one record per environment and preset; environments alr
 skipped, so an interrupted run resumes) and OUT/plots/FAMILY.png. `--write-toml DIR` writes
 each environment as DIR/ID.toml, which `skyflock run DIR/ID.toml --backend inproc` flies alone.
 `--algorithm-preset` names an `[algorithm]` preset (`PRESETS`: `defaults`, the shipped
-defaults; `printed`, the paper's algorithm as printed, `protocol.scenario.ALGORITHM_PRESETS`);
+defaults; `printed`, the paper's algorithm as printed; `no-liveness`, the defaults without the
+liveness rules; `protocol.scenario.ALGORITHM_PRESETS`);
 a new preset is one entry there.
 """
 
@@ -57,6 +58,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 """`[algorithm]` changes per preset name, applied to every environment before it flies."""
 PRINTED = AlgorithmPreset.PRINTED
 PRESETS[PRINTED.value] = {**ALGORITHM_PRESETS[PRINTED], "preset": PRINTED}
+OFF = AlgorithmPreset.NO_LIVENESS
+PRESETS[OFF.value] = {**ALGORITHM_PRESETS[OFF], "preset": OFF}
 
 
 def apply_preset(s: Scenario, preset: str) -> Scenario:

@@ -145,11 +145,13 @@ class AlgorithmPreset(enum.StrEnum):
     """Named sets of `[algorithm]` fields (`ALGORITHM_PRESETS`; docs/algorithm.md).
 
     `defaults`: the schema's defaults; `printed`: the paper's algorithm as printed, with only
-    the readings without which an equation cannot be evaluated, and none of the additions.
+    the readings without which an equation cannot be evaluated, and none of the additions;
+    `no-liveness`: the defaults without the liveness rules (docs/algorithm.md "Liveness").
     """
 
     DEFAULTS = "defaults"
     PRINTED = "printed"
+    NO_LIVENESS = "no-liveness"
 
 
 class InitialFormation(enum.StrEnum):
@@ -373,12 +375,12 @@ class AlgorithmConfig:
     brake_margin_m: Number = 1.5
     brake_margin_agent_m: Number = 1.5
     init_wait_s: NonNegative = 0.5
-    # Liveness (agent.liveness, docs/algorithm.md "Liveness"); off by default.
-    bounded_wait: bool = False
+    # Liveness (agent.liveness, docs/algorithm.md "Liveness"); preset `no-liveness` turns it off.
+    bounded_wait: bool = True
     bounded_wait_s: Positive = 10.0
     lag_m: Positive = 3.0
     form_wait_s: Positive = 60.0
-    stuck_escape: bool = False
+    stuck_escape: bool = True
     stuck_after_s: Positive = 5.0
     stuck_progress_m: Positive = 1.0
     escape_max_s: Positive = 60.0
@@ -408,6 +410,11 @@ _PRINTED: dict[str, Any] = {
 ALGORITHM_PRESETS: dict[AlgorithmPreset, dict[str, Any]] = {
     AlgorithmPreset.DEFAULTS: {k: getattr(AlgorithmConfig(), k) for k in _PRINTED},
     AlgorithmPreset.PRINTED: _PRINTED,
+    AlgorithmPreset.NO_LIVENESS: {
+        "bounded_wait": False,
+        "stuck_escape": False,
+        "rally_point": False,
+    },
 }
 
 

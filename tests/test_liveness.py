@@ -1,7 +1,8 @@
 """agent.liveness: the structure's bounded wait, stuck detection and the boundary-following
-escape, each kernel with exact expectations; both rules off by default; one small trap that
-times out without them and arrives with them; the rally point for agents that never heard a
-peer against the kept structure of one that lost its peers in flight."""
+escape, each kernel with exact expectations; the rules on by default, off in `printed` and
+`no-liveness`; one small trap that times out without them and arrives with them; the rally
+point for agents that never heard a peer against the kept structure of one that lost its peers
+in flight."""
 
 from __future__ import annotations
 
@@ -29,7 +30,9 @@ from bench.env_generator import environment, with_algorithm
 from deploy.inproc import radius_pairs
 from deploy.outputs import fly, scenario_metrics
 from protocol.scenario import (
+    ALGORITHM_PRESETS,
     AlgorithmConfig,
+    AlgorithmPreset,
     CommsConfig,
     FormationConfig,
     RouteConfig,
@@ -42,9 +45,11 @@ from world.kinematics import VehicleLimits, step_vehicles
 CFG = AlgorithmConfig()
 
 
-def test_liveness_rules_are_off_by_default() -> None:
-    assert CFG.bounded_wait is False
-    assert CFG.stuck_escape is False
+def test_liveness_rules_are_on_by_default_and_off_in_printed_and_no_liveness() -> None:
+    assert CFG.bounded_wait and CFG.stuck_escape and CFG.rally_point
+    for preset in (AlgorithmPreset.PRINTED, AlgorithmPreset.NO_LIVENESS):
+        named = ALGORITHM_PRESETS[preset]
+        assert not (named["bounded_wait"] or named["stuck_escape"] or named["rally_point"])
 
 
 # The bounded wait ----------------------------------------------------------------------------
@@ -281,9 +286,9 @@ def test_liveness_turns_a_trapped_timeout_into_an_arrival() -> None:
     env = environment("trap", 3, 0)  # 3 agents in a line, a U across the route
     s = replace(env.scenario, run=replace(env.scenario.run, max_duration_s=90.0))
     assert isinstance(s.run, RunConfig) and s.agents.count == 3
-    off = scenario_metrics(fly(s))
+    off = scenario_metrics(fly(with_algorithm(s, **ALGORITHM_PRESETS[AlgorithmPreset.NO_LIVENESS])))
     assert off["outcome"] == "timed_out" and off["collisions"]["total"] == 0
-    on = scenario_metrics(fly(with_algorithm(s, bounded_wait=True, stuck_escape=True)))
+    on = scenario_metrics(fly(s))  # the defaults: the rules on
     assert on["arrived"] and on["collisions"]["total"] == 0
     assert on["min_obstacle_clearance_m"] >= 1.0
 

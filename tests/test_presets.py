@@ -55,6 +55,8 @@ PRINTED_CHANGES: dict[str, Any] = {
     "consensus_gain": 0.0,
     "w_escape": 0.0,
     "brake_accel_m_s2": 0.0,
+    "bounded_wait": False,
+    "stuck_escape": False,
     "rally_point": False,
 }
 
@@ -137,7 +139,8 @@ def test_an_unknown_preset_is_an_error_naming_the_field() -> None:
     with pytest.raises(ConfigError) as err:
         parse_scenario('[algorithm]\npreset = "as-printed"\n')
     assert str(err.value) == (
-        "scenario.algorithm.preset: expected one of 'defaults', 'printed', got 'as-printed'"
+        "scenario.algorithm.preset: expected one of 'defaults', 'printed', 'no-liveness', "
+        "got 'as-printed'"
     )
     with pytest.raises(ConfigError, match=r"^scenario\.algorithm\.preset: .* got 3"):
         parse_scenario("[algorithm]\npreset = 3\n")
