@@ -464,3 +464,51 @@ def test_without_the_rally_point_the_far_agent_keeps_a_structure_of_its_own() ->
     # others' (they do not hear it): two estimates tens of metres apart.
     assert track[-1][2, 0] > 95.0
     assert np.linalg.norm(centres[-1][2] - centres[-1][0]) > 50.0
+
+
+# The bounded wait in the agent's loop ---------------------------------------------------------
+def _lagging_peer(seq: int, now_s: float) -> PeerState:
+    """Peer 1, formed, 16 m behind its slot (D_j = (16, 0, 0)): with this agent on its slot the
+    mean error is 8 m, and Eq 18 holds the structure: 4 m/s - 0.5 1/s x 8 m = 0."""
+    return replace(
+        _heard((-20.0, 0.0, 20.0)),
+        seq=np.array([seq], np.int64),
+        stamp_s=np.array([now_s]),
+        error_m=np.array([[16.0, 0.0, 0.0]]),
+        structure_ok=np.array([True]),
+        formed=np.array([True]),
+    )
+
+
+def _structure_speeds(bounded: bool, seconds: float) -> list[float]:
+    cfg = replace(CFG, bounded_wait=bounded, bounded_wait_s=2.0, stuck_escape=False)
+    route = RouteConfig(destination_m=(500.0, 0.0, 20.0))
+    b = Brains(np.array([0]), cfg, FormationConfig(), route, CommsConfig(), DT, 1)
+    b.set_members(np.arange(2))
+    pos = np.array([[0.0, 0.0, 20.0]])
+    speeds = []
+    for k in range(int(seconds / DT)):
+        out = b.tick(
+            TickInput(
+                now_s=k * DT,
+                pos_m=pos,
+                vel_m_s=np.zeros((1, 3)),
+                sensed_points_m=np.zeros((1, 1, 3)),
+                sensed_mask=np.zeros((1, 1), bool),
+                inbox_rows=np.zeros(1, np.int64),
+                inbox=_lagging_peer(k + 1, k * DT),
+                inbox_points_m=np.zeros((1, 1, 3)),
+                inbox_mask=np.zeros((1, 1), bool),
+            )
+        )
+        pos = out.ideal_m  # this agent keeps to its slot; the peer never catches up
+        speeds.append(float(np.linalg.norm(b.structure.vel_m_s[0])))
+    return speeds
+
+
+def test_a_structure_held_by_a_lagging_agent_advances_after_the_bounded_wait() -> None:
+    held = _structure_speeds(bounded=False, seconds=6.0)
+    assert max(held[8:]) < 0.5  # Eq 18 alone: held still for as long as the peer lags
+    bounded = _structure_speeds(bounded=True, seconds=6.0)
+    assert max(bounded[8:16]) < 0.5  # held for the first 2 s ...
+    assert min(bounded[-8:]) > 3.9  # ... then it advances at the structure's speed (4 m/s)
