@@ -22,7 +22,8 @@ command) and OUT/plots/FAMILY.png (success, T/T_free and clearance, per mode). A
 per environment goes to stderr (a bar on a terminal). `--write-toml DIR` writes each environment
 as flown, DIR/ID-MODE.toml, which `skyflock run DIR/ID-MODE.toml --backend inproc` flies alone.
 `--algorithm-preset` names an `[algorithm]` preset (`PRESETS`: `defaults`, the shipped
-defaults; `printed`, the paper's algorithm as printed, `protocol.scenario.ALGORITHM_PRESETS`);
+defaults; `printed`, the paper's algorithm as printed; `no-liveness`, the defaults without the
+liveness rules; `protocol.scenario.ALGORITHM_PRESETS`);
 a new preset is one entry there.
 """
 
@@ -71,6 +72,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 """`[algorithm]` changes per preset name, applied to every environment before it flies."""
 PRINTED = AlgorithmPreset.PRINTED
 PRESETS[PRINTED.value] = {**ALGORITHM_PRESETS[PRINTED], "preset": PRINTED}
+OFF = AlgorithmPreset.NO_LIVENESS
+PRESETS[OFF.value] = {**ALGORITHM_PRESETS[OFF], "preset": OFF}
 
 
 MAP_RANGE_M = 30.0

@@ -146,11 +146,13 @@ class AlgorithmPreset(enum.StrEnum):
     """Named sets of `[algorithm]` fields (`ALGORITHM_PRESETS`; docs/algorithm.md).
 
     `defaults`: the schema's defaults; `printed`: the paper's algorithm as printed, with only
-    the readings without which an equation cannot be evaluated, and none of the additions.
+    the readings without which an equation cannot be evaluated, and none of the additions;
+    `no-liveness`: the defaults without the liveness rules (docs/algorithm.md "Liveness").
     """
 
     DEFAULTS = "defaults"
     PRINTED = "printed"
+    NO_LIVENESS = "no-liveness"
 
 
 class InitialFormation(enum.StrEnum):
@@ -394,17 +396,18 @@ class AlgorithmConfig:
     brake_margin_m: Number = 1.5
     brake_margin_agent_m: Number = 1.5
     init_wait_s: NonNegative = 0.5
-    # Liveness (agent.liveness, docs/algorithm.md "Liveness"); off by default.
-    bounded_wait: bool = False
+    # Liveness (agent.liveness, docs/algorithm.md "Liveness"); preset `no-liveness` turns it off.
+    bounded_wait: bool = True
     bounded_wait_s: Positive = 10.0
     lag_m: Positive = 3.0
     form_wait_s: Positive = 60.0
-    stuck_escape: bool = False
+    stuck_escape: bool = True
     stuck_after_s: Positive = 5.0
     stuck_progress_m: Positive = 1.0
     escape_max_s: Positive = 60.0
     escape_speed_m_s: Positive = 5.0
     escape_standoff_m: Positive = 5.0
+    rally_point: bool = True
 
 
 # What each preset sets (docs/algorithm.md, "The paper's algorithm as printed", says why). Both
@@ -421,10 +424,18 @@ _PRINTED: dict[str, Any] = {
     "consensus_gain": 0.0,  # addition off: no consensus of the structure estimates
     "w_escape": 0.0,  # addition off: no tangential escape
     "brake_accel_m_s2": 0.0,  # addition off: no braking-distance limit
+    "bounded_wait": False,  # addition off: the structure waits as long as Eq 18 says
+    "stuck_escape": False,  # addition off: no stuck detection, no boundary following
+    "rally_point": False,  # addition off: an agent that hears nobody starts its own structure
 }
 ALGORITHM_PRESETS: dict[AlgorithmPreset, dict[str, Any]] = {
     AlgorithmPreset.DEFAULTS: {k: getattr(AlgorithmConfig(), k) for k in _PRINTED},
     AlgorithmPreset.PRINTED: _PRINTED,
+    AlgorithmPreset.NO_LIVENESS: {
+        "bounded_wait": False,
+        "stuck_escape": False,
+        "rally_point": False,
+    },
 }
 
 
