@@ -26,7 +26,16 @@ log = logging.getLogger("skyflock")
 # The paper's experiments by name, kept here so that parsing the command line never imports
 # the experiment code (and scipy with it) into every agent process; a test checks it against
 # deploy.paper.EXPERIMENTS.
-EXPERIMENT_NAMES = ("formation", "figure-eight", "obstacles", "recovery", "wind")
+EXPERIMENT_NAMES = (
+    "formation",
+    "figure-eight",
+    "obstacles",
+    "recovery",
+    "wind",
+    "form-up",
+    "recovery-shapes",
+    "braking",
+)
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
@@ -96,6 +105,15 @@ def _add_paper(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder")
     p.add_argument("--seeds", type=int, help="seeds per configuration (default: the paper's 10)")
     _add_preset(p)
+    p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
+    p.add_argument(
+        "--max-duration-s",
+        type=float,
+        help="cap every run's simulated time (a run not formed or recovered by then counts as not)",
+    )
+    p.add_argument(
+        "--agents", type=int, nargs="+", metavar="N", help="only these N of a sweep over N"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -314,6 +332,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 seeds=args.seeds,
                 quiet=args.quiet,
                 algorithm_preset=args.algorithm_preset,
+                jobs=args.jobs,
+                max_duration_s=args.max_duration_s,
+                agents=args.agents,
             )
     except ConfigError as exc:
         print(f"skyflock: {exc}", file=sys.stderr)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from protocol.errors import ConfigError
@@ -133,8 +133,22 @@ def run_paper(
     seeds: int | None,
     quiet: bool,
     algorithm_preset: str | None = None,
+    jobs: int | None = None,
+    max_duration_s: float | None = None,
+    agents: Sequence[int] | None = None,
 ) -> int:
     from deploy.paper import run_experiments
 
-    run_experiments(experiment, out, seeds=seeds, quiet=quiet, algorithm_preset=algorithm_preset)
+    if jobs is not None and jobs < 1:
+        raise ConfigError("paper.jobs", "a number of worker processes >= 1", jobs)
+    run_experiments(
+        experiment,
+        out,
+        seeds=seeds,
+        quiet=quiet,
+        algorithm_preset=algorithm_preset,
+        jobs=jobs,
+        max_duration_s=max_duration_s,
+        agents=agents,
+    )
     return 0

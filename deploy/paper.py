@@ -11,6 +11,10 @@ results (docs/results.md). Runs are spread over the machine's cores, one process
 | obstacles     | Figs 13-15     | the three shapes through the cross, and through several       |
 | recovery      | Figs 17-19     | N = 3..18 x shapes x seeds; frames to re-form after the cross  |
 | wind          | Fig 20         | line formation, no wind and the paper's two Perlin winds      |
+
+deploy.paper_figures adds the figures and checks these leave out (Figs 4-6, 16, 19's check, the
+braking trade-off) and the options that make a sweep affordable (`jobs`, `max_duration_s`,
+`agents`); it registers its experiments here when this module is imported.
 """
 
 from __future__ import annotations
@@ -35,6 +39,9 @@ __all__ = ["EXPERIMENTS", "PAPER_RESULTS", "run_experiments", "trimmed_mean"]
 
 SHAPES = (Shape.LINE, Shape.CIRCLE, Shape.TRIANGLE)
 COUNTS = tuple(range(3, 19))
+# The cross as shipped (a plate lying on the path), the paper's own axis reading of it (y up: a
+# sheet standing beside the path), and several obstacles.
+OBSTACLE_SCENARIOS = ("cross", "cross-upright", "obstacles")
 
 PAPER_RESULTS: dict[str, str] = {
     "formation": "line fastest, then circle, triangle far slower; mostly below 1000 frames; "
@@ -54,6 +61,8 @@ class Job:
     key: dict[str, Any]
     scenario: Scenario
     series: bool = False
+    # What else to keep of the run (a module-level function of it, so that a job pickles).
+    extra: Callable[[Any], dict[str, Any]] | None = None
 
 
 def trimmed_mean(values: Sequence[float]) -> float | None:
@@ -83,12 +92,16 @@ def _run_job(job: Job) -> dict[str, Any]:
             "positions_m": rec.positions_m[::10].tolist(),
             "modes": rec.modes[::10].tolist(),
         }
+    if job.extra is not None:
+        row["extra"] = job.extra(run)
     return row
 
 
-def _run_all(jobs: list[Job], label: str, quiet: bool) -> list[dict[str, Any]]:
+def _run_all(
+    jobs: list[Job], label: str, quiet: bool, workers: int | None = None
+) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
-    workers = max(1, min(len(jobs), os.cpu_count() or 1))
+    workers = max(1, min(len(jobs), workers or os.cpu_count() or 1))
     with progress_bar(len(jobs), label, quiet) as bar:
         if workers == 1:
             for i, job in enumerate(jobs):
@@ -120,6 +133,11 @@ def _sweep(base: Scenario, seeds: int) -> list[Job]:
     ]
 
 
+def _counts(rows: list[dict[str, Any]]) -> list[int]:
+    """The N of a sweep's rows (all of COUNTS unless the run selected some)."""
+    return sorted({int(r["agents"]) for r in rows if not r.get("gap")})
+
+
 def formation_jobs(seeds: int) -> list[Job]:
     return _sweep(_stop(load_scenario("formation"), stop_on_formation=True), seeds)
 
@@ -128,7 +146,7 @@ def formation_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
     table: dict[str, Any] = {}
     for shape in SHAPES:
         per_n = {}
-        for n in COUNTS:
+        for n in _counts(rows):
             frames = [
                 r["metrics"]["formation_frames"]
                 for r in rows
@@ -191,7 +209,7 @@ def figure_eight_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 def obstacles_jobs(seeds: int) -> list[Job]:
     jobs = []
-    for name in ("cross", "obstacles"):
+    for name in OBSTACLE_SCENARIOS:
         base = load_scenario(name)
         for shape in SHAPES:
             for seed in range(seeds):
@@ -207,7 +225,7 @@ def obstacles_jobs(seeds: int) -> list[Job]:
 
 def obstacles_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for name in ("cross", "obstacles"):
+    for name in OBSTACLE_SCENARIOS:
         for shape in SHAPES:
             rs = [r["metrics"] for r in rows if r["scenario"] == name and r["shape"] == shape]
             out[f"{name}/{shape}"] = {
@@ -229,10 +247,12 @@ def recovery_jobs(seeds: int) -> list[Job]:
 
 
 def recovery_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    from deploy.paper_figures import growth_trend
+
     out: dict[str, Any] = {}
     for shape in SHAPES:
         per_n = {}
-        for n in COUNTS:
+        for n in _counts(rows):
             vals, missing = [], 0
             for r in rows:
                 if r["shape"] != shape or r["agents"] != n or r.get("gap"):
@@ -257,6 +277,7 @@ def recovery_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "max_trimmed_mean_frames": max(means, default=None),
             "under_65": sum(m < 65 for m in means),
             "configs": len(means),
+            "trend": growth_trend({n: v["trimmed_mean_frames"] for n, v in per_n.items()}),
         }
     return out
 
@@ -300,6 +321,8 @@ def wind_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
 class Experiment:
     jobs: Callable[[int], list[Job]]
     table: Callable[[list[dict[str, Any]]], dict[str, Any]]
+    # Its plots (deploy.paper_plots.PLOTTERS holds those of the experiments above).
+    plot: Callable[[list[dict[str, Any]], dict[str, Any], Path], None] | None = None
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -326,33 +349,53 @@ def _print_table(name: str, table: dict[str, Any]) -> None:
 
 
 def run_experiments(
-    name: str, out: Path, *, seeds: int | None, quiet: bool, algorithm_preset: str | None = None
+    name: str,
+    out: Path,
+    *,
+    seeds: int | None,
+    quiet: bool,
+    algorithm_preset: str | None = None,
+    jobs: int | None = None,
+    max_duration_s: float | None = None,
+    agents: Sequence[int] | None = None,
 ) -> None:
     """Run one experiment or `all`; write OUT/NAME.json and plots; print the tables.
-    `algorithm_preset` (an `[algorithm]` preset name) is applied to every run's scenario."""
+    `algorithm_preset` (an `[algorithm]` preset name) is applied to every run's scenario;
+    `jobs` is the number of worker processes (default: one per core); `max_duration_s` caps
+    every run's simulated time and `agents` keeps only the sweeps' runs of those N
+    (deploy.paper_figures: `cap_duration`, `select_agents`)."""
+    from deploy.paper_figures import cap_duration, select_agents
     from deploy.paper_plots import PLOTTERS
 
     names = list(EXPERIMENTS) if name == "all" else [name]
     out.mkdir(parents=True, exist_ok=True)
     for n in names:
         exp = EXPERIMENTS[n]
-        jobs = exp.jobs(10 if seeds is None else seeds)
+        todo = select_agents(exp.jobs(10 if seeds is None else seeds), agents)
         if algorithm_preset is not None:
-            jobs = [
+            todo = [
                 replace(j, scenario=with_overrides(j.scenario, algorithm_preset=algorithm_preset))
-                for j in jobs
+                for j in todo
             ]
-        rows = _run_all(jobs, f"paper {n}", quiet)
+        todo = [replace(j, scenario=cap_duration(j.scenario, max_duration_s)) for j in todo]
+        rows = _run_all(todo, f"paper {n}", quiet, jobs)
         table = exp.table(rows)
         doc = {
             "experiment": n,
             "paper": PAPER_RESULTS[n],
             "algorithm_preset": algorithm_preset or "scenario",
+            "max_duration_s": max_duration_s,
+            "agents": None if agents is None else list(agents),
             "table": table,
             "settings": rows[0]["metrics"]["settings"] if rows else {},
-            "runs": [{k: v for k, v in r.items() if k != "series"} for r in rows],
+            "runs": [{k: v for k, v in r.items() if k not in ("series", "extra")} for r in rows],
         }
         (out / f"{n}.json").write_text(json.dumps(doc, indent=1))
-        PLOTTERS[n](rows, table, out)
+        (exp.plot or PLOTTERS[n])(rows, table, out)
         _print_table(n, table)
     print(f"\nwrote {out}/", file=sys.stderr)
+
+
+# The figures and checks of deploy.paper_figures register themselves in EXPERIMENTS (last, since
+# that module imports this one).
+from deploy import paper_figures as _paper_figures  # noqa: E402, F401

@@ -15,6 +15,8 @@ from matplotlib.patches import Rectangle  # noqa: E402
 
 __all__ = ["PLOTTERS"]
 
+from deploy.paper_figures import plot_fig15_separation, plot_figure_ten  # noqa: E402
+
 Rows = list[dict[str, Any]]
 COLOURS = {"line": "tab:blue", "circle": "tab:orange", "triangle": "tab:green"}
 
@@ -115,10 +117,11 @@ def plot_figure_eight(rows: Rows, table: dict[str, Any], out: Path) -> None:
         srows,
         out,
         "figure_eight_fig9.png",
-        "Figure-eight, snapshots every 60 frames (paper Figs 9-10)",
+        "Figure-eight, snapshots every 60 frames (paper Fig 9)",
         (0, 1),
         ("x east (m)", "y north (m)"),
     )
+    plot_figure_ten(srows, out)
     fig, ax = plt.subplots(figsize=(8, 4))
     for r in srows:
         t, y = _time(r["series"], "min_separation_m")
@@ -136,7 +139,7 @@ def plot_obstacles(rows: Rows, table: dict[str, Any], out: Path) -> None:
     from protocol.scenario_file import load_scenario
     from world.obstacles import ObstacleField
 
-    for name, fig_no in (("cross", "13"), ("obstacles", "14")):
+    for name, fig_no in (("cross", "13"), ("cross-upright", "13"), ("obstacles", "14")):
         srows = _series_rows(rows, scenario=name)
         field = ObstacleField.from_configs(load_scenario(name).obstacles)
         _trajectory_panels(
@@ -173,6 +176,7 @@ def plot_obstacles(rows: Rows, table: dict[str, Any], out: Path) -> None:
         "Several obstacles: shortest agent-obstacle distance (paper Fig 15)",
     )
     _save(fig, out / "obstacles_fig15.png")
+    plot_fig15_separation(_series_rows(rows, scenario="obstacles"), out)
 
 
 def plot_recovery(rows: Rows, table: dict[str, Any], out: Path) -> None:

@@ -53,6 +53,9 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "out": (["--out", "o/p"], "out", Path("o/p")),
         "seeds": (["--seeds", "3"], "seeds", 3),
         "algorithm_preset": (["--algorithm-preset", "printed"], "algorithm_preset", "printed"),
+        "jobs": (["--jobs", "1"], "jobs", 1),
+        "max_duration_s": (["--max-duration-s", "20"], "max_duration_s", 20.0),
+        "agents": (["--agents", "3", "9"], "agents", [3, 9]),
         "quiet": (["--quiet"], "quiet", True),
     },
     "router": {

@@ -45,6 +45,7 @@ SHIPPED = {
     "formation",
     "figure-eight",
     "cross",
+    "cross-upright",
     "obstacles",
     "narrow-gap",
     "recovery",
