@@ -415,8 +415,9 @@ def plot_braking(rows: Rows, table: dict[str, Any], out: Path) -> None:
 
 # Plots the five experiments call ----------------------------------------------------------
 def plot_figure_ten(srows: Rows, out: Path) -> None:
-    """Fig 10: the formation along the figure-eight, every 10 s, per shape (top view, agents
-    joined in slot order), and all of those snapshots overlaid in the formation's own frame."""
+    """Fig 10: the formation along the figure-eight, every 10 s, per shape (top view), and the
+    snapshots after the formation first completed overlaid in the formation's own frame
+    (centred on the agents' mean, x along its direction of travel)."""
     from deploy.paper_plots import COLOURS, _save, plt
 
     if not srows:
@@ -427,11 +428,11 @@ def plot_figure_ten(srows: Rows, out: Path) -> None:
         every = max(1, int(round(10.0 / (10 * r["series"]["dt_s"]))))
         top, own = axs[0][col], axs[1][col]
         c = COLOURS[r["shape"]]
+        formed = r["metrics"]["formation_frames"]
         for k in range(0, pos.shape[0], every):
             p = pos[k]
-            top.plot(p[:, 0], p[:, 1], "-", c=c, lw=0.5, alpha=0.6)
             top.plot(p[:, 0], p[:, 1], ".", c="k", ms=2.5)
-            if 0 < k < pos.shape[0] - 1:
+            if formed is not None and 10 * k >= formed and 0 < k < pos.shape[0] - 1:
                 heading = pos[k + 1].mean(axis=0) - pos[k - 1].mean(axis=0)
                 h = math.atan2(heading[1], heading[0])
                 rel = p[:, :2] - p[:, :2].mean(axis=0)
@@ -441,7 +442,7 @@ def plot_figure_ten(srows: Rows, out: Path) -> None:
         top.set_title(f"{r['shape']}: every 10 s")
         top.set_xlabel("x east (m)")
         top.set_ylabel("y north (m)")
-        own.set_title(f"{r['shape']}: all snapshots, formation frame")
+        own.set_title(f"{r['shape']}: snapshots once formed, formation frame")
         own.set_xlabel("along travel (m)")
         own.set_ylabel("across (m)")
         for ax in (top, own):
