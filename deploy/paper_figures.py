@@ -417,7 +417,8 @@ def plot_braking(rows: Rows, table: dict[str, Any], out: Path) -> None:
 def plot_figure_ten(srows: Rows, out: Path) -> None:
     """Fig 10: the formation along the figure-eight, every 10 s, per shape (top view), and the
     snapshots after the formation first completed overlaid in the formation's own frame
-    (centred on the agents' mean, x along its direction of travel)."""
+    (centred on the agents' mean, x along its direction of travel, while it travels at 1 m/s
+    or more)."""
     from deploy.paper_plots import COLOURS, _save, plt
 
     if not srows:
@@ -434,6 +435,8 @@ def plot_figure_ten(srows: Rows, out: Path) -> None:
             top.plot(p[:, 0], p[:, 1], ".", c="k", ms=2.5)
             if formed is not None and 10 * k >= formed and 0 < k < pos.shape[0] - 1:
                 heading = pos[k + 1].mean(axis=0) - pos[k - 1].mean(axis=0)
+                if np.hypot(heading[0], heading[1]) < 20 * r["series"]["dt_s"]:  # < 1 m/s
+                    continue  # at rest: no direction of travel
                 h = math.atan2(heading[1], heading[0])
                 rel = p[:, :2] - p[:, :2].mean(axis=0)
                 rot = np.array([[math.cos(-h), -math.sin(-h)], [math.sin(-h), math.cos(-h)]])
