@@ -32,6 +32,7 @@ import numpy as np
 
 from deploy.outputs import fly, scenario_metrics
 from deploy.progress import progress_bar
+from protocol.errors import ConfigError
 from protocol.scenario import Scenario, Shape, WindConfig
 from protocol.scenario_file import load_scenario, with_overrides
 
@@ -323,6 +324,8 @@ class Experiment:
     table: Callable[[list[dict[str, Any]]], dict[str, Any]]
     # Its plots (deploy.paper_plots.PLOTTERS holds those of the experiments above).
     plot: Callable[[list[dict[str, Any]], dict[str, Any], Path], None] | None = None
+    # False: it varies a field of [algorithm] itself, so a preset would override what it measures.
+    presets: bool = True
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -368,6 +371,17 @@ def run_experiments(
     from deploy.paper_plots import PLOTTERS
 
     names = list(EXPERIMENTS) if name == "all" else [name]
+    if algorithm_preset is not None:
+        fixed = [n for n in names if not EXPERIMENTS[n].presets]
+        if name != "all" and fixed:
+            raise ConfigError(
+                "paper.algorithm_preset",
+                f"no preset with {name} (it varies the [algorithm] field it measures)",
+                algorithm_preset,
+            )
+        for n in fixed:
+            print(f"skipping {n}: it varies the [algorithm] field it measures", file=sys.stderr)
+        names = [n for n in names if n not in fixed]
     out.mkdir(parents=True, exist_ok=True)
     for n in names:
         exp = EXPERIMENTS[n]

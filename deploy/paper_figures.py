@@ -490,6 +490,6 @@ EXPERIMENTS.update(
         "recovery-shapes": Experiment(
             recovery_shapes_jobs, recovery_shapes_table, plot_recovery_shapes
         ),
-        "braking": Experiment(braking_jobs, braking_table, plot_braking),
+        "braking": Experiment(braking_jobs, braking_table, plot_braking, presets=False),
     }
 )

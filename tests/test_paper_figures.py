@@ -162,6 +162,14 @@ def test_braking_writes_its_table_and_plot(tmp_path: Path) -> None:
     assert all(v["runs"] == 3 for v in doc["table"].values())  # 3 shapes x 1 seed
 
 
+def test_braking_refuses_a_preset_that_would_override_what_it_varies(tmp_path: Path) -> None:
+    from deploy.paper import run_experiments
+
+    with pytest.raises(ConfigError, match="algorithm_preset"):
+        run_experiments("braking", tmp_path, seeds=1, quiet=True, algorithm_preset="printed")
+    assert not (tmp_path / "braking.json").exists()
+
+
 def test_obstacles_flies_both_cross_readings_and_draws_fig15_separation(tmp_path: Path) -> None:
     doc = _paper(tmp_path, "obstacles", "--max-duration-s", "1")
     assert {k.split("/")[0] for k in doc["table"]} == {"cross", "cross-upright", "obstacles"}
