@@ -1,6 +1,6 @@
 """The measurements behind the choices in docs/algorithm.md: each named option against the others.
 
-Run: python bench/ablation.py [--seeds 3] [--only OPTION]
+Run: python bench/ablation.py [--seeds 3] [--only OPTION] [--jobs J]
 Prints one markdown table per choice: for each variant, over the seeds, the share of runs that
 formed, the median frames to form, the worst recovery, the minimum separation and obstacle
 clearance, collisions, and whether the swarm arrived. Settings are the shipped scenarios'.
@@ -49,7 +49,7 @@ CHOICES: list[tuple[str, str, str, list[dict[str, Any]]]] = [
         "Braking-distance limit",
         "demo",
         "brake_accel_m_s2",
-        [{"brake_accel_m_s2": 4.0}, {"brake_accel_m_s2": 0.0}],
+        [{"brake_accel_m_s2": 4.0}, {"brake_accel_m_s2": 0.0}, {"brake_accel_m_s2": 6.0}],
     ),
     (
         "Section 3.2: initial formation",
@@ -92,6 +92,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     options = sorted({c[2] for c in CHOICES})
     ap.add_argument("--only", choices=options, help="only the tables of this option")
+    ap.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
     args = ap.parse_args()
     choices = [c for c in CHOICES if args.only in (None, c[2])]
     jobs = [
@@ -100,7 +101,7 @@ def main() -> None:
         for change in variants
         for seed in range(args.seeds)
     ]
-    with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs or os.cpu_count() or 1)) as pool:
         results = dict(
             zip([(n, tuple(c.items()), s) for n, c, s in jobs], pool.map(one, jobs), strict=True)
         )
