@@ -16,6 +16,9 @@ Fig 17 (circle recovery grows with N) is `growth_trend`, in the `recovery` table
 Also here: the options that make a sweep affordable, `cap_duration` (a cap on every run's
 simulated time) and `select_agents` (only some N of a sweep). A capped run that has not formed
 or recovered by the cap counts as not formed or not recovered; tables state the cap.
+
+About 500 lines, over the house limit: each of the three experiments is its jobs, its table and
+its plot, which read each other's keys, and kept side by side they stay in step.
 """
 
 from __future__ import annotations
