@@ -52,6 +52,18 @@ CHOICES: list[tuple[str, str, str, list[dict[str, Any]]]] = [
         [{"brake_accel_m_s2": 4.0}, {"brake_accel_m_s2": 0.0}, {"brake_accel_m_s2": 6.0}],
     ),
     (
+        "Braking-distance limit, several obstacles",
+        "obstacles",
+        "brake_accel_m_s2",
+        [{"brake_accel_m_s2": 4.0}, {"brake_accel_m_s2": 6.0}],
+    ),
+    (
+        "Braking-distance limit in a slot narrower than 2 R",
+        "narrow-gap",
+        "brake_accel_m_s2",
+        [{"brake_accel_m_s2": 4.0}, {"brake_accel_m_s2": 6.0}],
+    ),
+    (
         "Section 3.2: initial formation",
         "demo",
         "initial_formation",
