@@ -34,6 +34,7 @@ import numpy as np
 
 from agent.formation import slot_offsets, to_world
 from agent.kernel import ControlInput, control
+from agent.leader import choose_leader, follow_reference, follower_structure
 from agent.liveness import (
     EscapeState,
     WaitState,
@@ -47,6 +48,7 @@ from agent.tables import ObstacleTable, PeerState, PeerTable, classify, compact
 from protocol.scenario import (
     AlgorithmConfig,
     CommsConfig,
+    Controller,
     FormationConfig,
     InitialFormation,
     Orientation,
@@ -92,6 +94,11 @@ class Brains:
     ) -> None:
         self.ids = np.asarray(ids, dtype=np.int64)
         self.cfg = algorithm
+        self.leader_follower = algorithm.controller == Controller.LEADER_FOLLOWER
+        # The baseline tracks its reference with its own gain through the same kernel.
+        self.kernel_cfg = (
+            replace(algorithm, w_from=algorithm.leader_gain) if self.leader_follower else algorithm
+        )
         self.formation = formation
         self.comms = comms
         self.dt_s = dt_s
@@ -196,16 +203,12 @@ class Brains:
         st = self.structure
         ideal = to_world(st.centre_m, st.heading_rad, offsets)
         error = np.where(st.initialised[:, None], ideal - pos_m, 0.0)
-        self._advance_structure(now_s, error)
+        if self.leader_follower:
+            ideal, error, slot_vel = self._follow(now_s, pos_m, offsets, error)
+        else:
+            self._advance_structure(now_s, error)
+            ideal, error, slot_vel = self._slot_reference(pos_m, offsets)
         st = self.structure
-        ideal = to_world(st.centre_m, st.heading_rad, offsets)
-        error = np.where(st.initialised[:, None], ideal - pos_m, 0.0)
-
-        # Eq 15's V_i read as the rigid structure's velocity at the agent's slot.
-        lever = ideal - st.centre_m
-        slot_vel = st.vel_m_s + st.turn_rate_rad_s[:, None] * np.stack(
-            [-lever[:, 1], lever[:, 0], np.zeros_like(lever[:, 0])], -1
-        )
         private = classify(
             pos_m,
             self.peers,
@@ -236,7 +239,7 @@ class Brains:
             ids=self.ids,
             peer_ids=e.sender[take],
         )
-        cmd, mode = control(kernel_in, cfg)
+        cmd, mode = control(kernel_in, self.kernel_cfg)
         if cfg.stuck_escape:
             cmd, mode = self._escape(kernel_in, cmd, mode)
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
@@ -264,6 +267,49 @@ class Brains:
         return TickOutput(cmd, mode, ideal, broadcast, sensed_points_m, sensed_mask)
 
     # Virtual structure ----------------------------------------------------------------------
+    def _slot_reference(
+        self, pos_m: np.ndarray, offsets: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ideal position, D_i, the slot's velocity) from each row's structure."""
+        st = self.structure
+        ideal = to_world(st.centre_m, st.heading_rad, offsets)
+        error = np.where(st.initialised[:, None], ideal - pos_m, 0.0)
+        # Eq 15's V_i read as the rigid structure's velocity at the agent's slot.
+        lever = ideal - st.centre_m
+        slot_vel = st.vel_m_s + st.turn_rate_rad_s[:, None] * np.stack(
+            [-lever[:, 1], lever[:, 0], np.zeros_like(lever[:, 0])], -1
+        )
+        return ideal, error, slot_vel
+
+    def _follow(
+        self, now_s: float, pos_m: np.ndarray, offsets: np.ndarray, error: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The leader-follower baseline (agent.leader): a leader advances its structure alone,
+        a follower tracks its slot's offset from its leader, a row that hears nobody holds."""
+        choice = choose_leader(self.ids, int(self.members[0]), self.peers)
+        before = self.structure
+        self._advance_structure(now_s, error, listen=False)
+        ref = follow_reference(
+            choice,
+            self.peers,
+            now_s,
+            self.comms.stale_after_s,
+            offsets,
+            self.members,
+            self.count,
+            self.formation,
+        )
+        step = self.cfg.structure_speed_m_s * self.dt_s
+        self.structure = follower_structure(self.structure, before, choice, ref, self.route, step)
+        own_ideal, _, own_vel = self._slot_reference(pos_m, offsets)
+        f = choice.follows[:, None]
+        ideal = np.where(f, ref.ideal_m, own_ideal)
+        active = self.structure.initialised & ~choice.holds
+        error = np.where(active[:, None], ideal - pos_m, 0.0)
+        ff = self.cfg.leader_feedforward
+        slot_vel = np.where(f, ff * ref.vel_m_s, np.where(active[:, None], own_vel, 0.0))
+        return ideal, error, slot_vel
+
     def _initialise(self, now_s: float, pos_m: np.ndarray) -> None:
         st = self.structure
         first = now_s if self.first_tick_s is None else self.first_tick_s
@@ -302,10 +348,13 @@ class Brains:
             early = st.anchor_m + self.cfg.virtual_target_radius_m * ring
         return np.where(st.formed[:, None], route_target, early)
 
-    def _advance_structure(self, now_s: float, own_error_m: np.ndarray) -> None:
+    def _advance_structure(
+        self, now_s: float, own_error_m: np.ndarray, listen: bool = True
+    ) -> None:
+        """`listen=False`: the structure of a leader, which hears no feedback and no consensus."""
         cfg, st, dt = self.cfg, self.structure, self.dt_s
         e = self.peers.entries
-        known = self.peers.valid & e.structure_ok
+        known = self.peers.valid & e.structure_ok & listen
         # A peer's estimate is as old as its broadcast: carry it forward with our own structure
         # velocity (the structure is shared), or latency drags every estimate back.
         age = np.clip(now_s - e.stamp_s, 0.0, self.comms.stale_after_s)

@@ -36,6 +36,7 @@ __all__ = [
     "MavlinkConfig",
     "AvoidanceLaw",
     "CommsConfig",
+    "Controller",
     "FormationConfig",
     "FormationLaw",
     "InitialFormation",
@@ -141,15 +142,29 @@ class StructureFeedback(enum.StrEnum):
     SUM = "sum"
 
 
+class Controller(enum.StrEnum):
+    """Which controller flies the agents (docs/algorithm.md).
+
+    `boids`: the paper's leaderless algorithm; `leader-follower`: the baseline the paper compares
+    with (Fig 8): the lowest-id member flies the route, every other agent tracks its slot's
+    offset from the leader's broadcast state (agent.leader), with the same avoidance and limits.
+    """
+
+    BOIDS = "boids"
+    LEADER_FOLLOWER = "leader-follower"
+
+
 class AlgorithmPreset(enum.StrEnum):
     """Named sets of `[algorithm]` fields (`ALGORITHM_PRESETS`; docs/algorithm.md).
 
     `defaults`: the schema's defaults; `printed`: the paper's algorithm as printed, with only
-    the readings without which an equation cannot be evaluated, and none of the additions.
+    the readings without which an equation cannot be evaluated, and none of the additions;
+    `leader-follower`: the defaults with the leader-follower baseline as the controller.
     """
 
     DEFAULTS = "defaults"
     PRINTED = "printed"
+    LEADER_FOLLOWER = "leader-follower"
 
 
 class InitialFormation(enum.StrEnum):
@@ -340,9 +355,15 @@ class AlgorithmConfig:
     `preset` names the `ALGORITHM_PRESETS` entry a file's `[algorithm]` table started from: the
     preset sets every field it names, a field the file also gives wins (`protocol.scenario_check`
     resolves it when a file is read; here it only records the name).
+    `controller` picks the paper's algorithm or the leader-follower baseline; the baseline's
+    gains are `leader_gain` (1/s, the follower's offset-tracking gain) and `leader_feedforward`
+    (the weight of the leader's velocity in the follower's command).
     """
 
     preset: AlgorithmPreset = AlgorithmPreset.DEFAULTS
+    controller: Controller = Controller.BOIDS
+    leader_gain: NonNegative = 1.0
+    leader_feedforward: NonNegative = 1.0
     neighbour_radius_m: Positive = 20.0
     exclusion_radius_m: Positive = 3.0
     obstacle_radius_m: Positive = 6.0
@@ -402,8 +423,11 @@ _PRINTED: dict[str, Any] = {
     "brake_accel_m_s2": 0.0,  # addition off: no braking-distance limit
 }
 ALGORITHM_PRESETS: dict[AlgorithmPreset, dict[str, Any]] = {
-    AlgorithmPreset.DEFAULTS: {k: getattr(AlgorithmConfig(), k) for k in _PRINTED},
+    AlgorithmPreset.DEFAULTS: {
+        k: getattr(AlgorithmConfig(), k) for k in (*_PRINTED, "controller")
+    },
     AlgorithmPreset.PRINTED: _PRINTED,
+    AlgorithmPreset.LEADER_FOLLOWER: {"controller": Controller.LEADER_FOLLOWER},
 }
 
 

@@ -136,7 +136,8 @@ def test_an_unknown_preset_is_an_error_naming_the_field() -> None:
     with pytest.raises(ConfigError) as err:
         parse_scenario('[algorithm]\npreset = "as-printed"\n')
     assert str(err.value) == (
-        "scenario.algorithm.preset: expected one of 'defaults', 'printed', got 'as-printed'"
+        "scenario.algorithm.preset: expected one of 'defaults', 'printed', 'leader-follower', "
+        "got 'as-printed'"
     )
     with pytest.raises(ConfigError, match=r"^scenario\.algorithm\.preset: .* got 3"):
         parse_scenario("[algorithm]\npreset = 3\n")
