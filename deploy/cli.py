@@ -92,7 +92,7 @@ def _add_paper(sub: argparse._SubParsersAction) -> None:
         description="Run one of the paper's experiments (or all) and print the result table "
         "beside the paper's stated results. Writes DIR/EXPERIMENT.json and plots.",
     )
-    p.add_argument("experiment", choices=[*EXPERIMENT_NAMES, "all"])
+    p.add_argument("experiment", choices=[*EXPERIMENT_NAMES, "leader-follower", "all"])
     p.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder")
     p.add_argument("--seeds", type=int, help="seeds per configuration (default: the paper's 10)")
     _add_preset(p)

@@ -7,11 +7,18 @@ positions; the same rule the transport applies); the agents' logic runs once for
 (`agent.brain.Brains`, the same code an agent process runs with one row); the world integrates
 the commands, the obstacles and the wind (`world.world.World`, the same world the world node
 drives, with the same stop rules). Deterministic for a given scenario and seed.
+
+`lost` (agent id -> time, s) cuts agents off in mid-flight: from that time on an agent's
+broadcasts reach nobody, its vehicle hovers and is recorded as not alive (as the world node
+records an agent whose process has died), and the others are not told (no liveliness here: they
+notice by the peer timeout).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
+from dataclasses import replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -60,6 +67,7 @@ def _tick(
     world: World,
     sensed: tuple[np.ndarray, np.ndarray],
     outbox: TickOutput | None,
+    heard: np.ndarray,
 ) -> TickOutput:
     """One tick of every agent: its own vehicle and sensor, and the broadcasts its peers sent in
     the previous tick from within the broadcast radius."""
@@ -71,6 +79,8 @@ def _tick(
     else:
         radius = world.s.comms.broadcast_radius_m
         rows, cols = radius_pairs(outbox.broadcast.pos_m, world.pos, radius)
+        if not heard.all():
+            rows, cols = rows[heard[cols]], cols[heard[cols]]
         inbox = outbox.broadcast
         in_pts, in_mask = outbox.obstacle_points_m[cols], outbox.obstacle_mask[cols]
     return brains.tick(
@@ -89,8 +99,13 @@ def _tick(
     )
 
 
-def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResult:
-    """Fly `scenario` with every agent in this process (refused if it asks for impairment)."""
+def run_inproc(
+    scenario: Scenario,
+    progress: Progress | None = None,
+    lost: Mapping[int, float] | None = None,
+) -> RunResult:
+    """Fly `scenario` with every agent in this process (refused if it asks for impairment);
+    the agents in `lost` are cut off from the given times on (module docstring)."""
     refuse_impairment(scenario)
     s = scenario
     world = World(s, {"scenario": s.name, "seed": s.seed, "backend": "inproc"}, progress=progress)
@@ -99,10 +114,19 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResul
         np.arange(n), s.algorithm, s.formation, s.route, s.comms, s.dt_s, len(world.sensed_field)
     )
     alive = np.ones(n, dtype=np.bool_)
+    lost_at = np.full(n, np.inf)
+    for i, t in (lost or {}).items():
+        if not 0 <= int(i) < n:
+            raise ConfigError("lost", f"agent ids in [0, {n})", i)
+        lost_at[int(i)] = float(t)
     outbox: TickOutput | None = None
     t0 = time.perf_counter()
     while True:
-        out = _tick(brains, (world.tick + 1) * s.dt_s, world, world.sense(), outbox)
+        now_s = (world.tick + 1) * s.dt_s
+        alive = lost_at > now_s
+        out = _tick(brains, now_s, world, world.sense(), outbox, alive)
+        if not alive.all():
+            out = replace(out, command_m_s=np.where(alive[:, None], out.command_m_s, 0.0))
         st = brains.structure
         ended = world.record(
             commands_m_s=out.command_m_s,

@@ -11,6 +11,9 @@ results (docs/results.md). Runs are spread over the machine's cores, one process
 | obstacles     | Figs 13-15     | the three shapes through the cross, and through several       |
 | recovery      | Figs 17-19     | N = 3..18 x shapes x seeds; frames to re-form after the cross  |
 | wind          | Fig 20         | line formation, no wind and the paper's two Perlin winds      |
+
+`leader-follower` (Fig 8, the leader-follower baseline against the algorithm) is
+deploy.paper_leader; `all` does not include it.
 """
 
 from __future__ import annotations
@@ -332,6 +335,11 @@ def run_experiments(
     `algorithm_preset` (an `[algorithm]` preset name) is applied to every run's scenario."""
     from deploy.paper_plots import PLOTTERS
 
+    if name == "leader-follower":
+        from deploy.paper_leader import run_leader_follower
+
+        run_leader_follower(out, seeds=seeds, quiet=quiet)
+        return
     names = list(EXPERIMENTS) if name == "all" else [name]
     out.mkdir(parents=True, exist_ok=True)
     for n in names:

@@ -423,9 +423,7 @@ _PRINTED: dict[str, Any] = {
     "brake_accel_m_s2": 0.0,  # addition off: no braking-distance limit
 }
 ALGORITHM_PRESETS: dict[AlgorithmPreset, dict[str, Any]] = {
-    AlgorithmPreset.DEFAULTS: {
-        k: getattr(AlgorithmConfig(), k) for k in (*_PRINTED, "controller")
-    },
+    AlgorithmPreset.DEFAULTS: {k: getattr(AlgorithmConfig(), k) for k in (*_PRINTED, "controller")},
     AlgorithmPreset.PRINTED: _PRINTED,
     AlgorithmPreset.LEADER_FOLLOWER: {"controller": Controller.LEADER_FOLLOWER},
 }
