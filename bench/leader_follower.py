@@ -2,17 +2,19 @@
 flown by both controllers.
 
 Run: python bench/leader_follower.py tune [--seeds 2] [--jobs 1]
-     python bench/leader_follower.py environments [--count 12] [--seed 0] [--jobs 1]
+     python bench/leader_follower.py environments [--count 12] [--max-agents N] [--seed 0]
+                                                  [--jobs 1]
 
-`tune` flies the baseline over a grid of `leader_gain` (k_p, 1/s) x `leader_feedforward`
-(k_ff) on the cross (Fig 8's scenario) and the figure-eight (sustained turns) and prints, per
-pair, collisions, the minimum separation and clearance, the spread of the shortest
-inter-agent distance once formed (5th-95th percentile) and the mean formation error. The chosen
-pair is the schema's default (docs/algorithm.md, "Leader-follower baseline").
+`tune` flies the baseline over a grid (`GRID`) of `leader_gain` (k_p, 1/s) and
+`leader_feedforward` (k_ff) on the cross (Fig 8's scenario) and the figure-eight (sustained
+turns) and prints, per pair, collisions, the minimum separation and clearance, the spread of
+the shortest inter-agent distance once formed (5th-95th percentile) and the mean formation
+error. docs/algorithm.md ("Leader-follower baseline") has the table and the chosen pair.
 
 `environments` flies the first COUNT environments of bench/env_generator.py (the families in
-turn) with both controllers and prints success (arrived, zero collisions), time and minimum
-distances per controller; `bench/environments.py` is the full benchmark.
+turn; with `--max-agents`, only those of at most N agents) with both controllers and prints
+success (arrived, zero collisions), time and minimum distances per controller;
+`bench/environments.py` is the full benchmark.
 """
 
 from __future__ import annotations
@@ -35,9 +37,14 @@ from deploy.paper_leader import CONTROLLERS, flight_summary, with_controller  # 
 from protocol.scenario import Controller, Scenario  # noqa: E402
 from protocol.scenario_file import load_scenario, with_overrides  # noqa: E402
 
-GAINS = (0.5, 1.0, 2.0, 3.0)
-FEEDFORWARD = (0.0, 0.5, 1.0)
-TUNE_SCENARIOS = ("cross", "figure-eight")
+# (scenario, k_p, k_ff) flown; the figure-eight is cut to its first 150 s (one and a half
+# circles of radius 65 m at 4 m/s), where every turn has been flown.
+GRID: tuple[tuple[str, float, float], ...] = (
+    *(("cross", k, ff) for k in (0.5, 1.0, 2.0, 3.0) for ff in (0.5, 1.0)),
+    ("cross", 2.0, 0.0),
+    *(("figure-eight", k, 1.0) for k in (1.0, 2.0, 3.0)),
+)
+TUNE_SECONDS = {"figure-eight": 150.0}
 
 
 def _fly(job: tuple[dict[str, Any], Scenario]) -> dict[str, Any]:
@@ -54,30 +61,22 @@ def _map(jobs: list[tuple[dict[str, Any], Scenario]], workers: int) -> list[dict
 
 
 def tune(seeds: int, workers: int) -> None:
-    jobs = []
-    for name in TUNE_SCENARIOS:
-        for seed in range(seeds):
-            base = with_controller(
-                with_overrides(load_scenario(name), seed=seed), Controller.LEADER_FOLLOWER
-            )
-            for k in GAINS:
-                for ff in FEEDFORWARD:
-                    a = replace(base.algorithm, leader_gain=k, leader_feedforward=ff)
-                    key = {"scenario": name, "seed": seed, "gain": k, "ff": ff}
-                    jobs.append((key, replace(base, algorithm=a)))
-    rows = _map(jobs, workers)
+    """One markdown row per (scenario, k_p, k_ff), printed as it is flown."""
     print(
         "| scenario | k_p | k_ff | arrived | collisions | min sep (m) | min clearance (m) "
         "| shortest p5-p95 (m) | mean formation error (m) | time (s) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for name in TUNE_SCENARIOS:
-        for k in GAINS:
-            for ff in FEEDFORWARD:
-                mine = [
-                    r for r in rows if r["scenario"] == name and r["gain"] == k and r["ff"] == ff
-                ]
-                print(f"| {name} | {k:g} | {ff:g} | {_row(mine)} |")
+    print("|---|---|---|---|---|---|---|---|---|---|", flush=True)
+    for name, k, ff in GRID:
+        jobs = []
+        for seed in range(seeds):
+            base = with_controller(
+                with_overrides(load_scenario(name), seed=seed), Controller.LEADER_FOLLOWER
+            )
+            a = replace(base.algorithm, leader_gain=k, leader_feedforward=ff)
+            run = replace(base.run, max_duration_s=TUNE_SECONDS.get(name, base.run.max_duration_s))
+            jobs.append(({"seed": seed}, replace(base, algorithm=a, run=run)))
+        print(f"| {name} | {k:g} | {ff:g} | {_row(_map(jobs, workers))} |", flush=True)
 
 
 def _med(vals: list[Any]) -> str:
@@ -106,10 +105,14 @@ def _row(mine: list[dict[str, Any]]) -> str:
     )
 
 
-def environments_bench(count: int, seed: int, workers: int) -> None:
+def environments_bench(count: int, seed: int, workers: int, max_agents: int | None) -> None:
     from bench.env_generator import environments
 
-    envs = environments(count, seed=seed)
+    envs = [
+        e
+        for e in environments(count, seed=seed)
+        if max_agents is None or e.scenario.agents.count <= max_agents
+    ]
     jobs = [
         ({"id": e.id, "family": e.family, "controller": str(c)}, with_controller(e.scenario, c))
         for e in envs
@@ -140,13 +143,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("what", choices=["tune", "environments"])
     ap.add_argument("--seeds", type=int, default=2, help="tune: seeds per pair")
     ap.add_argument("--count", type=int, default=12, help="environments: how many")
+    ap.add_argument("--max-agents", type=int, help="environments: only those of at most N agents")
     ap.add_argument("--seed", type=int, default=0, help="environments: the generator's seed")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes")
     args = ap.parse_args(argv)
     if args.what == "tune":
         tune(args.seeds, args.jobs)
     else:
-        environments_bench(args.count, args.seed, args.jobs)
+        environments_bench(args.count, args.seed, args.jobs, args.max_agents)
     return 0
 
 

@@ -362,7 +362,7 @@ class AlgorithmConfig:
 
     preset: AlgorithmPreset = AlgorithmPreset.DEFAULTS
     controller: Controller = Controller.BOIDS
-    leader_gain: NonNegative = 1.0
+    leader_gain: NonNegative = 2.0
     leader_feedforward: NonNegative = 1.0
     neighbour_radius_m: Positive = 20.0
     exclusion_radius_m: Positive = 3.0
