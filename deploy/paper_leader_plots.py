@@ -117,6 +117,7 @@ def plot_lost(rows: Rows, lost_at_s: float, spacing_m: float, path: Path) -> Non
         ax.legend(fontsize=8)
     axes[0].axhline(spacing_m, color="k", ls="--", lw=0.8)
     axes[1].set_yscale("symlog", linthresh=1.0)
+    axes[1].set_ylim(bottom=0.0)
     _save(fig, path)
 
 
