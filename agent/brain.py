@@ -21,7 +21,10 @@ Virtual structure (section 3, readings in docs/algorithm.md):
 
 Liveness (agent.liveness, off by default): the structure's bounded wait and the first
 formation's bound (`_bounded_wait`, `_bounded_formation_wait`), stuck detection and escape
-(`_escape`). This module is a little over 400 lines for their state glue; their rules live there.
+(`_escape`). The leader-follower baseline (agent.leader, `[algorithm] controller =
+"leader-follower"`) replaces the structure update by `_follow`: a leader advances its structure
+alone, a follower tracks its slot's offset from its leader. This module is a little over 400
+lines for the state glue of both; their rules live in those modules.
 
 This module imports numpy, the standard library and protocol's pure type modules only.
 """
