@@ -31,6 +31,7 @@ import numpy as np
 
 from deploy.outputs import fly, scenario_metrics
 from deploy.progress import progress_bar
+from protocol.errors import ConfigError
 from protocol.scenario import Scenario, Shape, WindConfig
 from protocol.scenario_file import load_scenario, with_overrides
 
@@ -338,6 +339,12 @@ def run_experiments(
     if name == "leader-follower":
         from deploy.paper_leader import run_leader_follower
 
+        if algorithm_preset is not None:
+            raise ConfigError(
+                "--algorithm-preset",
+                "none with leader-follower (it flies both controllers)",
+                algorithm_preset,
+            )
         run_leader_follower(out, seeds=seeds, quiet=quiet)
         return
     names = list(EXPERIMENTS) if name == "all" else [name]

@@ -228,3 +228,24 @@ def test_leader_follower_flies_over_mavlink(tmp_path: Path) -> None:
     assert m["arrived"] and m["collisions"]["total"] == 0
     assert m["formation_frames"] is not None
     assert m["final_formation_error_m"] < 1.0
+
+
+def test_skyflock_paper_leader_follower_runs_the_comparison(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import deploy.paper_leader
+    from deploy import cli
+
+    calls: list[tuple[Path, int | None]] = []
+
+    def record(out: Path, *, seeds: int | None, quiet: bool) -> int:
+        calls.append((out, seeds))
+        return 0
+
+    monkeypatch.setattr(deploy.paper_leader, "run_leader_follower", record)
+    out = tmp_path / "p"
+    assert cli.main(["paper", "leader-follower", "--seeds", "2", "--out", str(out)]) == 0
+    assert calls == [(out, 2)]
+    assert cli.main(["paper", "leader-follower", "--algorithm-preset", "printed"]) == 2
+    assert "--algorithm-preset: expected none with leader-follower" in capsys.readouterr().err
+    assert len(calls) == 1
