@@ -63,17 +63,21 @@ from protocol.scenario import (  # noqa: E402
 )
 from protocol.scenario_file import load_scenario, validate_scenario  # noqa: E402
 
+_NONE = {"bounded_wait": False, "stuck_escape": False, "rally_point": False}
 PRESETS: dict[str, dict[str, Any]] = {
     "defaults": {},
-    "bounded-wait": {"bounded_wait": True},
-    "escape": {"stuck_escape": True},
-    "liveness": {"bounded_wait": True, "stuck_escape": True},
+    # One liveness rule at a time, then the first two (as measured before they became defaults).
+    "bounded-wait": {**_NONE, "bounded_wait": True},
+    "escape": {**_NONE, "stuck_escape": True},
+    "liveness": {**_NONE, "bounded_wait": True, "stuck_escape": True},
 }
-"""`[algorithm]` changes per preset name, applied to every environment before it flies."""
+"""`[algorithm]` changes per preset name, applied to every environment before it flies; every
+named preset of `protocol.scenario.ALGORITHM_PRESETS` is one too."""
+for _p in AlgorithmPreset:
+    if _p != AlgorithmPreset.DEFAULTS:
+        PRESETS[_p.value] = {**ALGORITHM_PRESETS[_p], "preset": _p}
 PRINTED = AlgorithmPreset.PRINTED
-PRESETS[PRINTED.value] = {**ALGORITHM_PRESETS[PRINTED], "preset": PRINTED}
 OFF = AlgorithmPreset.NO_LIVENESS
-PRESETS[OFF.value] = {**ALGORITHM_PRESETS[OFF], "preset": OFF}
 
 
 MAP_RANGE_M = 30.0

@@ -8,11 +8,18 @@ broadcast positions; the same rule the transport applies); the agents' logic run
 rows (`agent.brain.Brains`, the same code an agent process runs with one row); the world integrates
 the commands, the obstacles and the wind (`world.world.World`, the same world the world node
 drives, with the same stop rules). Deterministic for a given scenario and seed.
+
+`lost` (agent id -> time, s) cuts agents off in mid-flight: from that time on an agent's
+broadcasts reach nobody, its vehicle hovers and is recorded as not alive (as the world node
+records an agent whose process has died), and the others are not told (no liveliness here: they
+notice by the peer timeout).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
+from dataclasses import replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -63,6 +70,7 @@ def _tick(
     sensed: tuple[np.ndarray, np.ndarray],
     outbox: TickOutput | None,
     chart: Chart,
+    heard: np.ndarray,
 ) -> TickOutput:
     """One tick of every agent: its own vehicle, sensor and obstacle map, and the broadcasts its
     peers sent in the previous tick from within the broadcast radius."""
@@ -74,6 +82,8 @@ def _tick(
     else:
         radius = world.s.comms.broadcast_radius_m
         rows, cols = radius_pairs(outbox.broadcast.pos_m, world.pos, radius)
+        if not heard.all():
+            rows, cols = rows[heard[cols]], cols[heard[cols]]
         inbox = outbox.broadcast
         in_pts, in_mask = outbox.obstacle_points_m[cols], outbox.obstacle_mask[cols]
     return brains.tick(
@@ -92,8 +102,13 @@ def _tick(
     )
 
 
-def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResult:
-    """Fly `scenario` with every agent in this process (refused if it asks for impairment)."""
+def run_inproc(
+    scenario: Scenario,
+    progress: Progress | None = None,
+    lost: Mapping[int, float] | None = None,
+) -> RunResult:
+    """Fly `scenario` with every agent in this process (refused if it asks for impairment);
+    the agents in `lost` are cut off from the given times on (module docstring)."""
     refuse_impairment(scenario)
     s = scenario
     world = World(s, {"scenario": s.name, "seed": s.seed, "backend": "inproc"}, progress=progress)
@@ -110,10 +125,19 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResul
     )
     alive = np.ones(n, dtype=np.bool_)
     chart = Chart.from_scenario(s)
+    lost_at = np.full(n, np.inf)
+    for i, t in (lost or {}).items():
+        if not 0 <= int(i) < n:
+            raise ConfigError("lost", f"agent ids in [0, {n})", i)
+        lost_at[int(i)] = float(t)
     outbox: TickOutput | None = None
     t0 = time.perf_counter()
     while True:
-        out = _tick(brains, (world.tick + 1) * s.dt_s, world, world.sense(), outbox, chart)
+        now_s = (world.tick + 1) * s.dt_s
+        alive = lost_at > now_s
+        out = _tick(brains, now_s, world, world.sense(), outbox, chart, alive)
+        if not alive.all():
+            out = replace(out, command_m_s=np.where(alive[:, None], out.command_m_s, 0.0))
         st = brains.structure
         ended = world.record(
             commands_m_s=out.command_m_s,

@@ -15,6 +15,8 @@ results (docs/results.md). Runs are spread over the machine's cores, one process
 deploy.paper_figures adds the figures and checks these leave out (Figs 4-6, 16, 19's check, the
 braking trade-off) and the options that make a sweep affordable (`jobs`, `max_duration_s`,
 `agents`); it registers its experiments here when this module is imported.
+`leader-follower` (Fig 8, the leader-follower baseline against the algorithm) is
+deploy.paper_leader; `all` does not include it.
 """
 
 from __future__ import annotations
@@ -370,6 +372,17 @@ def run_experiments(
     from deploy.paper_figures import cap_duration, select_agents
     from deploy.paper_plots import PLOTTERS
 
+    if name == "leader-follower":
+        from deploy.paper_leader import run_leader_follower
+
+        if algorithm_preset is not None:
+            raise ConfigError(
+                "--algorithm-preset",
+                "none with leader-follower (it flies both controllers)",
+                algorithm_preset,
+            )
+        run_leader_follower(out, seeds=seeds, quiet=quiet)
+        return
     names = list(EXPERIMENTS) if name == "all" else [name]
     if algorithm_preset is not None:
         fixed = [n for n in names if not EXPERIMENTS[n].presets]

@@ -140,6 +140,7 @@ def test_an_unknown_preset_is_an_error_naming_the_field() -> None:
         parse_scenario('[algorithm]\npreset = "as-printed"\n')
     assert str(err.value) == (
         "scenario.algorithm.preset: expected one of 'defaults', 'printed', 'no-liveness', "
+        "'leader-follower', "
         "got 'as-printed'"
     )
     with pytest.raises(ConfigError, match=r"^scenario\.algorithm\.preset: .* got 3"):
