@@ -12,6 +12,8 @@ __all__ = [
     "FLOAT_MAX",
     "INT64_MAX",
     "MAX_AGENTS",
+    "MAX_FENCE_VERTICES",
+    "MAX_FENCE_VOLUMES",
     "MAX_ARRAY_LEN",
     "MAX_FRAMES",
     "MAX_LAPS",
@@ -36,6 +38,10 @@ MAX_AGENTS: Final = 100_000
 # The longest run, in frames (ticks): the recording holds (frames, agents) rows, so a duration
 # and a control rate whose product is beyond this are refused (10^7 frames: 55 h at 50 Hz).
 MAX_FRAMES: Final = 10_000_000
+# A fence has at most this many keep-out volumes and a fence polygon this many vertices: every
+# agent evaluates each of them every tick.
+MAX_FENCE_VOLUMES: Final = 64
+MAX_FENCE_VERTICES: Final = 256
 # The most laps of a figure-eight route (its polyline is built whole).
 MAX_LAPS: Final = 1000
 

@@ -14,7 +14,7 @@ together; `OBSTACLE_KIND_FIELDS` holds the bounds of an obstacle's fields that o
 Signs of the Boids weights are left free on purpose: Table 1 makes two of them negative,
 experiments may flip them. The tables stay frozen dataclasses (msgspec converts to them with the
 same bounds as to its own Structs), so `dataclasses.replace` keeps working wherever code varies a
-scenario. The module is a little over 400 lines because the whole schema reads in one place.
+scenario. The module is over 400 lines because the whole schema reads in one place.
 """
 
 from __future__ import annotations
@@ -25,7 +25,14 @@ from typing import Annotated, Any
 
 from msgspec import Meta
 
-from protocol.limits import FLOAT_MAX, INT64_MAX, MAX_AGENTS, MAX_LAPS
+from protocol.limits import (
+    FLOAT_MAX,
+    INT64_MAX,
+    MAX_AGENTS,
+    MAX_FENCE_VERTICES,
+    MAX_FENCE_VOLUMES,
+    MAX_LAPS,
+)
 
 __all__ = [
     "AgentsConfig",
@@ -36,7 +43,12 @@ __all__ = [
     "MavlinkConfig",
     "AvoidanceLaw",
     "CommsConfig",
+    "FenceConfig",
+    "FenceVolume",
+    "FenceVolumeKind",
     "FormationConfig",
+    "GroundConfig",
+    "GroundKind",
     "FormationLaw",
     "InitialFormation",
     "LineAxis",
@@ -73,6 +85,7 @@ Latitude = Annotated[float, Meta(ge=-89, le=89, description="a latitude in [-89,
 Longitude = Annotated[float, Meta(ge=-180, le=180, description="a longitude in [-180, 180]")]
 Altitude = Annotated[float, Meta(ge=-500, le=10000, description="an altitude in [-500, 10000]")]
 
+Vec2 = tuple[Number, Number]
 Vec3 = tuple[Number, Number, Number]
 NonNegativeVec3 = tuple[NonNegative, NonNegative, NonNegative]
 PositiveVec3 = tuple[Positive, Positive, Positive]
@@ -274,6 +287,87 @@ OBSTACLE_KIND_FIELDS: dict[ObstacleKind, dict[str, Any]] = {
 }
 
 
+class GroundKind(enum.StrEnum):
+    """The ground surface (`protocol.ground`): flat at z = 0, a heightmap file, or terrain."""
+
+    FLAT = "flat"
+    HEIGHTMAP = "heightmap"
+    TERRAIN = "terrain"
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    """The ground: always there; an agent below it has collided (`protocol.ground`).
+
+    `flat`: z = 0 everywhere. `heightmap`: `file` (a `.npy` 2-D array of heights in metres, row
+    j along y, column i along x, or a `.csv` of the same), cell (0, 0) at `origin_m` (x, y),
+    `cell_m` apart, bilinear between cells and held at the edge beyond. `terrain`: a smooth seeded
+    surface (`seed`) of peak-to-peak `relief_m` with hills about `feature_m` across, whose lowest
+    point is z = 0 (so the shipped altitudes stay above it).
+    """
+
+    kind: GroundKind = GroundKind.FLAT
+    file: str = ""
+    origin_m: Vec2 = (0.0, 0.0)
+    cell_m: Positive = 1.0
+    relief_m: NonNegative = 5.0
+    feature_m: Positive = 60.0
+    seed: NonNegativeInt = 0
+
+
+class FenceVolumeKind(enum.StrEnum):
+    BOX = "box"
+    POLYGON = "polygon"
+
+
+_FENCE_VERTICES = Meta(
+    max_length=MAX_FENCE_VERTICES, description=f"at most {MAX_FENCE_VERTICES} [x, y] vertices"
+)
+
+
+@dataclass(frozen=True)
+class FenceVolume:
+    """A keep-in or keep-out volume. `box`: `centre_m` and full `size_m`, turned by `yaw_deg`
+    about z; `polygon`: `vertices_m` (3 or more [x, y], a simple polygon, either winding) between
+    `floor_m` and `ceiling_m` (absolute z, metres). Both are vertical prisms (`agent.fence`)."""
+
+    kind: FenceVolumeKind
+    name: str = ""
+    centre_m: Vec3 = (0.0, 0.0, 0.0)
+    size_m: PositiveVec3 = (1.0, 1.0, 1.0)
+    yaw_deg: Number = 0.0
+    vertices_m: Annotated[tuple[Vec2, ...], _FENCE_VERTICES] = ()
+    floor_m: Number = 0.0
+    ceiling_m: Number = 100.0
+
+
+_FENCE_VOLUMES = Meta(
+    max_length=MAX_FENCE_VOLUMES, description=f"at most {MAX_FENCE_VOLUMES} volumes"
+)
+_ONE_KEEP_IN = Meta(max_length=1, description="at most 1 volume")
+
+
+@dataclass(frozen=True)
+class FenceConfig:
+    """Altitude limits and geofence, hard constraints on every command (`agent.fence`).
+
+    The ground is always a floor: with `enabled = false` (the default) the agents keep only the
+    ground below them (their stopping point at least `margin_m` above it). With `enabled = true`:
+    height above ground in [`min_altitude_m`, `max_altitude_m`], inside `keep_in` (at most one
+    volume; none: no horizontal limit), outside every `keep_out` volume. `margin_m`: how far
+    inside the fence an agent's stopping point stays; `return_speed_m_s`: how fast an agent
+    outside the fence flies back in (before anything else).
+    """
+
+    enabled: bool = False
+    min_altitude_m: NonNegative = 0.0
+    max_altitude_m: Positive = 120.0
+    keep_in: Annotated[tuple[FenceVolume, ...], _ONE_KEEP_IN] = ()
+    keep_out: Annotated[tuple[FenceVolume, ...], _FENCE_VOLUMES] = ()
+    margin_m: NonNegative = 1.0
+    return_speed_m_s: Positive = 2.0
+
+
 @dataclass(frozen=True)
 class WindConfig:
     """Perlin-noise wind on one axis (section 5.6): `intensity_m_s` scales the gust speed,
@@ -468,6 +562,8 @@ class Scenario:
     formation: FormationConfig = field(default_factory=FormationConfig)
     route: RouteConfig = field(default_factory=RouteConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()
+    ground: GroundConfig = field(default_factory=GroundConfig)
+    fence: FenceConfig = field(default_factory=FenceConfig)
     wind: WindConfig = field(default_factory=WindConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)

@@ -42,6 +42,11 @@ from protocol.scenario import (
     AlgorithmConfig,
     AlgorithmPreset,
     CommsConfig,
+    FenceConfig,
+    FenceVolume,
+    FenceVolumeKind,
+    GroundConfig,
+    GroundKind,
     ObstacleConfig,
     ObstacleKind,
     RouteConfig,
@@ -322,6 +327,73 @@ def _check_comms(c: CommsConfig, path: str) -> None:
         )
 
 
+def _segments_cross(
+    a: tuple[float, float], b: tuple[float, float], c: tuple[float, float], d: tuple[float, float]
+) -> bool:
+    """Whether the closed segments ab and cd meet (collinear overlaps included)."""
+
+    def orient(p: tuple[float, float], q: tuple[float, float], r: tuple[float, float]) -> float:
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+
+    def within(p: tuple[float, float], q: tuple[float, float], r: tuple[float, float]) -> bool:
+        return min(p[0], q[0]) <= r[0] <= max(p[0], q[0]) and min(p[1], q[1]) <= r[1] <= max(
+            p[1], q[1]
+        )
+
+    o1, o2, o3, o4 = orient(a, b, c), orient(a, b, d), orient(c, d, a), orient(c, d, b)
+    if (o1 > 0) != (o2 > 0) and (o3 > 0) != (o4 > 0) and 0 not in (o1, o2, o3, o4):
+        return True
+    return any(
+        o == 0 and within(p, q, r)
+        for o, p, q, r in ((o1, a, b, c), (o2, a, b, d), (o3, c, d, a), (o4, c, d, b))
+    )
+
+
+def _check_fence_volume(v: FenceVolume, path: str) -> None:
+    if v.kind is FenceVolumeKind.BOX:
+        return
+    if not v.floor_m < v.ceiling_m:
+        raise ConfigError(f"{path}.floor_m", f"number < ceiling_m ({v.ceiling_m:g})", v.floor_m)
+    pts = v.vertices_m
+    if len(pts) < 3:
+        raise ConfigError(
+            f"{path}.vertices_m", "at least 3 [x, y] vertices for kind 'polygon'", to_plain(pts)
+        )
+    n = len(pts)
+    area2 = sum(pts[i][0] * pts[(i + 1) % n][1] - pts[(i + 1) % n][0] * pts[i][1] for i in range(n))
+    if not abs(area2) > 1e-9:
+        raise ConfigError(f"{path}.vertices_m", "a polygon of non-zero area", to_plain(pts))
+    for i in range(n):
+        for j in range(i + 1, n):
+            if j == i + 1 or (i == 0 and j == n - 1):
+                continue  # neighbouring edges share a vertex
+            if _segments_cross(pts[i], pts[(i + 1) % n], pts[j], pts[(j + 1) % n]):
+                raise message_error(
+                    f"{path}.vertices_m",
+                    "a simple polygon",
+                    to_plain(pts),
+                    f"{path}.vertices_m: expected a simple polygon, got edges {i} and {j} "
+                    f"crossing in {to_plain(pts)}",
+                )
+
+
+def _check_fence(f: FenceConfig, path: str) -> None:
+    if not f.min_altitude_m < f.max_altitude_m:
+        raise ConfigError(
+            f"{path}.min_altitude_m",
+            f"number < max_altitude_m ({f.max_altitude_m:g})",
+            f.min_altitude_m,
+        )
+    for name in ("keep_in", "keep_out"):
+        for i, v in enumerate(getattr(f, name)):
+            _check_fence_volume(v, f"{path}.{name}[{i}]")
+
+
+def _check_ground(g: GroundConfig, path: str) -> None:
+    if g.kind is GroundKind.HEIGHTMAP and not g.file:
+        raise ConfigError(f"{path}.file", "a .npy or .csv file when kind = 'heightmap'", g.file)
+
+
 def _check_obstacle(
     o: ObstacleConfig, path: str, raw: object = None, in_union: bool = False
 ) -> None:
@@ -342,6 +414,8 @@ def _check_scenario(s: Scenario, path: str, raw: object = None) -> None:
     for i, o in enumerate(s.obstacles):
         _check_obstacle(o, f"{path}.obstacles[{i}]", _raw_at(raw, ["obstacles", i]))
     _check_comms(s.comms, f"{path}.comms")
+    _check_ground(s.ground, f"{path}.ground")
+    _check_fence(s.fence, f"{path}.fence")
     _check_algorithm(s.algorithm, f"{path}.algorithm")
     if s.obstacle_parts > MAX_OBSTACLE_PARTS:
         raise ConfigError(
@@ -363,6 +437,9 @@ _CHECKS: dict[type, Callable[[Any, str], None]] = {
     RouteConfig: _check_route,
     ObstacleConfig: _check_obstacle,
     CommsConfig: _check_comms,
+    FenceConfig: _check_fence,
+    FenceVolume: _check_fence_volume,
+    GroundConfig: _check_ground,
 }
 
 
