@@ -32,6 +32,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from agent.fence import Fence, limit_command, prefer_open
 from agent.formation import slot_offsets, to_world
 from agent.kernel import ControlInput, control
 from agent.liveness import (
@@ -89,12 +90,20 @@ class Brains:
         comms: CommsConfig,
         dt_s: float,
         obstacle_capacity: int,
+        *,
+        fence: Fence | None = None,
     ) -> None:
         self.ids = np.asarray(ids, dtype=np.int64)
         self.cfg = algorithm
         self.formation = formation
         self.comms = comms
         self.dt_s = dt_s
+        self.fence = fence  # hard limits on every command (agent.fence), the last step
+        # The obstacle readings the potential field and the escape use: the ground's is the
+        # fence's to keep (agent.fence), not the field's.
+        self._field_columns = np.ones(obstacle_capacity, dtype=np.bool_)
+        if fence is not None and 0 <= fence.ground_reading < obstacle_capacity:
+            self._field_columns[fence.ground_reading] = False
         lookahead = max(algorithm.structure_speed_m_s / max(algorithm.w_destination, 1e-6), 5.0)
         self.route = Route.from_config(route, lookahead)
         b = self.ids.shape[0]
@@ -230,9 +239,9 @@ class Brains:
             neighbours=near,
             risk_agents=private.risk_agents[take] & near,
             obstacle_points_m=self.obstacles.point_m,
-            risk_obstacles=private.risk_obstacles,
-            sensed_obstacles=self.obstacles.valid,
-            escape_preference=self._escape_preference(offsets),
+            risk_obstacles=private.risk_obstacles & self._field_columns,
+            sensed_obstacles=self.obstacles.valid & self._field_columns,
+            escape_preference=self._escape_preference(offsets, pos_m),
             ids=self.ids,
             peer_ids=e.sender[take],
         )
@@ -242,6 +251,8 @@ class Brains:
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
         idle = ~st.initialised & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)
+        if self.fence is not None:
+            cmd, _ = limit_command(self.fence, pos_m, cmd)
         self.vel_state_m_s = cmd
         self.seq = self.seq + 1
         self._update_formed(error)
@@ -411,13 +422,17 @@ class Brains:
         formed = st.formed | complete | (heard & st.initialised)
         self.structure = replace(st, formed=formed)
 
-    def _escape_preference(self, offsets: np.ndarray) -> np.ndarray:
+    def _escape_preference(self, offsets: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
         """Per-agent detour direction: toward its own side of the formation, and up for even
-        slots, down for odd ones (so that a swarm parts above and below a flat obstacle)."""
+        slots, down for odd ones (so that a swarm parts above and below a flat obstacle); up,
+        not down, where the fence's floor is near (agent.fence.prefer_open)."""
         lateral = np.sign(offsets[:, 1])
         lateral = np.where(lateral == 0, np.where(self.slot % 2 == 0, 1.0, -1.0), lateral)
         vertical = np.where(self.slot % 2 == 0, 1.0, -1.0)
         h = self.structure.heading_rad
         left = np.stack([-np.sin(h), np.cos(h), np.zeros_like(h)], -1)
         pref = lateral[:, None] * left * 0.5 + vertical[:, None] * np.array([0.0, 0.0, 1.0])
-        return pref / np.linalg.norm(pref, axis=-1, keepdims=True)
+        pref = pref / np.linalg.norm(pref, axis=-1, keepdims=True)
+        if self.fence is None:
+            return pref
+        return prefer_open(self.fence, pos_m, pref, self.cfg.exclusion_radius_m)

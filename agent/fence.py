@@ -17,9 +17,15 @@ API (batch-first: B agent rows; metres, seconds, ENU):
     negative: the agent is pushed back, up to `return_speed_m_s` at the boundary. Only the excess
     component along n_c is removed (two passes over the boundaries, for corners), so where no
     limit binds the command is returned bit for bit unchanged.
+- `Fence.ground_reading`: the ground's index among the obstacle readings (the world's sensor
+  reads it last, `world.sensor.sense_ground`). The potential field and the escape leave it out
+  (`agent.brain`): the floor is these hard limits' to keep. In the field, the ground would put
+  every agent flying lower than `obstacle_radius_m` in avoidance for as long as it flies there,
+  pushing it off a route the fence allows, and the escape would follow the ground's "boundary".
 - `prefer_open(fence, pos_m, preference, depth_m)`: the avoidance's detour preference (B, 3),
   its vertical part turned up (down) where the floor (ceiling) is less than `depth_m` + margin
-  away, so a detour goes up or around, never into the floor.
+  away (`agent.brain` passes `exclusion_radius_m`): a detour goes up or around, never into the
+  floor. (With `obstacle_radius_m`, 7 m, the shipped `obstacles` run changes.)
 - `fit_mission(scenario) -> MissionFit`: the formation and route every agent flies: route points
   moved inside the fence (floor, ceiling and keep-in, with the formation's reach), point and
   waypoint routes led around keep-out volumes (inflated by the reach), and a formation wider
@@ -56,6 +62,7 @@ class Fence:
     return_speed_m_s: float
     brake_accel_m_s2: float
     lag_s: float
+    ground_reading: int = -1  # the ground's index among the obstacle readings (-1: none)
 
     @classmethod
     def from_scenario(cls, s: Scenario) -> Fence:
@@ -65,6 +72,7 @@ class Fence:
             return_speed_m_s=float(s.fence.return_speed_m_s),
             brake_accel_m_s2=0.5 * float(s.vehicle.max_accel_m_s2),
             lag_s=float(s.vehicle.response_time_s) + s.dt_s,
+            ground_reading=s.sensed_parts - 1,
         )
 
     def stopping_distance_m(self, speed_m_s: npt.ArrayLike) -> Array:
@@ -140,6 +148,10 @@ class MissionFit:
     fence: Fence
     status: FitStatus
     reason: str = ""
+
+    def apply(self, s: Scenario) -> Scenario:
+        """`s` flying this fit's formation and route."""
+        return replace(s, formation=self.formation, route=self.route)
 
     def summary(self) -> dict[str, object]:
         return {

@@ -26,6 +26,7 @@ from dataclasses import replace
 import numpy as np
 
 from agent.brain import Brains, TickInput
+from agent.fence import Fence
 from agent.peers import PeerLink, peer_state, readings
 from agent.report import NodeStats, StatusReporter, to_broadcast, worse_status
 from agent.vehicle import BusVehicle, Vehicle, VehicleError
@@ -80,6 +81,7 @@ class AgentNode:
             s.comms,
             self.dt_s,
             obstacle_capacity,
+            fence=Fence.from_scenario(s),
         )
         self.stats = NodeStats()
         self.status = "ok"

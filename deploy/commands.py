@@ -73,6 +73,7 @@ SUMMARY_KEYS = (
     "recovery_frames",
     "min_separation_m",
     "min_obstacle_clearance_m",
+    "min_height_above_ground_m",
     "outcome",
     "arrived",
     "final_formation_error_m",
@@ -96,7 +97,7 @@ def run_run(
 ) -> int:
     from dataclasses import replace
 
-    from deploy.outputs import fly_and_report, outcome_text, refuse_for_inproc
+    from deploy.outputs import fence_text, fly_and_report, outcome_text, refuse_for_inproc
     from protocol.scenario_file import load_scenario, validate_scenario, with_overrides
 
     impairment = dict(impairment or {})
@@ -121,6 +122,7 @@ def run_run(
     summary["collisions"] = metrics["collisions"]["total"]
     print(json.dumps(rounded(summary), indent=2))
     print(outcome_text(metrics), file=sys.stderr)
+    print(fence_text(metrics), file=sys.stderr)
     written = "metrics.json, trajectories.npz" + (" and plots" if plots else "")
     print(f"wrote {out_dir}/{written}", file=sys.stderr)
     return 0

@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from agent.brain import Brains, TickInput, TickOutput
+from agent.fence import Fence
 from agent.tables import PeerState
 from protocol.errors import ConfigError
 from protocol.impairment import impairing_fields
@@ -96,7 +97,14 @@ def run_inproc(scenario: Scenario, progress: Progress | None = None) -> RunResul
     world = World(s, {"scenario": s.name, "seed": s.seed, "backend": "inproc"}, progress=progress)
     n = s.agents.count
     brains = Brains(
-        np.arange(n), s.algorithm, s.formation, s.route, s.comms, s.dt_s, len(world.sensed_field)
+        np.arange(n),
+        s.algorithm,
+        s.formation,
+        s.route,
+        s.comms,
+        s.dt_s,
+        world.readings,
+        fence=Fence.from_scenario(s),
     )
     alive = np.ones(n, dtype=np.bool_)
     outbox: TickOutput | None = None

@@ -156,7 +156,7 @@ def run_agent(
             bus,
             swarm=swarm,
             clock=node_clock,
-            obstacle_capacity=max(1, scenario.obstacle_parts),
+            obstacle_capacity=scenario.sensed_parts,
             vehicle=mav,
         )
 

@@ -14,17 +14,26 @@ from typing import Any
 
 import numpy as np
 
+from agent.fence import fit_mission
 from deploy.inproc import run_inproc
 from deploy.progress import progress_bar
 from protocol.clock import Pacing
 from protocol.errors import ConfigError
+from protocol.geofence import Geofence
 from protocol.scenario import Scenario
 from protocol.scenario_file import scenario_to_dict
 from world.metrics import compute_metrics
 from world.stuck import stuck_agents
 from world.world import RunResult
 
-__all__ = ["fly", "fly_and_report", "outcome_text", "refuse_for_inproc", "scenario_metrics"]
+__all__ = [
+    "fence_text",
+    "fly",
+    "fly_and_report",
+    "outcome_text",
+    "refuse_for_inproc",
+    "scenario_metrics",
+]
 
 
 def fly(
@@ -38,18 +47,25 @@ def fly(
 ) -> RunResult:
     """Fly `scenario` on `backend` and return the run (recording, obstacles, outcome).
 
-    `processes` needs `out_dir` (logs, the resolved scenario, the world's recording)."""
+    The mission is first fitted to the fence (`agent.fence.fit_mission`): the run's scenario is
+    the fitted one and `RunResult.fence_fit` says how. `processes` needs `out_dir` (logs, the
+    resolved scenario, the world's recording)."""
+    fit = fit_mission(scenario)  # the route and formation every agent and the world use
+    scenario = fit.apply(scenario)
     frames = scenario.frames
     label = f"{scenario.name} ({scenario.agents.count} agents, {backend})"
     if backend == "inproc":
         refuse_for_inproc(clock=clock, vehicles=vehicles)  # and run_inproc refuses impairment
         with progress_bar(frames, label, quiet) as bar:
-            return run_inproc(scenario, progress=bar)
-    if backend != "processes":
+            run = run_inproc(scenario, progress=bar)
+    elif backend != "processes":
         raise ConfigError("--backend", "processes or inproc", backend)
-    if out_dir is None:
+    elif out_dir is None:
         raise ConfigError("--out", "an output folder for the processes backend", None)
-    return _fly_processes(scenario, out_dir, label, frames, quiet, clock, vehicles)
+    else:
+        run = _fly_processes(scenario, out_dir, label, frames, quiet, clock, vehicles)
+    run.fence_fit = fit.summary()
+    return run
 
 
 def refuse_for_inproc(*, clock: str, vehicles: str) -> None:
@@ -113,7 +129,9 @@ def scenario_metrics(run: RunResult) -> dict[str, Any]:
         collision_distance_m=s.metrics.collision_distance_m,
         destination_m=end,
         arrive_radius_m=s.route.arrive_radius_m,
+        geofence=Geofence.from_config(s.fence, s.ground),
     )
+    m["fence"]["fit"] = run.fence_fit or fit_mission(s).summary()
     m["arrived"] = run.arrived
     m["outcome"] = run.outcome.value
     m["stuck"] = [
@@ -155,6 +173,26 @@ def outcome_text(metrics: dict[str, Any], *, most: int = 5) -> str:
     return f"{head}: {', '.join(parts)}{more}"
 
 
+def fence_text(metrics: dict[str, Any]) -> str:
+    """One line on the ground and the fence, from a run's metrics.json, e.g.
+    `ground: lowest 6.6 m above it, 0 impacts; fence: off` or
+    `... fence: 2 breaches (agent 3: 1.2 s); formation reshaped: spacing 6 -> 4.10 m (keep-in)`."""
+    h = metrics.get("min_height_above_ground_m")
+    f = metrics["fence"]
+    low = "no agent" if h is None else f"lowest {h:.1f} m above it"
+    text = f"ground: {low}, {metrics['collisions']['ground_impacts']} impacts; fence: "
+    if not f["enabled"]:
+        text += "off"
+    else:
+        worst = sorted(f["breach_s"].items(), key=lambda kv: (-kv[1], int(kv[0])))[:3]
+        detail = ", ".join(f"agent {a}: {s:.1f} s" for a, s in worst)
+        text += f"{f['breaches']} breaches" + (f" ({detail})" if detail else "")
+    fit = f.get("fit", {})
+    if fit.get("status", "fits") != "fits":
+        text += f"; formation {fit['status'].replace('_', ' ')}: {fit['reason']}"
+    return text
+
+
 def fly_and_report(
     scenario: Scenario,
     out_dir: Path,
@@ -170,6 +208,8 @@ def fly_and_report(
     run = fly(
         scenario, backend=backend, quiet=quiet, out_dir=out_dir, clock=clock, vehicles=vehicles
     )
+    # The scenario flown: the mission fitted to the fence (the same when it fits).
+    (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(run.scenario), indent=2))
     metrics = scenario_metrics(run)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     run.recording.save(out_dir / "trajectories.npz")

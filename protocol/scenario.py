@@ -587,3 +587,8 @@ class Scenario:
     def obstacle_parts(self) -> int:
         """Convex parts the sensor reads (a union counts its parts): the obstacle table's size."""
         return sum(len(o.parts) if o.kind == ObstacleKind.UNION else 1 for o in self.obstacles)
+
+    @property
+    def sensed_parts(self) -> int:
+        """Readings per vehicle: the obstacles' convex parts, then the ground (always there)."""
+        return self.obstacle_parts + 1

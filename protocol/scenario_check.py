@@ -417,10 +417,11 @@ def _check_scenario(s: Scenario, path: str, raw: object = None) -> None:
     _check_ground(s.ground, f"{path}.ground")
     _check_fence(s.fence, f"{path}.fence")
     _check_algorithm(s.algorithm, f"{path}.algorithm")
-    if s.obstacle_parts > MAX_OBSTACLE_PARTS:
+    if s.sensed_parts > MAX_OBSTACLE_PARTS:
         raise ConfigError(
             f"{path}.obstacles",
-            f"at most {MAX_OBSTACLE_PARTS} convex parts (a union counts its parts)",
+            f"at most {MAX_OBSTACLE_PARTS - 1} convex parts (a union counts its parts; "
+            "the ground is one more reading)",
             s.obstacle_parts,
         )
     if not s.run.max_duration_s * s.run.control_rate_hz <= MAX_FRAMES:  # inf and NaN fail too

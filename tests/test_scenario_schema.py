@@ -238,13 +238,15 @@ def test_the_gilbert_elliott_bound_is_exact(burst: float) -> None:
 
 
 def test_one_obstacle_cap_for_files_and_the_wire() -> None:
-    spheres = [{"kind": "sphere"}] * MAX_OBSTACLE_PARTS
-    assert len(scenario_from_dict({"obstacles": spheres}).obstacles) == MAX_OBSTACLE_PARTS
+    """A message carries MAX_OBSTACLE_PARTS readings: the obstacles' parts and the ground's."""
+    spheres = [{"kind": "sphere"}] * (MAX_OBSTACLE_PARTS - 1)
+    s = scenario_from_dict({"obstacles": spheres})
+    assert len(s.obstacles) == MAX_OBSTACLE_PARTS - 1 and s.sensed_parts == MAX_OBSTACLE_PARTS
     union = {"kind": "union", "parts": [{"kind": "box"}] * 2}
     with pytest.raises(ConfigError) as info:
         scenario_from_dict({"obstacles": [*spheres[:-1], union]})
     assert info.value.path == "scenario.obstacles"
-    assert info.value.got == MAX_OBSTACLE_PARTS + 1
+    assert info.value.got == MAX_OBSTACLE_PARTS
 
 
 # --- the shipped files ---------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """Run metrics: what a `Recording` says about formation, recovery, separation and safety.
 
 This module owns every number a run report states (formation time, recovery time per obstacle
-encounter, minimum separation, obstacle clearance, collisions, arrival, jitter) and their
+encounter, minimum separation, obstacle clearance, collisions, arrival, jitter; the ground and the
+fence through `world.fence_pass`) and their
 per-frame series. It reads a `world.recording.Recording` and an obstacle field (anything with
 `__len__` and `signed_distance`, e.g. `world.obstacles.ObstacleField`) and returns plain
 JSON-able values. Numpy, scipy and the standard library only; it must not import `agent` or
@@ -25,6 +26,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from protocol.geofence import Geofence
+from protocol.scenario import FenceConfig
 from protocol.types import Mode
 from world.encounters import (
     ObstaclePass,
@@ -33,6 +36,7 @@ from world.encounters import (
     obstacle_encounters,
     obstacle_pass,
 )
+from world.fence_pass import fence_metrics, fence_pass
 from world.recording import Recording
 from world.rules import MERGE_GAP_FRAMES, arrived, formation_complete_frames, recoveries
 
@@ -216,7 +220,7 @@ def _arrived(
     )
 
 
-def _collisions(sep: _SeparationPass, obs: ObstaclePass) -> dict[str, Any]:
+def _collisions(sep: _SeparationPass, obs: ObstaclePass, ground: dict[str, Any]) -> dict[str, Any]:
     pairs = sorted(sep.pairs.items(), key=lambda kv: (kv[1][0], kv[0]))
     first_pairs = [[i, j, k, d] for (i, j), (k, d) in pairs[:_MAX_EXAMPLES]]
     agent, ob = np.nonzero(obs.first_penetration >= 0)
@@ -230,7 +234,9 @@ def _collisions(sep: _SeparationPass, obs: ObstaclePass) -> dict[str, Any]:
         "first_pairs": first_pairs,
         "obstacle_penetrations": len(pens),
         "first_penetrations": first_pens,
-        "total": len(pairs) + len(pens),
+        "ground_impacts": ground["agents"],
+        "first_ground_impacts": ground["first"],
+        "total": len(pairs) + len(pens) + ground["agents"],
     }
 
 
@@ -243,6 +249,7 @@ def compute_metrics(
     collision_distance_m: float,
     destination_m: np.ndarray | None,
     arrive_radius_m: float,
+    geofence: Geofence | None = None,
 ) -> dict[str, Any]:
     """Every run metric as a JSON-able dict (None where a value does not exist).
 
@@ -253,8 +260,11 @@ def compute_metrics(
     `min_obstacle_clearance_m` (None without obstacles); `collisions`
     (distinct agent pairs closer than collision_distance_m and distinct agent-obstacle pairs with
     signed distance < 0, with the first examples as [i, j, frame, distance] and
-    [agent, obstacle, frame, signed distance]); `arrived`; `final_formation_error_m`;
-    `centre_spread_m`; `jitter`; `mode_changes`; `avoidance_frames`; `alive_final`.
+    [agent, obstacle, frame, signed distance], and agents below the ground, `ground_impacts`,
+    with [agent, first frame, lowest height]); `min_height_above_ground_m` and `fence` (breaches
+    of `geofence`, default: the flat ground only; `world.fence_pass`); `arrived`;
+    `final_formation_error_m`; `centre_spread_m`; `jitter`; `mode_changes`; `avoidance_frames`;
+    `alive_final`.
 
     `jitter` is measured on the transitions k - 1 -> k with k - 1 >= formation_frames, the same
     alive set at k - 1 and k, and every alive agent in Mode.FORMATION at both;
@@ -288,6 +298,8 @@ def compute_metrics(
             }
         )
 
+    geo = geofence if geofence is not None else Geofence.from_config(FenceConfig())
+    fenced = fence_metrics(fence_pass(rec, geo), float(rec.dt_s), geo.enabled)
     err = formation_error_series(rec)
     mode_changes, avoidance_frames = _mode_counts(rec)
     complete_final = bool(complete[-1])
@@ -305,7 +317,9 @@ def compute_metrics(
             None if formation_frames is None else _nanmin(sep.series_m[formation_frames:])
         ),
         "min_obstacle_clearance_m": None if len(field) == 0 else _nanmin(obs.clearance_m),
-        "collisions": _collisions(sep, obs),
+        "min_height_above_ground_m": fenced["min_height_above_ground_m"],
+        "collisions": _collisions(sep, obs, fenced["ground_impacts"]),
+        "fence": fenced["fence"],
         "arrived": _arrived(rec, destination_m, arrive_radius_m, formation_tolerance_m),
         "final_formation_error_m": _num(err[-1, 0]),
         "centre_spread_m": _centre_spread(rec, formation_frames or 0),

@@ -15,9 +15,10 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from protocol.ground import Ground
 from world.obstacles import ObstacleField
 
-__all__ = ["horizontal_scan", "sense"]
+__all__ = ["horizontal_scan", "sense", "sense_ground"]
 
 
 def sense(
@@ -35,6 +36,25 @@ def sense(
     points_m = field.closest_points(pos_m)
     mask = field.signed_distance(pos_m) <= range_m
     return np.where(mask[..., None], points_m, 0.0), mask
+
+
+def sense_ground(
+    ground: Ground, pos_m: npt.ArrayLike, range_m: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+    """The ground as one more reading, like an obstacle's: (points_m (N, 1, 3), mask (N, 1)).
+
+    The point is the foot of the vehicle on the ground's tangent plane under it (on flat ground
+    the point straight below), valid where the height above ground is <= `range_m` (a vehicle
+    below the ground always sees it). Masked-out points are 0.0.
+    """
+    pos = np.asarray(pos_m, dtype=np.float64).reshape(-1, 3)
+    grad = ground.gradient(pos)
+    up = np.concatenate([-grad, np.ones((pos.shape[0], 1))], axis=1)
+    norm2 = np.einsum("ni,ni->n", up, up)
+    agl = pos[:, 2] - ground.height_m(pos)
+    foot = pos - (agl / norm2)[:, None] * up
+    mask = (agl / np.sqrt(norm2) <= range_m)[:, None]
+    return np.where(mask[..., None], foot[:, None, :], 0.0), mask
 
 
 def horizontal_scan(

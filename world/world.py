@@ -24,12 +24,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from protocol.geofence import Geofence
+from protocol.ground import Ground
 from protocol.scenario import Scenario
 from world.kinematics import VehicleLimits, ground_velocity, step_vehicles
 from world.obstacles import ObstacleField
 from world.recording import Recorder, Recording
 from world.rules import Outcome, Recovery, arrived, formation_complete
-from world.sensor import sense
+from world.sensor import sense, sense_ground
 from world.spawn import spawn
 from world.wind import Wind
 
@@ -56,6 +58,7 @@ class RunResult:
         default_factory=dict
     )  # peer messages the world dropped
     wall_s: float = 0.0  # wall time of the tick loop (real-time factor = frames * dt / wall_s)
+    fence_fit: dict[str, Any] = dataclasses.field(default_factory=dict)  # how the mission fits
 
     def summary(self) -> dict[str, Any]:
         """The JSON-able facts beside the recording (the world node's `world_result.json`)."""
@@ -109,6 +112,8 @@ class World:
         self.wind = Wind.from_config(s.wind, np.random.default_rng([s.seed, 1]))
         self.field = ObstacleField.from_configs(s.obstacles)
         self.sensed_field = self.field.convex_parts()
+        self.ground = Ground.from_config(s.ground)
+        self.geofence = Geofence.from_config(s.fence, self.ground)
         self.limits = VehicleLimits.from_config(s.vehicle)
         self.frames = s.frames
         self.w = self.wind.velocity_m_s(0.0, self.pos)  # the wind of the last integration
@@ -122,9 +127,17 @@ class World:
         self._recovery = Recovery(len(self.field))
 
     # Sensing --------------------------------------------------------------------------------
+    @property
+    def readings(self) -> int:
+        """P, the readings per vehicle: the obstacles' convex parts, then the ground."""
+        return len(self.sensed_field) + 1
+
     def sense(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every vehicle's obstacle reading: (points (N, P, 3), mask (N, P))."""
-        return sense(self.sensed_field, self.pos, self.s.sensor.range_m)
+        """Every vehicle's obstacle reading: (points (N, P, 3), mask (N, P)); the last is the
+        ground's (`world.sensor.sense_ground`)."""
+        points, mask = sense(self.sensed_field, self.pos, self.s.sensor.range_m)
+        g_points, g_mask = sense_ground(self.ground, self.pos, self.s.sensor.range_m)
+        return np.concatenate([points, g_points], axis=1), np.concatenate([mask, g_mask], axis=1)
 
     def ground_velocity(self) -> np.ndarray:
         return ground_velocity(self.vel, self.w)
