@@ -252,7 +252,7 @@ class Brains:
         idle = ~st.initialised & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)
         if self.fence is not None:
-            cmd, _ = limit_command(self.fence, pos_m, cmd)
+            cmd, _ = limit_command(self.fence, pos_m, cmd, vel_m_s - self.vel_state_m_s)
         self.vel_state_m_s = cmd
         self.seq = self.seq + 1
         self._update_formed(error)

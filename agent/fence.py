@@ -7,14 +7,16 @@ API (batch-first: B agent rows; metres, seconds, ENU):
 - `limit_command(fence, pos_m, cmd_m_s) -> (cmd_m_s, breached)`: the command each agent may fly,
   (B, 3), and (B,) whether it is outside the fence. The last step before a command leaves the
   agent, whatever mode it is in. Two rules:
-  - Breach: an agent outside the fence (some boundary's distance s < 0) flies straight back in
-    at `return_speed_m_s`, along the sum of the inward normals of the boundaries it is beyond;
-    nothing else it wanted counts until it is inside.
+  - Breach: an agent outside the fence (some boundary's distance s < 0) flies straight back in,
+    along the sum of the inward normals of the boundaries it is beyond, at `return_speed_m_s`
+    (or faster, if its own command already went that way faster); nothing else it wanted
+    counts until it is inside.
   - Braking: inside, the command's speed towards each boundary c is at most the speed from which
     the vehicle stops before the margin: u_max(s) solves u (T) + u^2 / (2 a) = s - margin, with
     T = response_time_s + dt (the vehicle's lag and one held command) and a = half the vehicle's
     `max_accel_m_s2` (the other half is left for wind and the lag). Within the margin, u_max is
-    negative: the agent is pushed back, up to `return_speed_m_s` at the boundary. Only the excess
+    negative: the agent is pushed back, up to `return_speed_m_s` at the boundary. A measured
+    drift towards the boundary (`drift_m_s`: wind) is taken off u_max. Only the excess
     component along n_c is removed (two passes over the boundaries, for corners), so where no
     limit binds the command is returned bit for bit unchanged.
 - `Fence.ground_reading`: the ground's index among the obstacle readings (the world's sensor
@@ -92,25 +94,38 @@ class Fence:
 
 
 def limit_command(
-    fence: Fence, pos_m: npt.ArrayLike, cmd_m_s: npt.ArrayLike
+    fence: Fence,
+    pos_m: npt.ArrayLike,
+    cmd_m_s: npt.ArrayLike,
+    drift_m_s: npt.ArrayLike | None = None,
 ) -> tuple[Array, npt.NDArray[np.bool_]]:
-    """(B, 3) commands each agent may fly and (B,) breached (module docstring)."""
+    """(B, 3) commands each agent may fly and (B,) breached (module docstring).
+
+    `drift_m_s` (B, 3), optional: how much faster than its last command each vehicle moves
+    (wind, mostly: measured ground velocity minus the last command); its part towards a
+    boundary is taken off that boundary's allowed speed, so a gust is met before it carries the
+    vehicle out."""
     pos = np.asarray(pos_m, dtype=np.float64).reshape(-1, 3)
     cmd = np.asarray(cmd_m_s, dtype=np.float64).reshape(-1, 3)
     s, n = fence.geo.boundaries(pos)
     beyond = s < 0.0
     breached = np.asarray(beyond.any(axis=1), dtype=np.bool_)
     umax = fence.safe_speed_m_s(s)
+    if drift_m_s is not None:
+        drift = np.asarray(drift_m_s, dtype=np.float64).reshape(-1, 3)
+        umax = umax - np.maximum(np.einsum("bi,bci->bc", drift, n), 0.0)
     out = cmd
     for _ in range(2):
         for c in range(s.shape[1]):
             u = np.einsum("bi,bi->b", out, n[:, c])
             excess = u - umax[:, c]
-            out = np.where((excess > 0.0)[:, None], out - excess[:, None] * n[:, c], out)
+            amount = np.where(excess > 0.0, excess, 0.0)  # -inf far from a boundary
+            out = np.where((excess > 0.0)[:, None], out - amount[:, None] * n[:, c], out)
     inward = -np.einsum("bc,bci->bi", beyond.astype(np.float64), n)
-    norm = np.linalg.norm(inward, axis=1, keepdims=True)
-    back = fence.return_speed_m_s * inward / np.maximum(norm, 1e-12)
-    return np.where(breached[:, None], back, out), breached
+    inward = inward / np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-12)
+    # Back in at least at return_speed_m_s; faster if the agent was already heading in faster.
+    speed = np.maximum(fence.return_speed_m_s, np.einsum("bi,bi->b", cmd, inward))
+    return np.where(breached[:, None], speed[:, None] * inward, out), breached
 
 
 def prefer_open(

@@ -210,11 +210,12 @@ def test_limit_removes_only_the_excess_towards_the_floor() -> None:
 
 def test_breach_returns_inside_before_anything_else() -> None:
     f = fenced(max_altitude_m=40.0, keep_out=[BOX_OUT], return_speed_m_s=2.5)
-    pos = np.array([[0.0, 0.0, -0.5], [0.0, 0.0, 41.0], [70.0, 0.0, 20.0]])
-    cmd = np.full((3, 3), 7.0)
+    pos = np.array([[0.0, 0.0, -0.5], [0.0, 0.0, 41.0], [70.0, 0.0, 20.0], [0.0, 0.0, -0.5]])
+    cmd = np.array([[3.0, 3.0, -7.0], [3.0, 3.0, 7.0], [7.0, 3.0, 3.0], [3.0, 3.0, 4.0]])
     out, breached = limit_command(f, pos, cmd)
-    assert breached.tolist() == [True, True, True]
-    assert out == pytest.approx(np.array([[0, 0, 2.5], [0, 0, -2.5], [-2.5, 0, 0]]))
+    assert breached.tolist() == [True, True, True, True]
+    expected = [[0, 0, 2.5], [0, 0, -2.5], [-2.5, 0, 0], [0, 0, 4.0]]  # faster if it was
+    assert out == pytest.approx(np.array(expected, dtype=float))
 
 
 def test_default_fence_keeps_the_ground_only() -> None:
@@ -318,3 +319,85 @@ def test_shipped_defaults_fit_unchanged() -> None:
     s = scenario_from_dict({})
     fit = fit_mission(s)
     assert fit.status is FitStatus.FITS and fit.route == s.route and fit.formation == s.formation
+
+
+# --- the world: the ground reading and the run's metrics ----------------------------------------
+
+
+def test_the_sensor_reads_the_ground_last_like_an_obstacle() -> None:
+    from world.sensor import sense_ground
+    from world.world import World
+
+    pts, mask = sense_ground(Ground(), np.array([[3.0, 4.0, 10.0], [0.0, 0.0, 40.0]]), 15.0)
+    assert pts[:, 0] == pytest.approx(np.array([[3.0, 4.0, 0.0], [0.0, 0.0, 0.0]]))
+    assert mask[:, 0].tolist() == [True, False]
+    slope = Ground(GroundKind.TERRAIN, wave_k=np.array([[0.1, 0.0]]), wave_phase=np.zeros(1))
+    tilted, _ = sense_ground(slope, np.array([[5.0, 0.0, 3.0]]), 15.0)
+    assert tilted[0, 0, 2] == pytest.approx(0.0)  # zero relief: flat
+    world = World(scenario_from_dict({"obstacles": [{"kind": "sphere"}]}), {})
+    points, m = world.sense()
+    assert points.shape[1] == world.readings == 2 and m.shape == (10, 2)
+
+
+def test_metrics_count_ground_impacts_and_breaches_with_their_durations() -> None:
+    from world.metrics import compute_metrics
+    from world.obstacles import ObstacleField
+    from world.recording import Recording
+
+    f, n = 10, 2
+    pos = np.zeros((f, n, 3))
+    pos[:, 0] = [0.0, 0.0, 20.0]
+    pos[:, 1] = [50.0, 0.0, 20.0]
+    pos[3:5, 0, 2] = -0.5  # below the ground for 2 frames
+    pos[6:9, 1, 2] = 31.0  # above the ceiling for 3 frames
+    rec = Recording(
+        dt_s=0.1,
+        positions_m=pos,
+        velocities_m_s=np.zeros_like(pos),
+        commands_m_s=np.zeros_like(pos),
+        modes=np.zeros((f, n), np.int8),
+        ideal_m=pos.copy(),
+        centre_m=np.zeros_like(pos),
+        heading_rad=np.zeros((f, n)),
+        wind_m_s=np.zeros_like(pos),
+        alive=np.ones((f, n), bool),
+        route_done=np.ones((f, n), bool),
+    )
+    geo = fenced(max_altitude_m=30.0).geo
+    m = compute_metrics(
+        rec,
+        ObstacleField(),
+        formation_tolerance_m=1.0,
+        obstacle_radius_m=2.0,
+        collision_distance_m=1.0,
+        destination_m=None,
+        arrive_radius_m=2.0,
+        geofence=geo,
+    )
+    assert m["min_height_above_ground_m"] == pytest.approx(-0.5)
+    assert m["collisions"]["ground_impacts"] == 1 and m["collisions"]["total"] == 1
+    assert m["collisions"]["first_ground_impacts"] == [[0, 3, -0.5]]
+    fence = m["fence"]
+    assert fence["breaches"] == 2 and fence["breach_agents"] == 2
+    assert fence["breach_s"] == pytest.approx({"0": 0.2, "1": 0.3})
+    assert fence["max_breach_depth_m"] == pytest.approx(1.0)
+
+
+def test_every_shipped_scenario_fits_its_fence_unchanged() -> None:
+    from protocol.scenario_file import load_scenario, shipped_scenarios
+
+    for name in shipped_scenarios():
+        s = load_scenario(name)
+        fit = fit_mission(s)
+        assert fit.status is FitStatus.FITS, name
+        assert fit.apply(s) == s, name
+
+
+def test_a_measured_drift_towards_a_boundary_is_taken_off_the_allowed_speed() -> None:
+    f = fenced(max_altitude_m=40.0)
+    pos, cmd = np.array([[0.0, 0.0, 37.0]]), np.array([[0.0, 0.0, 5.0]])
+    still, _ = limit_command(f, pos, cmd)
+    gust, _ = limit_command(f, pos, cmd, drift_m_s=np.array([[0.0, 0.0, 2.0]]))
+    away, _ = limit_command(f, pos, cmd, drift_m_s=np.array([[0.0, 0.0, -2.0]]))
+    assert still[0, 2] < 5.0 and gust[0, 2] == pytest.approx(still[0, 2] - 2.0)
+    assert np.array_equal(away, still)
