@@ -300,10 +300,10 @@ class GroundConfig:
     """The ground: always there; an agent below it has collided (`protocol.ground`).
 
     `flat`: z = 0 everywhere. `heightmap`: `file` (a `.npy` 2-D array of heights in metres, row
-    j along y, column i along x, or a `.csv` of the same), cell (0, 0) at `origin_m` (x, y),
-    `cell_m` apart, bilinear between cells and held at the edge beyond. `terrain`: a smooth seeded
-    surface (`seed`) of peak-to-peak `relief_m` with hills about `feature_m` across, whose lowest
-    point is z = 0 (so the shipped altitudes stay above it).
+    j along y, column i along x, or a `.csv` of the same; relative to the scenario file), cell
+    (0, 0) at `origin_m` (x, y), `cell_m` apart, bilinear between cells and held at the edge
+    beyond. `terrain`: a smooth seeded surface (`seed`) with hills about `feature_m` across,
+    between z = 0 and z = `relief_m`.
     """
 
     kind: GroundKind = GroundKind.FLAT

@@ -5,7 +5,8 @@ defaults live in `protocol.scenario`, the checking in `protocol.scenario_check`.
 `agent` or `world`; it finds the shipped scenarios (`deploy/scenarios/*.toml`, package data of
 `deploy`) with `importlib.resources` at call time, without importing anything else from `deploy`.
 
-Rules: a missing key takes the schema's default; an unknown key is an error; every error is a
+Rules: a relative `ground.file` is read beside the scenario file; a missing key takes the
+schema's default; an unknown key is an error; every error is a
 `ConfigError` whose path starts at `scenario.` (see `protocol.scenario_check`). Command-line
 overrides go through the same schema as the file's field they replace.
 """
@@ -17,6 +18,7 @@ import os
 import re
 import tomllib
 from collections.abc import Mapping
+from dataclasses import replace
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
@@ -97,8 +99,18 @@ def load_scenario(ref: str | os.PathLike[str]) -> Scenario:
             data = json.loads(text)
         except ValueError as exc:
             raise ConfigError(str(path), "valid JSON", str(exc)) from exc
-        return scenario_from_dict(data)
-    return parse_scenario(text, source=str(path))
+        return _beside(scenario_from_dict(data), path)
+    return _beside(parse_scenario(text, source=str(path)), path)
+
+
+def _beside(s: Scenario, path: Path) -> Scenario:
+    """`s` with a relative `ground.file` read beside the scenario file (an absolute path, so
+    that every process of a run reads the same file whatever its working directory)."""
+    file = s.ground.file
+    if not file or Path(file).is_absolute():
+        return s
+    ground = replace(s.ground, file=str((path.parent / file).resolve()))
+    return replace(s, ground=ground)
 
 
 def describe_scenarios() -> list[tuple[str, str]]:

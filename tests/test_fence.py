@@ -401,3 +401,18 @@ def test_a_measured_drift_towards_a_boundary_is_taken_off_the_allowed_speed() ->
     away, _ = limit_command(f, pos, cmd, drift_m_s=np.array([[0.0, 0.0, -2.0]]))
     assert still[0, 2] < 5.0 and gust[0, 2] == pytest.approx(still[0, 2] - 2.0)
     assert np.array_equal(away, still)
+
+
+def test_a_heightmap_file_is_read_beside_its_scenario(tmp_path: pytest.TempPathFactory) -> None:
+    from pathlib import Path
+
+    from protocol.scenario_file import load_scenario
+
+    d = Path(str(tmp_path))
+    np.save(d / "hills.npy", np.array([[0.0, 10.0], [0.0, 10.0]]))
+    (d / "s.toml").write_text('[ground]\nkind = "heightmap"\nfile = "hills.npy"\ncell_m = 50\n')
+    s = load_scenario(d / "s.toml")
+    assert s.ground.file == str((d / "hills.npy").resolve())
+    assert Ground.from_config(s.ground).height_m(np.array([25.0, 0.0])) == pytest.approx(5.0)
+    geo = Geofence.from_config(s.fence, s.ground)
+    assert geo.outside(np.array([[40.0, 0.0, 7.0], [10.0, 0.0, 7.0]])).tolist() == [True, False]
