@@ -21,7 +21,9 @@ Virtual structure (section 3, readings in docs/algorithm.md):
 
 Liveness (agent.liveness, off by default): the structure's bounded wait and the first
 formation's bound (`_bounded_wait`, `_bounded_formation_wait`), stuck detection and escape
-(`_escape`). This module is a little over 400 lines for their state glue; their rules live there.
+(`_escape`). The fence (agent.fence, when given): its limit is the last step of a command, and
+it turns the escape's preferred detour up near the floor. This module is a little over 400 lines
+for that state glue; the rules live in those modules.
 
 This module imports numpy, the standard library and protocol's pure type modules only.
 """

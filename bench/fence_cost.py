@@ -9,7 +9,8 @@ least: the cross's lower passers, who dip to about 11 m, must stay 3 m under its
 as `skyflock run` would (`deploy.outputs.fly`); the table gives, per experiment and variant:
 runs, arrived (obstacles) or recovered (recovery), collisions (ground included), the minimum
 obstacle clearance, separation and height above ground, fence breaches, and for recovery the
-trimmed-mean recovery frames over all configurations. One worker, in this process.
+trimmed-mean recovery frames over the runs (`--agents` keeps only some swarm sizes). One worker,
+in this process.
 """
 
 from __future__ import annotations
@@ -64,12 +65,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--experiments", nargs="+", default=["obstacles", "recovery"])
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--agents", type=int, nargs="+", help="recovery: only these swarm sizes")
     p.add_argument("--out", type=Path, default=Path("out/fence-cost.json"))
     args = p.parse_args(argv)
     table: dict[str, dict[str, Any]] = {}
     for exp in args.experiments:
         jobs = obstacles_jobs(args.seeds) if exp == "obstacles" else recovery_jobs(args.seeds)
         jobs = [j for j in jobs if not j.key.get("gap")]
+        if exp == "recovery" and args.agents:
+            jobs = [j for j in jobs if j.key["agents"] in args.agents]
         for name in args.variants:
             rows = [
                 {**j.key, "metrics": scenario_metrics(fly(_with_fence(j.scenario, VARIANTS[name])))}

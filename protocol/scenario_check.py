@@ -12,7 +12,9 @@ got -2`. `got` is the value as it was written, not as it was converted; `expecte
 from the field's annotation. A float field accepts an int; an int field rejects bools and floats
 (`10.0` is not a count); NaN and infinities are rejected everywhere; enums take their string
 values. msgspec does not refuse unknown keys of a dataclass, so `_prescan` does, first,
-with a "did you mean" suggestion (a typo must never turn silently into a default).
+with a "did you mean" suggestion (a typo must never turn silently into a default). The module
+is a little over 400 lines: the cross-field rules of every section (the fence's polygons
+among them) stay together with the conversion they complete.
 """
 
 from __future__ import annotations
