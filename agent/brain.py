@@ -243,7 +243,9 @@ class Brains:
             obstacle_points_m=self.obstacles.point_m,
             risk_obstacles=private.risk_obstacles & self._field_columns,
             sensed_obstacles=self.obstacles.valid & self._field_columns,
-            escape_preference=self._escape_preference(offsets, pos_m),
+            escape_preference=self._escape_preference(
+                offsets, np.where(st.initialised[:, None], ideal, pos_m)
+            ),
             ids=self.ids,
             peer_ids=e.sender[take],
         )
@@ -424,10 +426,10 @@ class Brains:
         formed = st.formed | complete | (heard & st.initialised)
         self.structure = replace(st, formed=formed)
 
-    def _escape_preference(self, offsets: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
+    def _escape_preference(self, offsets: np.ndarray, ideal_m: np.ndarray) -> np.ndarray:
         """Per-agent detour direction: toward its own side of the formation, and up for even
         slots, down for odd ones (so that a swarm parts above and below a flat obstacle); up,
-        not down, where the fence's floor is near (agent.fence.prefer_open)."""
+        not down, where the fence's floor is near the slot `ideal_m` (agent.fence.prefer_open)."""
         lateral = np.sign(offsets[:, 1])
         lateral = np.where(lateral == 0, np.where(self.slot % 2 == 0, 1.0, -1.0), lateral)
         vertical = np.where(self.slot % 2 == 0, 1.0, -1.0)
@@ -437,4 +439,4 @@ class Brains:
         pref = pref / np.linalg.norm(pref, axis=-1, keepdims=True)
         if self.fence is None:
             return pref
-        return prefer_open(self.fence, pos_m, pref, self.cfg.exclusion_radius_m)
+        return prefer_open(self.fence, ideal_m, pref, self.cfg.obstacle_radius_m)

@@ -26,8 +26,11 @@ API (batch-first: B agent rows; metres, seconds, ENU):
   pushing it off a route the fence allows, and the escape would follow the ground's "boundary".
 - `prefer_open(fence, pos_m, preference, depth_m)`: the avoidance's detour preference (B, 3),
   its vertical part turned up (down) where the floor (ceiling) is less than `depth_m` + margin
-  away (`agent.brain` passes `exclusion_radius_m`): a detour goes up or around, never into the
-  floor. (With `obstacle_radius_m`, 7 m, the shipped `obstacles` run changes.)
+  from `pos_m`: a detour goes up or around, never into the floor. `agent.brain` passes each
+  agent's slot (its ideal position; its own position before the structure exists) and
+  `obstacle_radius_m`, the depth a detour round an obstacle's edge takes: a slot's preference
+  does not flicker as its agent moves (from the agent's own height it did, and agents held
+  between a 15 m floor and the cross's 18 m bottom turned up and down at 19 m, stuck).
 - `fit_mission(scenario) -> MissionFit`: the formation and route every agent flies: route points
   moved inside the fence (floor, ceiling and keep-in, with the formation's reach), point and
   waypoint routes led around keep-out volumes (inflated by the reach), and a formation wider
