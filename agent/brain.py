@@ -24,8 +24,9 @@ Liveness (agent.liveness): the structure's bounded wait and the first formation'
 point of agents that never heard a peer (`_alone`, `_rallying`). The leader-follower baseline
 (agent.leader, `[algorithm] controller = "leader-follower"`) replaces the structure update by
 `_follow`: a leader advances its structure alone, a follower tracks its slot's offset from its
-leader. This module is over 400 lines for the state glue of both; their rules live in those
-modules.
+leader. The fence (agent.fence, when given): its limit is the last step of a command, and it
+turns the escape's preferred detour up near the floor. This module is over 400 lines for the
+state glue of these; their rules live in those modules.
 
 This module imports numpy, the standard library and protocol's pure type modules only.
 """
@@ -36,6 +37,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from agent.fence import Fence, limit_command, prefer_open
 from agent.formation import slot_offsets, to_world
 from agent.kernel import ControlInput, control
 from agent.leader import choose_leader, follow_reference, follower_structure
@@ -98,6 +100,8 @@ class Brains:
         dt_s: float,
         obstacle_capacity: int,
         rally_m: tuple[float, float, float] | None = None,
+        *,
+        fence: Fence | None = None,
     ) -> None:
         """`rally_m`: the mission's rally point for agents that hear no peer (agent.liveness);
         None: no rally point, such an agent starts a structure of its own (Eq 3)."""
@@ -111,6 +115,12 @@ class Brains:
         self.formation = formation
         self.comms = comms
         self.dt_s = dt_s
+        self.fence = fence  # hard limits on every command (agent.fence), the last step
+        # The obstacle readings the potential field and the escape use: the ground's is the
+        # fence's to keep (agent.fence), not the field's.
+        self._field_columns = np.ones(obstacle_capacity, dtype=np.bool_)
+        if fence is not None and 0 <= fence.ground_reading < obstacle_capacity:
+            self._field_columns[fence.ground_reading] = False
         lookahead = max(algorithm.structure_speed_m_s / max(algorithm.w_destination, 1e-6), 5.0)
         self.route = Route.from_config(route, lookahead)
         b = self.ids.shape[0]
@@ -254,9 +264,11 @@ class Brains:
             neighbours=near,
             risk_agents=private.risk_agents[take] & near,
             obstacle_points_m=self.obstacles.point_m,
-            risk_obstacles=private.risk_obstacles,
-            sensed_obstacles=self.obstacles.valid,
-            escape_preference=self._escape_preference(offsets),
+            risk_obstacles=private.risk_obstacles & self._field_columns,
+            sensed_obstacles=self.obstacles.valid & self._field_columns,
+            escape_preference=self._escape_preference(
+                offsets, np.where(st.initialised[:, None], ideal, pos_m)
+            ),
             ids=self.ids,
             peer_ids=e.sender[take],
         )
@@ -266,6 +278,8 @@ class Brains:
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
         idle = ~st.initialised & ~rally & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)
+        if self.fence is not None:
+            cmd, _ = limit_command(self.fence, pos_m, cmd, vel_m_s - self.vel_state_m_s)
         self.vel_state_m_s = cmd
         self.seq = self.seq + 1
         self._update_formed(error)
@@ -496,13 +510,17 @@ class Brains:
         formed = st.formed | complete | (heard & st.initialised)
         self.structure = replace(st, formed=formed)
 
-    def _escape_preference(self, offsets: np.ndarray) -> np.ndarray:
+    def _escape_preference(self, offsets: np.ndarray, ideal_m: np.ndarray) -> np.ndarray:
         """Per-agent detour direction: toward its own side of the formation, and up for even
-        slots, down for odd ones (so that a swarm parts above and below a flat obstacle)."""
+        slots, down for odd ones (so that a swarm parts above and below a flat obstacle); up,
+        not down, where the fence's floor is near the slot `ideal_m` (agent.fence.prefer_open)."""
         lateral = np.sign(offsets[:, 1])
         lateral = np.where(lateral == 0, np.where(self.slot % 2 == 0, 1.0, -1.0), lateral)
         vertical = np.where(self.slot % 2 == 0, 1.0, -1.0)
         h = self.structure.heading_rad
         left = np.stack([-np.sin(h), np.cos(h), np.zeros_like(h)], -1)
         pref = lateral[:, None] * left * 0.5 + vertical[:, None] * np.array([0.0, 0.0, 1.0])
-        return pref / np.linalg.norm(pref, axis=-1, keepdims=True)
+        pref = pref / np.linalg.norm(pref, axis=-1, keepdims=True)
+        if self.fence is None:
+            return pref
+        return prefer_open(self.fence, ideal_m, pref, self.cfg.obstacle_radius_m)

@@ -28,6 +28,7 @@ import numpy as np
 
 from agent.brain import Brains, TickInput
 from agent.chart import Chart
+from agent.fence import Fence
 from agent.peers import PeerLink, peer_state, readings
 from agent.report import NodeStats, StatusReporter, to_broadcast, worse_status
 from agent.vehicle import BusVehicle, Vehicle, VehicleError
@@ -84,6 +85,7 @@ class AgentNode:
             self.dt_s,
             obstacle_capacity,
             rally_m=s.agents.start_centre_m,
+            fence=Fence.from_scenario(s),
         )
         self.stats = NodeStats()
         self.status = "ok"

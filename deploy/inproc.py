@@ -26,6 +26,7 @@ from scipy.spatial import cKDTree
 
 from agent.brain import Brains, TickInput, TickOutput
 from agent.chart import Chart
+from agent.fence import Fence
 from agent.tables import PeerState
 from protocol.errors import ConfigError
 from protocol.impairment import impairing_fields
@@ -120,8 +121,9 @@ def run_inproc(
         s.route,
         s.comms,
         s.dt_s,
-        len(world.sensed_field),
+        world.readings,
         rally_m=s.agents.start_centre_m,
+        fence=Fence.from_scenario(s),
     )
     alive = np.ones(n, dtype=np.bool_)
     chart = Chart.from_scenario(s)
