@@ -51,11 +51,13 @@ def scenario(charted: object = "all", **extra: object) -> Scenario:
 def test_map_readings_equal_the_world_sensors_exactly() -> None:
     s = scenario()
     world = World(s, {})
-    points, mask = world.sense()
-    assert mask.any() and not mask.all()  # some parts in range, some not: both cases checked
-    map_points, map_mask = Chart.from_scenario(s).readings(world.pos, s.obstacle_parts)
-    np.testing.assert_array_equal(map_mask, mask)
-    np.testing.assert_array_equal(map_points, points)  # bit for bit, not approximately
+    points, mask = world.sense()  # the obstacles' parts, then the ground (not charted)
+    k = s.obstacle_parts
+    assert mask[:, :k].any() and not mask[:, :k].all()  # parts in range and not: both checked
+    map_points, map_mask = Chart.from_scenario(s).readings(world.pos, world.readings)
+    np.testing.assert_array_equal(map_mask[:, :k], mask[:, :k])
+    np.testing.assert_array_equal(map_points[:, :k], points[:, :k])  # bit for bit
+    assert not map_mask[:, k:].any()  # the map holds no ground reading
     merged = Chart.from_scenario(s).merge(world.pos, points, mask)
     np.testing.assert_array_equal(merged[0], points)
     np.testing.assert_array_equal(merged[1], mask)
@@ -66,18 +68,20 @@ def test_an_uncharted_obstacle_is_seen_only_by_the_sensor() -> None:
     chart = Chart.from_scenario(s)
     np.testing.assert_array_equal(chart.ids, [2, 3])
     world = World(s, {})
-    points, mask = world.sense()
-    map_points, map_mask = chart.readings(world.pos, s.obstacle_parts)
+    points, mask = world.sense()  # the obstacles' parts, then the ground (not charted)
+    k = s.obstacle_parts
+    map_points, map_mask = chart.readings(world.pos, world.readings)
     assert not map_mask[:, :2].any() and mask[:, :2].any()  # parts 0, 1: the sensor's alone
-    np.testing.assert_array_equal(map_mask[:, 2:], mask[:, 2:])
+    np.testing.assert_array_equal(map_mask[:, 2:k], mask[:, 2:k])
+    assert not map_mask[:, k:].any()
     merged_points, merged_mask = chart.merge(world.pos, points, mask)
     np.testing.assert_array_equal(merged_mask, mask)
     np.testing.assert_array_equal(merged_points, points)
     # An aircraft's autopilot streams nothing: only the charted parts are known.
     blind_points, blind_mask = chart.merge(world.pos, np.zeros_like(points), np.zeros_like(mask))
-    assert not blind_mask[:, :2].any()
-    np.testing.assert_array_equal(blind_mask[:, 2:], mask[:, 2:])
-    np.testing.assert_array_equal(blind_points[:, 2:], points[:, 2:])
+    assert not blind_mask[:, :2].any() and not blind_mask[:, k:].any()
+    np.testing.assert_array_equal(blind_mask[:, 2:k], mask[:, 2:k])
+    np.testing.assert_array_equal(blind_points[:, 2:k], points[:, 2:k])
 
 
 def test_a_charted_part_the_sensor_also_sees_is_one_reading() -> None:
