@@ -42,6 +42,7 @@ __all__ = [
     "PX4",
     "PX4_AUTO_LAND",
     "PX4_AUTO_LOITER",
+    "PX4_AUTO_RTL",
     "PX4_AUTO_TAKEOFF",
     "PX4_OFFBOARD",
     "PX4_MODES",
@@ -86,6 +87,7 @@ _PX4_FROM_PYMAVLINK: Final = {
     "AUTO.TAKEOFF": "TAKEOFF",
     "AUTO.LOITER": "LOITER",
     "AUTO.LAND": "LAND",
+    "AUTO.RTL": "RTL",
 }
 PX4_MODES: Final = {
     ours: px4_mode(*mavutil.px4_map[theirs][1:]) for ours, theirs in _PX4_FROM_PYMAVLINK.items()
@@ -95,6 +97,7 @@ PX4_OFFBOARD: Final = PX4_MODES["OFFBOARD"]
 PX4_AUTO_TAKEOFF: Final = PX4_MODES["AUTO.TAKEOFF"]
 PX4_AUTO_LOITER: Final = PX4_MODES["AUTO.LOITER"]
 PX4_AUTO_LAND: Final = PX4_MODES["AUTO.LAND"]
+PX4_AUTO_RTL: Final = PX4_MODES["AUTO.RTL"]
 _PX4_NAMES: Final = {value: name for name, value in PX4_MODES.items()}
 
 # SET_POSITION_TARGET_LOCAL_NED: use vx, vy, vz only (ignore position, acceleration, yaw, yaw

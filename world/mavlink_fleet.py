@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from protocol.frames import GeodeticOrigin
 from protocol.mavlink import Link, M, MavlinkLink
 from protocol.scenario import Scenario
 from world.kinematics import VehicleLimits, step_vehicles
+from world.mavlink_fence import AutopilotFence
 from world.mavlink_profiles import PROFILES
 from world.mavlink_rules import Autopilot
 from world.mavlink_telemetry import Sample, encode
@@ -73,6 +74,7 @@ class Fleet:
         *,
         sensor_range_m: float,
         reject: dict[int, frozenset[int]] | None = None,
+        fence: Mapping[int, Mapping[str, float]] | None = None,
     ) -> None:
         self.links = list(links)
         self.autopilots = [
@@ -83,6 +85,7 @@ class Fleet:
                 homes_enu_m[i],
                 sensor_range_m=sensor_range_m,
                 reject=(reject or {}).get(i, frozenset()),
+                fence=AutopilotFence.of(flavour, (fence or {}).get(i)),
             )
             for i, flavour in enumerate(flavours)
         ]
@@ -100,6 +103,7 @@ class Fleet:
         sensor_range_m: float,
         host: str = "127.0.0.1",
         reject: dict[int, frozenset[int]] | None = None,
+        fence: Mapping[int, Mapping[str, float]] | None = None,
     ) -> Fleet:
         """Autopilot i sends to a companion at `host:ports[i]`."""
         return cls(
@@ -109,6 +113,7 @@ class Fleet:
             homes_enu_m,
             sensor_range_m=sensor_range_m,
             reject=reject,
+            fence=fence,
         )
 
     def __len__(self) -> int:
@@ -134,9 +139,12 @@ class Fleet:
         out = []
         for i, ap in enumerate(self.autopilots):
             losses = ap.counts.get("offboard_loss", 0)
+            breaches = len(ap.fence_events)
             out.append(ap.control(now_s, pos_m[i]))
             if ap.counts.get("offboard_loss", 0) > losses:
                 log.warning("vehicle %d: setpoints lost; falling back to %s", i, ap.mode)
+            for _, limits, mode in ap.fence_events[breaches:]:
+                log.warning("vehicle %d: fence breach (%s); %s", i, ", ".join(sorted(limits)), mode)
         return np.array([v for v, _ in out]).reshape(-1, 3), np.array(
             [g for _, g in out], dtype=np.bool_
         )

@@ -3,13 +3,15 @@
 The rules (`world.mavlink_rules`) read a profile and never a flavour's name, so a flavour is
 this data: its modes (pymavlink's ArduCopter and PX4 mode tables, through `protocol.mavlink`),
 which of them arm and fly setpoints, what a refusal answers, its setpoint timeout and failsafe
-mode, whether OFFBOARD needs a setpoint stream first, and how NAV_TAKEOFF reads its altitude.
-The timing constants are the flavours' documented defaults.
+mode, whether OFFBOARD needs a setpoint stream first, how NAV_TAKEOFF reads its altitude, and
+the modes its fence actions switch to (`world.mavlink_fence`). The timing constants are the
+flavours' documented defaults.
 """
 
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 from typing import Final
 
@@ -20,6 +22,7 @@ from protocol.mavlink import (
     PX4,
     PX4_AUTO_LAND,
     PX4_AUTO_LOITER,
+    PX4_AUTO_RTL,
     PX4_AUTO_TAKEOFF,
     PX4_MODES,
     PX4_OFFBOARD,
@@ -29,6 +32,7 @@ from protocol.mavlink import (
 __all__ = [
     "ARDUPILOT_PROFILE",
     "ARDUPILOT_SETPOINT_TIMEOUT_S",
+    "GIVE_UP_DISTANCE_M",
     "PROFILES",
     "PX4_OFFBOARD_LOSS_S",
     "PX4_PROFILE",
@@ -44,6 +48,9 @@ PX4_OFFBOARD_LOSS_S: Final = 1.0  # COM_OF_LOSS_T
 PX4_STREAM_MIN_S: Final = 1.0  # setpoints must have streamed this long before OFFBOARD ...
 PX4_STREAM_GAP_S: Final = 0.5  # ... with no gap longer than this (faster than 2 Hz)
 PX4_TAKEOFF_DEFAULT_M: Final = 2.5  # MIS_TAKEOFF_ALT
+# ArduCopter lands instead of returning when a breach is farther than this past the fence
+# (AC_FENCE_GIVE_UP_DISTANCE).
+GIVE_UP_DISTANCE_M: Final = 100.0
 
 
 class TakeoffAltitude(enum.Enum):
@@ -73,6 +80,10 @@ class Profile:
     takeoff_mode: int | None  # NAV_TAKEOFF switches to it (None: takes off in the flight mode)
     after_takeoff_mode: int | None  # ... and this one at the top
     lifts_off_on_setpoint: bool  # armed on the ground in the flight mode, climbing setpoints fly
+    hold_mode: int  # a fence's hold action (and a brake where the flavour has none)
+    rtl_mode: int  # a fence's return action: back above home, then land
+    brake_mode: int | None  # a fence's brake action (None: the hold mode)
+    fence_give_up_m: float  # a breach farther than this past the fence lands instead
 
 
 _COPTER_HOLD: Final = frozenset(
@@ -84,7 +95,7 @@ ARDUPILOT_PROFILE: Final = Profile(
     initial_mode=COPTER_MODES["STABILIZE"],
     flight_mode=COPTER_MODES["GUIDED"],
     land_mode=COPTER_MODES["LAND"],
-    modes=_COPTER_HOLD | {COPTER_MODES["GUIDED"], COPTER_MODES["LAND"]},
+    modes=_COPTER_HOLD | {COPTER_MODES[m] for m in ("GUIDED", "LAND", "RTL")},
     armable_modes=_COPTER_HOLD | {COPTER_MODES["GUIDED"]},
     refuse=M.MAV_RESULT_FAILED,
     setpoint_timeout_s=ARDUPILOT_SETPOINT_TIMEOUT_S,
@@ -95,6 +106,10 @@ ARDUPILOT_PROFILE: Final = Profile(
     takeoff_mode=None,
     after_takeoff_mode=None,
     lifts_off_on_setpoint=False,
+    hold_mode=COPTER_MODES["LOITER"],
+    rtl_mode=COPTER_MODES["RTL"],
+    brake_mode=COPTER_MODES["BRAKE"],
+    fence_give_up_m=GIVE_UP_DISTANCE_M,
 )
 PX4_PROFILE: Final = Profile(
     flavour=PX4,
@@ -103,7 +118,7 @@ PX4_PROFILE: Final = Profile(
     flight_mode=PX4_OFFBOARD,
     land_mode=PX4_AUTO_LAND,
     modes=frozenset(PX4_MODES.values()),
-    armable_modes=frozenset(PX4_MODES.values()) - {PX4_AUTO_LAND},
+    armable_modes=frozenset(PX4_MODES.values()) - {PX4_AUTO_LAND, PX4_AUTO_RTL},
     refuse=M.MAV_RESULT_DENIED,
     setpoint_timeout_s=PX4_OFFBOARD_LOSS_S,
     loss_mode=PX4_AUTO_LOITER,
@@ -113,5 +128,9 @@ PX4_PROFILE: Final = Profile(
     takeoff_mode=PX4_AUTO_TAKEOFF,
     after_takeoff_mode=PX4_AUTO_LOITER,
     lifts_off_on_setpoint=True,
+    hold_mode=PX4_AUTO_LOITER,
+    rtl_mode=PX4_AUTO_RTL,
+    brake_mode=None,
+    fence_give_up_m=math.inf,
 )
 PROFILES: Final = {p.flavour: p for p in (ARDUPILOT_PROFILE, PX4_PROFILE)}

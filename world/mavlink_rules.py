@@ -21,7 +21,15 @@ defaults:
   NaN for the default 2.5 m) climbs in AUTO.TAKEOFF and then holds in AUTO.LOITER; armed in
   OFFBOARD on the ground, an upward velocity setpoint lifts off;
 - LAND (ArduCopter mode LAND, PX4 AUTO.LAND or MAV_CMD_NAV_LAND) descends, touches down and
-  disarms.
+  disarms;
+- the fence (`world.mavlink_fence`): PARAM_REQUEST_READ, PARAM_REQUEST_LIST and PARAM_SET of
+  its parameters are answered with PARAM_VALUE; armed and airborne, a new breach of an enabled
+  limit performs the fence action (`protocol.mavlink_fence.FenceAction`), a mode change nobody
+  asked for: hold (PX4 AUTO.LOITER), brake (ArduCopter BRAKE), return (RTL, AUTO.RTL) or land;
+  report only changes nothing. ArduCopter lands instead when the breach is over 100 m past the
+  fence. No action is taken while the autopilot is already returning or landing;
+- RTL (ArduCopter RTL, PX4 AUTO.RTL), simplified: back above home at the current altitude,
+  kept within the fence's altitude limits less its margin, then down as LAND.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ import numpy as np
 
 from protocol.frames import GeodeticOrigin, ned_to_enu
 from protocol.mavlink import M, custom_mode_of, mode_name
+from world.mavlink_fence import AutopilotFence, action_mode
 from world.mavlink_profiles import (
     PX4_STREAM_GAP_S,
     PX4_STREAM_MIN_S,
@@ -50,6 +59,7 @@ LAND_M_S: Final = 1.5
 HOLD_GAIN_1_S: Final = 1.0
 HOLD_MAX_M_S: Final = 3.0
 GROUND_TOLERANCE_M: Final = 0.05
+RTL_ARRIVED_M: Final = 1.0  # RTL descends once this close to home horizontally
 FORCE_DISARM: Final = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param 2: disarm even in flight
 READY_SETPOINT_AGE_S: Final = 0.5
 
@@ -77,6 +87,7 @@ _INT_PARAMS: Final = {
     M.MAV_CMD_REQUEST_MESSAGE: (0,),
 }
 _ENC: Final[Any] = M.MAVLink(None)
+_PARAM_MESSAGES: Final = frozenset({"PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"})
 
 
 def _toward(target_m: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
@@ -114,11 +125,15 @@ class Autopilot:
     schedule: Schedule = field(default_factory=Schedule)
     acks: list[tuple[int, int]] = field(default_factory=list)  # (command, result), for tests
     counts: dict[str, int] = field(default_factory=dict)
+    fence: AutopilotFence | None = None  # default: the flavour's fence parameters, defaults
+    fence_events: list[tuple[float, frozenset[str], str]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.system = self.index + 1
         self.home_enu_m = np.asarray(self.home_enu_m, dtype=np.float64)
         self.custom_mode = self.profile.initial_mode
+        if self.fence is None:
+            self.fence = AutopilotFence.of(self.profile.flavour)
 
     # State -------------------------------------------------------------------------------
     @property
@@ -183,6 +198,9 @@ class Autopilot:
             return [self._ack(msg, M.MAVLINK_MSG_ID_SET_MODE, result)]
         elif kind == "SET_POSITION_TARGET_LOCAL_NED" and self._for_me(msg):
             self._setpoint(msg, now_s)
+        elif kind in _PARAM_MESSAGES and self._for_me(msg):
+            assert self.fence is not None
+            return self.fence.handle(msg)
         elif kind == "TIMESYNC" and msg.tc1 == 0:
             return [_ENC.timesync_encode(int(now_s * 1e9), msg.ts1)]
         return []
@@ -316,6 +334,31 @@ class Autopilot:
             and sp[2] > 0.2
         )
 
+    # The fence ---------------------------------------------------------------------------
+    def _check_fence(self, now_s: float, pos_m: np.ndarray) -> None:
+        """A new breach performs the fence action (not while returning or landing)."""
+        assert self.fence is not None
+        rel = tuple(map(float, pos_m - self.home_enu_m))
+        new = self.fence.check(rel)  # type: ignore[arg-type]
+        if not new or self.custom_mode in (self.profile.rtl_mode, self.profile.land_mode):
+            return
+        mode = action_mode(self.profile, self.fence.limits(), rel)  # type: ignore[arg-type]
+        self.count("fence_breach")
+        if mode is not None:
+            self.custom_mode = mode
+            self.hold_enu_m = np.array(pos_m, dtype=np.float64)
+            self.takeoff_target_z_m = None
+        self.fence_events.append((now_s, frozenset(new), self.mode))
+
+    def _over_home(self, pos_m: np.ndarray) -> bool:
+        return float(np.hypot(*(pos_m[:2] - self.home_enu_m[:2]))) <= RTL_ARRIVED_M
+
+    def _return(self, pos_m: np.ndarray) -> np.ndarray:
+        """RTL's way home: above home at the current altitude, inside the altitude limits."""
+        assert self.fence is not None
+        z = self.fence.return_z(float(self.home_enu_m[2]), float(pos_m[2]))
+        return _toward(np.array([self.home_enu_m[0], self.home_enu_m[1], z]), pos_m)
+
     def control(self, now_s: float, pos_m: np.ndarray) -> tuple[np.ndarray, bool]:
         """(velocity setpoint ENU m/s, on the ground) for the kinematics, now."""
         zero = np.zeros(3)
@@ -324,9 +367,15 @@ class Autopilot:
             if not self._lifts_off(now_s):
                 return zero, True
             self.landed = False
-        if self.custom_mode == p.land_mode:
+        if self.armed:
+            self._check_fence(now_s, pos_m)
+        if self.custom_mode == p.rtl_mode and not self._over_home(pos_m):
+            return self._return(pos_m), False
+        if self.custom_mode in (p.land_mode, p.rtl_mode):
             if pos_m[2] <= float(self.home_enu_m[2]) + GROUND_TOLERANCE_M:
                 self.landed, self.armed = True, False
+                assert self.fence is not None
+                self.fence.landed()
                 return zero, True
             v = self._hold(pos_m)
             return np.array([v[0], v[1], -LAND_M_S]), False

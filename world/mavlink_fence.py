@@ -1,0 +1,157 @@
+"""A simulated autopilot's fence: its parameters over MAVLink, and the breach it acts on.
+
+`AutopilotFence` holds one autopilot's parameter table (the flavour's fence parameters,
+`protocol.mavlink_fence.FENCE_PARAMS`, with its defaults or the values given) and answers the
+parameter protocol as the flavours do:
+- PARAM_REQUEST_READ (by `param_index`, or by `param_id` when the index is -1) and
+  PARAM_REQUEST_LIST with PARAM_VALUE (id, value, type, count, index); an unknown id or index is
+  not answered, as neither flavour answers one;
+- PARAM_SET of a known id with a finite value: set, and answered with the new PARAM_VALUE;
+- integer values in the flavour's encoding (ArduPilot casts them to the float, PX4 sends their
+  bytes).
+
+`check(rel_m)` says which limits are newly breached (ceiling, floor, radius) for a vehicle at
+`rel_m` from home: a breach acts once, when it begins, and is cleared once the vehicle is back
+inside, as ArduPilot's AC_Fence and PX4's geofence do. The floor is armed only once the vehicle
+has been above it (ArduPilot: the minimum-altitude fence is enabled on reaching it), so a takeoff
+from below the floor is no breach. What the autopilot then does (the action) is the rules'
+(`world.mavlink_rules`). Not simulated: ArduPilot's polygon fence, its backup fence 20 m beyond
+a breached one, its avoidance that slows the vehicle inside FENCE_MARGIN.
+
+No socket, no clock: pymavlink message objects in, message objects out.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Final
+
+from protocol.mavlink import M
+from protocol.mavlink_fence import (
+    FENCE_PARAMS,
+    FenceAction,
+    FenceLimits,
+    ParamSpec,
+    decode_param,
+    encode_param,
+    fence_limits,
+    param_id,
+)
+
+if TYPE_CHECKING:
+    from world.mavlink_profiles import Profile
+
+__all__ = ["AutopilotFence", "action_mode"]
+
+_ENC: Final[Any] = M.MAVLink(None)
+
+
+@dataclass
+class AutopilotFence:
+    """One autopilot's fence parameters (`values`, by name) and breach state."""
+
+    flavour: str
+    values: dict[str, float] = field(default_factory=dict)
+    breaches: set[str] = field(default_factory=set)
+    floor_armed: bool = False
+    breach_count: int = 0
+
+    def __post_init__(self) -> None:
+        self.specs: tuple[ParamSpec, ...] = FENCE_PARAMS[self.flavour]
+        given = dict(self.values)
+        unknown = set(given) - {p.name for p in self.specs}
+        if unknown:
+            raise ValueError(f"{self.flavour} has no fence parameter {sorted(unknown)[0]}")
+        self.values = {p.name: float(given.get(p.name, p.default)) for p in self.specs}
+
+    @classmethod
+    def of(cls, flavour: str, values: Mapping[str, float] | None = None) -> AutopilotFence:
+        return cls(flavour, dict(values or {}))
+
+    def limits(self) -> FenceLimits:
+        return fence_limits(self.flavour, self.values)
+
+    # The parameter protocol --------------------------------------------------------------
+    def _value(self, index: int) -> Any:
+        spec = self.specs[index]
+        return _ENC.param_value_encode(
+            spec.name.encode("ascii"),
+            encode_param(self.flavour, spec, self.values[spec.name]),
+            spec.type,
+            len(self.specs),
+            index,
+        )
+
+    def _index(self, name: str) -> int | None:
+        for i, spec in enumerate(self.specs):
+            if spec.name == name:
+                return i
+        return None
+
+    def handle(self, msg: Any) -> list[Any]:
+        """The PARAM_VALUE replies to one parameter message (already addressed to this
+        autopilot)."""
+        kind = msg.get_type()
+        if kind == "PARAM_REQUEST_LIST":
+            return [self._value(i) for i in range(len(self.specs))]
+        if kind == "PARAM_REQUEST_READ":
+            if msg.param_index >= 0:
+                index = msg.param_index if msg.param_index < len(self.specs) else None
+            else:
+                index = self._index(param_id(msg.param_id))
+            return [] if index is None else [self._value(index)]
+        if kind == "PARAM_SET":
+            index = self._index(param_id(msg.param_id))
+            if index is None:
+                return []
+            spec = self.specs[index]
+            value = decode_param(self.flavour, spec.type, msg.param_value)
+            if math.isfinite(value):
+                self.values[spec.name] = float(int(value)) if spec.integer else value
+            return [self._value(index)]
+        return []
+
+    # Breaches ----------------------------------------------------------------------------
+    def check(self, rel_m: tuple[float, float, float]) -> set[str]:
+        """The limits newly breached at `rel_m` (ENU m from home); clears those left."""
+        limits = self.limits()
+        if limits.floor_m is not None and rel_m[2] >= limits.floor_m:
+            self.floor_armed = True
+        now = limits.breached(rel_m, self.floor_armed)
+        new = now - self.breaches
+        self.breaches = now
+        if new:
+            self.breach_count += 1
+        return new
+
+    def landed(self) -> None:
+        """On the ground: the floor waits to be reached again, no breach is kept."""
+        self.floor_armed = False
+        self.breaches = set()
+
+    def return_z(self, ground_z_m: float, z_m: float) -> float:
+        """The altitude a return flies at from `z_m`: inside the altitude limits, less the
+        margin."""
+        limits = self.limits()
+        if limits.ceiling_m is not None:
+            z_m = min(z_m, ground_z_m + limits.ceiling_m - limits.margin_m)
+        if limits.floor_m is not None:
+            z_m = max(z_m, ground_z_m + limits.floor_m + limits.margin_m)
+        return z_m
+
+
+def action_mode(
+    profile: Profile, limits: FenceLimits, rel_m: tuple[float, float, float]
+) -> int | None:
+    """The mode a breach at `rel_m` (m from home) switches to (None: report only)."""
+    mode = {
+        FenceAction.HOLD: profile.hold_mode,
+        FenceAction.BRAKE: profile.hold_mode if profile.brake_mode is None else profile.brake_mode,
+        FenceAction.RTL: profile.rtl_mode,
+        FenceAction.LAND: profile.land_mode,
+    }.get(limits.action)
+    if mode is not None and limits.distance_past(rel_m) > profile.fence_give_up_m:
+        return profile.land_mode
+    return mode
