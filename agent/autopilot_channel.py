@@ -37,6 +37,7 @@ from protocol.mavlink import (
     command_name,
     result_name,
 )
+from protocol.mavlink_fence import param_id
 
 __all__ = ["ACK_TIMEOUT_S", "ACK_TRIES", "AUTOPILOT", "AutopilotChannel", "VehicleCommandError"]
 
@@ -89,6 +90,8 @@ class AutopilotChannel:
         self.new_local = False
         self._obstacles: list[tuple[int, float, float, float]] = []
         self._obstacles_ms = -1
+        self.home_enu_m: np.ndarray | None = None  # world position of home, once known
+        self.params: dict[str, float] = {}  # PARAM_VALUEs received, decoded, by id
 
     @property
     def heartbeat(self) -> Any:
@@ -127,8 +130,13 @@ class AutopilotChannel:
             )
             self.local_origin_m = home - ned_to_enu(np.array([msg.x, msg.y, msg.z]))
             self.home_z_m = float(home[2])
+            self.home_enu_m = np.asarray(home, dtype=np.float64)
         elif kind == "GLOBAL_POSITION_INT" and self.local_origin_m is None:
             self._home_from_global(msg)
+        elif kind == "PARAM_VALUE" and self.profile is not None:
+            value = self.profile.param_value(msg.param_type, msg.param_value)
+            if math.isfinite(value):
+                self.params[param_id(msg.param_id)] = value
         elif kind == "EXTENDED_SYS_STATE":
             self.landed_state = msg.landed_state
         elif kind == "OBSTACLE_DISTANCE_3D" and msg.frame == M.MAV_FRAME_LOCAL_NED:
@@ -153,6 +161,8 @@ class AutopilotChannel:
         self.local_origin_m = here - ned_to_enu(np.array([loc.x, loc.y, loc.z]))
         if self.home_z_m is None:
             self.home_z_m = float(here[2]) - g.relative_alt * 1e-3
+        if self.home_enu_m is None:  # home is where the local origin is, at home's altitude
+            self.home_enu_m = np.array([*self.local_origin_m[:2], self.home_z_m])
         log.info(
             "agent %d: local origin from GLOBAL_POSITION_INT (no HOME_POSITION)", self.agent_id
         )
@@ -230,6 +240,10 @@ class AutopilotChannel:
             0.0,
             0.0,
         )
+
+    def send_param_read(self, name: str) -> None:
+        """PARAM_REQUEST_READ of parameter `name` (by id: index -1)."""
+        self.link.mav.param_request_read_send(self.target, AUTOPILOT, name.encode("ascii"), -1)
 
     def send_command(self, command: int, params: tuple[float, ...], confirmation: int) -> None:
         p = (*params, *([0.0] * (7 - len(params))))

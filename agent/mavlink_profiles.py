@@ -8,7 +8,9 @@ The MAVLink vehicle, its preflight and its recovery read a profile and never a f
   (a velocity setpoint there would cancel a takeoff), 1.2 s on PX4 (it wants more than 1 s of
   setpoints above 2 Hz before OFFBOARD);
 - how it takes off: ArduPilot with MAV_CMD_NAV_TAKEOFF (param 7: metres above home), PX4 by
-  climbing on velocity setpoints in OFFBOARD.
+  climbing on velocity setpoints in OFFBOARD;
+- its fence parameters (`protocol.mavlink_fence`: ArduPilot's FENCE_*, PX4's GF_*), which the
+  vehicle reads before the takeoff (`agent.mavlink_fence`).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from protocol.mavlink import (
     mode_name,
     set_mode_params,
 )
+from protocol.mavlink_fence import FENCE_PARAMS, FenceLimits, ParamSpec, decode_param, fence_limits
 
 __all__ = [
     "ARDUPILOT_VEHICLE",
@@ -58,6 +61,15 @@ class VehicleProfile:
     hold_mode: int  # the custom mode that holds position
     stream_before_flight_mode_s: float  # setpoints stream this long before the flight mode
     takeoff: Takeoff
+    fence_params: tuple[ParamSpec, ...]
+
+    def fence_of(self, values: dict[str, float]) -> FenceLimits:
+        """The fence that the autopilot's parameter `values` describe."""
+        return fence_limits(self.flavour, values)
+
+    def param_value(self, param_type: int, raw: float) -> float:
+        """A PARAM_VALUE's float as the parameter's value (the flavour's integer encoding)."""
+        return decode_param(self.flavour, param_type, raw)
 
     @property
     def streams_before_flight_mode(self) -> bool:
@@ -77,6 +89,7 @@ ARDUPILOT_VEHICLE: Final = VehicleProfile(
     hold_mode=COPTER_MODES["LOITER"],
     stream_before_flight_mode_s=0.0,
     takeoff=Takeoff.NAV_TAKEOFF,
+    fence_params=FENCE_PARAMS[ARDUPILOT],
 )
 PX4_VEHICLE: Final = VehicleProfile(
     flavour=PX4,
@@ -84,6 +97,7 @@ PX4_VEHICLE: Final = VehicleProfile(
     hold_mode=PX4_AUTO_LOITER,
     stream_before_flight_mode_s=STREAM_BEFORE_OFFBOARD_S,
     takeoff=Takeoff.CLIMB_ON_SETPOINTS,
+    fence_params=FENCE_PARAMS[PX4],
 )
 VEHICLE_PROFILES: Final = {p.flavour: p for p in (ARDUPILOT_VEHICLE, PX4_VEHICLE)}
 

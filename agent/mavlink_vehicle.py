@@ -20,7 +20,10 @@ link pymavlink opens (`udpin:`, `udpout:`, `tcp:`, a serial device with its baud
   command is sent (the autopilot's own failsafe acts: ArduPilot stops after 3 s, PX4 falls back
   to hold after 1 s) and the agent tells its peers. When messages return it re-enters GUIDED or
   OFFBOARD (PX4: after a new setpoint stream) and is "ok" again;
-- hold and land on the operator's order or at the end of the flight.
+- hold and land on the operator's order or at the end of the flight;
+- the autopilot's fence, read from its parameters before the takeoff (`agent.mavlink_fence`):
+  `fence` is it in the world frame (None: off or unreadable), which the agent keeps inside; a
+  mode change it did not ask for while past that fence is logged as the autopilot's fence action.
 
 What differs per flavour (the flight and hold modes, the stream before the flight mode, the
 takeoff) is a `VehicleProfile` (`agent.mavlink_profiles`), known from the first heartbeat: the
@@ -53,6 +56,7 @@ from agent.autopilot_channel import (
     AutopilotChannel,
     VehicleCommandError,
 )
+from agent.mavlink_fence import AutopilotFence, load_fence, note_position, report_breach
 from agent.mavlink_phase import (
     COMMANDED,
     STREAMING,
@@ -147,6 +151,9 @@ class MavlinkVehicle:
         self._start_ms: int | None = None
         self._seq = 0
         self._answered_ms = -1  # time_boot_ms of the state the next command answers
+        self.fence: AutopilotFence | None = None  # the autopilot's, once read (None: none)
+        self.fence_past: tuple[float, list[str]] = (-math.inf, [])  # when last past it, what
+        self.fence_actions: list[tuple[float, str]] = []  # (time, mode) of each fence action
 
     # State ---------------------------------------------------------------------------------
     @property
@@ -212,6 +219,7 @@ class MavlinkVehicle:
 
     def _on_heartbeat(self, now: float) -> None:
         if self.phase in COMMANDED and not self.ap.in_flight_mode():
+            report_breach(self)
             log.warning(
                 "agent %d: the autopilot is in %s, not under the agent; taking it back",
                 self.id,
@@ -297,6 +305,7 @@ class MavlinkVehicle:
             5.0,
             service,
         )
+        load_fence(self, service)
         origin = self.ap.local_origin_m
         assert origin is not None and self.ap.heartbeat is not None
         home_z = self.ap.home_z_m if self.ap.home_z_m is not None else float(origin[2])
@@ -342,6 +351,7 @@ class MavlinkVehicle:
             tick = int(round((boot_ms - self._start_ms) / (self.dt_s * 1000.0)))
         else:
             tick = self._seq
+        note_position(self, pos)
         obstacles = self.ap.obstacles_at(boot_ms)
         self._seq += 1
         self._answered_ms = boot_ms
