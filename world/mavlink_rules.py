@@ -357,7 +357,8 @@ class Autopilot:
         """RTL's way home: above home at the current altitude, inside the altitude limits."""
         assert self.fence is not None
         z = self.fence.return_z(float(self.home_enu_m[2]), float(pos_m[2]))
-        return _toward(np.array([self.home_enu_m[0], self.home_enu_m[1], z]), pos_m)
+        self.hold_enu_m = np.array([self.home_enu_m[0], self.home_enu_m[1], z])  # the descent's
+        return _toward(self.hold_enu_m, pos_m)
 
     def control(self, now_s: float, pos_m: np.ndarray) -> tuple[np.ndarray, bool]:
         """(velocity setpoint ENU m/s, on the ground) for the kinematics, now."""
