@@ -11,6 +11,15 @@ past it is past the autopilot's fence; the agent's own constraint keeps its brak
 inside it, so that the autopilot's fence action (a mode change the agent did not ask for) is
 never what stops it.
 
+`combine(mission, autopilot)` is the fence the agent flies: the tighter of the mission's
+(`agent.fence.Fence`) and the autopilot's. The autopilot's limits are heights above its home and
+a circle around it, so they join the mission's keep-in volume (a vertical prism in absolute
+world z, `protocol.geofence.Prism`): its ceiling is the lower of the two, its floor the higher,
+and its polygon is the mission's keep-in clipped by a polygon of `CIRCLE_SIDES` sides inscribed
+in the autopilot's circle (inside the circle, so never looser; without a mission keep-in, that
+polygon alone). Everything else (the ground, the mission's altitude limits above ground, its
+keep-out volumes, its margin and braking) stays the mission's.
+
 An autopilot that does not answer every parameter has an unreadable fence: the vehicle says so in
 its log and flies with the mission's fence alone.
 """
@@ -20,11 +29,13 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
+from agent.fence import Fence
+from protocol.geofence import Prism
 from protocol.mavlink_fence import FenceAction, FenceLimits
 
 if TYPE_CHECKING:
@@ -33,7 +44,9 @@ if TYPE_CHECKING:
 __all__ = [
     "PARAM_TIMEOUT_S",
     "PARAM_TRIES",
+    "CIRCLE_SIDES",
     "AutopilotFence",
+    "combine",
     "load_fence",
     "note_position",
     "read_fence",
@@ -44,6 +57,9 @@ log = logging.getLogger(__name__)
 
 PARAM_TIMEOUT_S: Final = 1.0
 PARAM_TRIES: Final = 3
+CIRCLE_SIDES: Final = 32  # the autopilot's circle as the polygon inscribed in it
+# Far enough to be no limit: the side of the square a keep-in without a horizontal limit gets.
+NO_LIMIT_M: Final = 1e6
 # A mode change seen this soon after the vehicle was past the autopilot's fence is its fence
 # action (the heartbeat that shows it comes up to a period later, after the action turned it).
 BREACH_RECENT_S: Final = 2.0
@@ -171,3 +187,64 @@ def report_breach(v: MavlinkVehicle) -> None:
             v.ap.mode_name(),
             v.fence.action.value,
         )
+
+
+def _circle(centre: tuple[float, float], radius_m: float) -> np.ndarray:
+    """(CIRCLE_SIDES, 2) counter-clockwise vertices of the polygon inscribed in the circle."""
+    a = np.linspace(0.0, 2.0 * np.pi, CIRCLE_SIDES, endpoint=False)
+    return np.stack([centre[0] + radius_m * np.cos(a), centre[1] + radius_m * np.sin(a)], -1)
+
+
+def clip_polygon(subject: np.ndarray, convex: np.ndarray) -> np.ndarray:
+    """(V, 2) the part of polygon `subject` inside the convex counter-clockwise polygon `convex`
+    (Sutherland-Hodgman); empty (0, 2) if none."""
+    out = [tuple(p) for p in np.asarray(subject, dtype=np.float64)]
+    c = np.asarray(convex, dtype=np.float64)
+    for a, b in zip(c, np.roll(c, -1, axis=0), strict=True):
+        edge = b - a
+
+        def side(p: tuple[float, float], a: np.ndarray = a, edge: np.ndarray = edge) -> float:
+            return float(edge[0] * (p[1] - a[1]) - edge[1] * (p[0] - a[0]))  # >= 0: inside
+
+        pts, out = out, []
+        for k, cur in enumerate(pts):
+            prev = pts[k - 1]
+            sc, sp = side(cur), side(prev)
+            if (sc >= 0.0) != (sp >= 0.0):
+                t = sp / (sp - sc)
+                out.append((prev[0] + t * (cur[0] - prev[0]), prev[1] + t * (cur[1] - prev[1])))
+            if sc >= 0.0:
+                out.append(cur)
+        if not out:
+            return np.zeros((0, 2))
+    return np.array(out, dtype=np.float64)
+
+
+def combine(mission: Fence, autopilot: AutopilotFence | None) -> Fence:
+    """The tighter of the mission's fence and the autopilot's (module docstring)."""
+    if autopilot is None or not autopilot.limits.any:
+        return mission
+    geo = mission.geo
+    own = geo.keep_in
+    hz = autopilot.home_enu_m[2]  # finite stand-ins for no limit: no inf in the distances
+    floor = hz - NO_LIMIT_M if own is None else own.floor_m
+    ceiling = hz + NO_LIMIT_M if own is None else own.ceiling_m
+    if autopilot.floor_z_m is not None:
+        floor = max(floor, autopilot.floor_z_m)
+    if autopilot.ceiling_z_m is not None:
+        ceiling = min(ceiling, autopilot.ceiling_z_m)
+    if autopilot.radius_m is not None:
+        circle = _circle(autopilot.home_enu_m[:2], autopilot.radius_m)
+        vertices = circle if own is None else clip_polygon(own.vertices_m, circle)
+        if vertices.shape[0] < 3:  # no room in both: the autopilot's own fence is the hard one
+            log.error("the mission's keep-in and the autopilot's fence do not overlap")
+            vertices = circle
+    elif own is not None:
+        vertices = own.vertices_m
+    else:
+        hx, hy, _ = autopilot.home_enu_m
+        square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+        vertices = np.array([hx, hy]) + NO_LIMIT_M * square
+    name = "keep-in and autopilot fence" if own is not None else "autopilot fence"
+    keep_in = Prism(vertices, float(floor), float(ceiling), name)
+    return replace(mission, geo=replace(geo, keep_in=keep_in))

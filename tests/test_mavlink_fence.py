@@ -8,13 +8,19 @@ one, an agent that flies towards the fence, and a vehicle pushed through it.
 
 from __future__ import annotations
 
+import logging
 import struct
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 import pytest
 from test_mavlink_rules import GCS, ORIGIN, received
+from test_mavlink_vehicle import Rig, scenario
 
+from agent.fence import Fence, limit_command
+from agent.mavlink_fence import PARAM_TRIES, combine
+from agent.mavlink_phase import Phase
 from protocol.mavlink import (
     ARDUPILOT,
     COPTER_MODES,
@@ -32,7 +38,8 @@ from protocol.mavlink_fence import (
     fence_limits,
     fence_params,
 )
-from protocol.scenario import VehicleConfig
+from protocol.messages import VelocityCommand
+from protocol.scenario import FenceVolume, FenceVolumeKind, VehicleConfig
 from world.autopilot import PROFILES, Autopilot, Fleet, FleetFlight
 from world.kinematics import VehicleLimits
 from world.mavlink_fence import AutopilotFence
@@ -228,3 +235,136 @@ def test_the_return_flies_home_inside_the_altitude_limits_and_lands(flavour: str
     assert over_home_z == pytest.approx(low, abs=0.2)  # came home at the ceiling less the margin
     assert ap.landed and not ap.armed and ap.custom_mode == RTL[flavour]
     assert np.hypot(*flight.pos[0, :2]) <= 1.0 and flight.pos[0, 2] <= 0.05  # down
+
+
+# The agent's MAVLink vehicle against it, on the fake clock -----------------------------------
+
+
+def fenced_rig(flavour: str, fence: dict[str, float]) -> Rig:
+    rig = Rig(flavour)
+    rig.ap.fence = AutopilotFence.of(flavour, fence)
+    return rig
+
+
+@pytest.mark.parametrize("flavour", [ARDUPILOT, PX4])
+def test_the_vehicle_reads_its_autopilots_fence_before_the_takeoff(flavour: str) -> None:
+    rig = fenced_rig(flavour, FENCES[flavour])
+    rig.prepare()
+    f = rig.v.fence
+    assert f is not None and f.limits == fence_limits(flavour, FENCES[flavour])
+    margin = f.limits.margin_m
+    assert f.home_enu_m == (0.0, 0.0, 0.0)
+    assert f.ceiling_z_m == pytest.approx(12.5 - margin)
+    assert f.radius_m == pytest.approx(40.0 - margin)
+    assert f.floor_z_m == (pytest.approx(3.0 + margin) if flavour == ARDUPILOT else None)
+    reads = [k for _, k in rig.sent if k == "PARAM_REQUEST_READ"]
+    assert len(reads) == len(FENCE_PARAMS[flavour])  # each once: every one was answered
+    assert rig.v.phase is Phase.FLYING
+
+
+def test_an_autopilot_with_its_fence_off_gives_no_fence() -> None:
+    rig = Rig(ARDUPILOT)  # FENCE_ENABLE 0, the default
+    rig.prepare()
+    assert rig.v.fence is None and rig.v.phase is Phase.FLYING
+
+
+@pytest.mark.parametrize("flavour", [ARDUPILOT, PX4])
+def test_an_unreadable_fence_is_logged_and_the_mission_flies_on(
+    flavour: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    rig = fenced_rig(flavour, FENCES[flavour])
+    rig.ap.fence.handle = lambda msg: []  # type: ignore[union-attr, method-assign]
+    with caplog.at_level(logging.WARNING, logger="agent.mavlink_fence"):
+        start = rig.t()
+        rig.prepare()
+    name = FENCE_PARAMS[flavour][0].name
+    assert f"the autopilot's fence is unreadable (no PARAM_VALUE for {name}" in caplog.text
+    assert "flying with the mission's fence only" in caplog.text
+    assert rig.v.fence is None and rig.v.phase is Phase.FLYING  # it flies anyway
+    reads = [t for t, k in rig.sent if k == "PARAM_REQUEST_READ" and t >= start]
+    assert len(reads) == PARAM_TRIES * len(FENCE_PARAMS[flavour])
+    mission = Fence.from_scenario(scenario())
+    assert combine(mission, rig.v.fence) is mission
+
+
+def fly_limited(rig: Rig, fence: Fence, seconds: float, want: tuple[float, float, float]) -> None:
+    """The agent's loop with its own constraint: each tick, `want` limited by `fence`."""
+    end = rig.t() + seconds
+    pos = rig.flight.pos[0].copy()
+    while rig.t() < end:
+        state = rig.v.poll()
+        if state is not None:
+            pos = np.asarray(state.pos_m)
+        cmd, _ = limit_command(fence, pos[None], np.array([want]))
+        vel = tuple(map(float, cmd[0]))
+        rig.v.command(VelocityCommand(0, 1, 0, 0.0, vel, 0, (0.0,) * 3, (0.0,) * 3, 0.0))  # type: ignore[arg-type]
+        rig.clock.sleep(rig.v.dt_s)
+
+
+@pytest.mark.parametrize("flavour", [ARDUPILOT, PX4])
+@pytest.mark.parametrize("want", [(0.0, 0.0, 5.0), (6.0, 6.0, 2.0)])
+def test_the_agents_own_constraint_stops_it_before_the_autopilots_fence_acts(
+    flavour: str, want: tuple[float, float, float]
+) -> None:
+    rig = fenced_rig(flavour, FENCES[flavour])
+    rig.prepare()
+    fence = combine(Fence.from_scenario(scenario()), rig.v.fence)
+    high, far = 0.0, 0.0
+    for _ in range(10):  # 20 s towards the ceiling (and the circle), pressing on
+        fly_limited(rig, fence, 2.0, want)
+        high = max(high, float(rig.flight.pos[0, 2]))
+        far = max(far, float(np.hypot(*rig.flight.pos[0, :2])))
+    assert rig.ap.fence_events == [] and rig.ap.counts.get("fence_breach", 0) == 0
+    assert rig.ap.in_flight_mode() and rig.v.phase is Phase.FLYING and rig.v.fence_actions == []
+    margin = fence_limits(flavour, FENCES[flavour]).margin_m
+    assert high <= 12.5 - margin  # below the autopilot's ceiling less its margin
+    assert far <= 40.0 - margin
+    assert high >= 12.5 - margin - 2.5  # and it did go up to it: stopped, not stuck low
+    if want[0] > 0.0:
+        assert far >= 40.0 - margin - 4.0
+
+
+def test_the_tighter_of_both_fences() -> None:
+    rig = fenced_rig(ARDUPILOT, COPTER_FENCE)
+    rig.prepare()
+    ap = rig.v.fence
+    small = FenceVolume(FenceVolumeKind.BOX, centre_m=(0.0, 0.0, 10.0), size_m=(20.0, 20.0, 16.0))
+    s = scenario()
+    tight = replace(s, fence=replace(s.fence, enabled=True, keep_in=(small,)))
+    both = combine(Fence.from_scenario(tight), ap).geo.keep_in
+    assert both is not None and (both.floor_m, both.ceiling_m) == (4.5, 11.0)  # autopilot's
+    assert np.abs(both.vertices_m).max() == pytest.approx(10.0)  # the mission's box
+    wide = FenceVolume(FenceVolumeKind.BOX, centre_m=(0.0, 0.0, 5.0), size_m=(500.0, 500.0, 8.0))
+    loose = replace(s, fence=replace(s.fence, enabled=True, keep_in=(wide,)))
+    both = combine(Fence.from_scenario(loose), ap).geo.keep_in
+    assert both is not None and (both.floor_m, both.ceiling_m) == (4.5, 9.0)  # mission's top
+    radii = np.hypot(both.vertices_m[:, 0], both.vertices_m[:, 1])
+    assert radii.max() <= 38.5 + 1e-9 and radii.min() >= 38.5 * np.cos(np.pi / 32) - 1e-9
+    alone = combine(Fence.from_scenario(s), ap).geo
+    assert alone.keep_in is not None and alone.keep_in.name == "autopilot fence"
+    assert alone.outside(np.array([[0.0, 0.0, 11.5], [0.0, 0.0, 10.5]])).tolist() == [True, False]
+
+
+@pytest.mark.parametrize("flavour", [ARDUPILOT, PX4])
+def test_a_vehicle_pushed_through_the_fence_gets_the_autopilots_action_and_the_agent_says_so(
+    flavour: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    rig = fenced_rig(flavour, FENCES[flavour])
+    rig.prepare()
+    fence = combine(Fence.from_scenario(scenario()), rig.v.fence)
+    fly_limited(rig, fence, 1.0, (0.0, 0.0, 0.0))
+    pushed = rig.t()
+    rig.flight.pos[0, 2] = 13.5  # a gust the vehicle could not hold against: 1 m past
+    with caplog.at_level(logging.WARNING):
+        fly_limited(rig, fence, 8.0, (0.0, 0.0, 1.0))
+    (event,) = rig.ap.fence_events
+    assert set(event[1]) == {"ceiling"} and event[2] == (
+        "RTL" if flavour == ARDUPILOT else "AUTO.RTL"
+    )
+    assert event[0] - pushed <= 0.05  # the autopilot acts at once ...
+    assert [mode for _, mode in rig.v.fence_actions] == [event[2]]  # ... and the agent says so
+    assert "fence breach (ceiling of the autopilot's fence)" in caplog.text
+    after = [p for t, p in rig.phases if t > pushed]
+    assert after[0] is Phase.RECOVERING and after[-1] is Phase.FLYING  # taken back
+    assert rig.ap.in_flight_mode()
+    assert float(rig.flight.pos[0, 2]) <= 12.5  # and flown back inside by its own constraint
