@@ -16,10 +16,11 @@ the flavours' own:
   ENCODE_C_CAST).
 - PX4 (src/modules/navigator/geofence_params.c; the GeofenceResult message): GF_ACTION
   (0 none, 1 warning, 2 hold (AUTO.LOITER), 3 return (AUTO.RTL), 4 terminate, 5 land
-  (AUTO.LAND); terminate is behind a circuit breaker, CBRK_FLIGHTTERM, engaged by default, so it
-  acts as a warning), GF_MAX_HOR_DIST and GF_MAX_VER_DIST (m from home, horizontally and above
-  it; 0 disables). PX4 has no floor parameter. Its INT32 parameters travel byte-wise: the float's
-  four bytes are the integer's (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
+  (AUTO.LAND); default 2; terminate is behind a circuit breaker, CBRK_FLIGHTTERM, engaged by
+  default, so it acts as a warning), GF_MAX_HOR_DIST and GF_MAX_VER_DIST (m from home,
+  horizontally and above it; 0 disables). PX4 has no floor parameter. Its INT32 parameters
+  travel byte-wise: the float's four bytes are the integer's
+  (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
 
 `fence_limits(flavour, values)` reads a flavour's parameter values as `FenceLimits`: heights
 above home and a horizontal distance from home (both metres), the margin and the action, one

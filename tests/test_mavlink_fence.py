@@ -20,6 +20,7 @@ from test_mavlink_vehicle import Rig, scenario
 
 from agent.fence import Fence, limit_command
 from agent.mavlink_fence import PARAM_TRIES, combine
+from agent.mavlink_fence import AutopilotFence as AutopilotFenceWorld
 from agent.mavlink_phase import Phase
 from protocol.mavlink import (
     ARDUPILOT,
@@ -40,7 +41,7 @@ from protocol.mavlink_fence import (
 )
 from protocol.messages import VelocityCommand
 from protocol.scenario import FenceVolume, FenceVolumeKind, VehicleConfig
-from world.autopilot import PROFILES, Autopilot, Fleet, FleetFlight
+from world.autopilot import PROFILES, Autopilot, Fleet, FleetFlight, fleet_on
 from world.kinematics import VehicleLimits
 from world.mavlink_fence import AutopilotFence
 
@@ -368,3 +369,36 @@ def test_a_vehicle_pushed_through_the_fence_gets_the_autopilots_action_and_the_a
     assert after[0] is Phase.RECOVERING and after[-1] is Phase.FLYING  # taken back
     assert rig.ap.in_flight_mode()
     assert float(rig.flight.pos[0, 2]) <= 12.5  # and flown back inside by its own constraint
+
+
+def test_the_scenarios_fence_sets_the_simulated_autopilots_a_backstop_beyond_it() -> None:
+    keep_in = FenceVolume(
+        FenceVolumeKind.BOX, centre_m=(10.0, 0.0, 20.0), size_m=(60.0, 40.0, 40.0)
+    )
+    s = scenario()
+    fence = replace(
+        s.fence,
+        enabled=True,
+        min_altitude_m=3.0,
+        max_altitude_m=30.0,
+        margin_m=1.0,
+        keep_in=(keep_in,),
+    )
+    s = replace(s, fence=fence, agents=replace(s.agents, count=2))  # ArduPilot, PX4
+    links = [memory_pair((i + 1, 1), (i + 1, 191))[0] for i in range(2)]
+    copter, px4 = fleet_on(s, links).autopilots
+    corners = np.array([[-20.0, -20.0], [40.0, -20.0], [40.0, 20.0], [-20.0, 20.0]])
+    for ap in (copter, px4):
+        far = np.hypot(*(corners - ap.home_enu_m[:2]).T).max()
+        limits = ap.fence.limits()  # type: ignore[union-attr]
+        assert limits.ceiling_m == 31.0 and limits.radius_m == pytest.approx(far + 1.0)
+    assert copter.fence.limits().floor_m == 2.0 and copter.fence.limits().margin_m == 1.0  # type: ignore[union-attr]
+    assert copter.fence.limits().action is FenceAction.RTL  # type: ignore[union-attr]
+    assert px4.fence.limits().floor_m is None  # type: ignore[union-attr]
+    assert px4.fence.limits().action is FenceAction.HOLD  # type: ignore[union-attr]
+    # Read back by the agent, ArduPilot's is the mission's own ceiling and floor: the tighter is
+    # the mission's (the agent keeps its margin inside, the autopilot acts a margin beyond).
+    ap = AutopilotFenceWorld.at_home(copter.fence.limits(), copter.home_enu_m)  # type: ignore[union-attr]
+    assert (ap.floor_z_m, ap.ceiling_z_m) == (3.0, 30.0)
+    unfenced = replace(s, fence=replace(s.fence, enabled=False))
+    assert not any(ap.fence.limits().any for ap in fleet_on(unfenced, links).autopilots)  # type: ignore[union-attr]

@@ -18,6 +18,15 @@ from below the floor is no breach. What the autopilot then does (the action) is 
 (`world.mavlink_rules`). Not simulated: ArduPilot's polygon fence, its backup fence 20 m beyond
 a breached one, its avoidance that slows the vehicle inside FENCE_MARGIN.
 
+`scenario_fence(flavour, fence, home)` is what a scenario's `[fence]` sets on a simulated
+autopilot: the autopilot's fence as a backstop just beyond the mission's, by the mission's
+`margin_m` (and ArduPilot's FENCE_MARGIN is that margin), so an agent that keeps its own fence
+never meets it, and one pushed past it by more than the margin does. The ceiling and the floor
+(ArduPilot only: PX4 has none) are the mission's altitude limits above the ground at home; the
+keep-in (a polygon or a box, which neither flavour's parameters can draw) becomes the circle
+around home through its farthest corner. The fence action is the flavour's default (ArduPilot
+RTL, PX4 hold). `[fence]` off: the autopilots' fence stays off, their default.
+
 No socket, no clock: pymavlink message objects in, message objects out.
 """
 
@@ -28,6 +37,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Final
 
+import numpy as np
+
+from protocol.geofence import prism_of
 from protocol.mavlink import M
 from protocol.mavlink_fence import (
     FENCE_PARAMS,
@@ -37,13 +49,15 @@ from protocol.mavlink_fence import (
     decode_param,
     encode_param,
     fence_limits,
+    fence_params,
     param_id,
 )
+from protocol.scenario import FenceConfig
 
 if TYPE_CHECKING:
     from world.mavlink_profiles import Profile
 
-__all__ = ["AutopilotFence", "action_mode"]
+__all__ = ["AutopilotFence", "action_mode", "scenario_fence"]
 
 _ENC: Final[Any] = M.MAVLink(None)
 
@@ -155,3 +169,32 @@ def action_mode(
     if mode is not None and limits.distance_past(rel_m) > profile.fence_give_up_m:
         return profile.land_mode
     return mode
+
+
+def scenario_fence(
+    flavour: str, fence: FenceConfig, home_enu_m: np.ndarray
+) -> dict[str, float] | None:
+    """The fence parameters a scenario's `[fence]` sets on an autopilot at `home_enu_m`
+    (module docstring); None with the fence off."""
+    if not fence.enabled:
+        return None
+    margin = float(fence.margin_m)
+    default = fence_limits(flavour, {p.name: p.default for p in FENCE_PARAMS[flavour]})
+    radius = None
+    if fence.keep_in:
+        corners = prism_of(fence.keep_in[0]).vertices_m - np.asarray(home_enu_m)[:2]
+        radius = float(np.hypot(corners[:, 0], corners[:, 1]).max()) + margin
+    floor = float(fence.min_altitude_m) - margin if fence.min_altitude_m > 0.0 else None
+    limits = FenceLimits(
+        ceiling_m=float(fence.max_altitude_m) + margin,
+        floor_m=floor,
+        radius_m=radius,
+        margin_m=margin,
+        action=default.action,
+    )
+    try:
+        return fence_params(flavour, limits)
+    except ValueError:  # a limit the flavour has no parameter for (PX4's floor): without it
+        return fence_params(
+            flavour, FenceLimits(limits.ceiling_m, None, radius, 0.0, limits.action)
+        )

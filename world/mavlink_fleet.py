@@ -26,7 +26,7 @@ from protocol.frames import GeodeticOrigin
 from protocol.mavlink import Link, M, MavlinkLink
 from protocol.scenario import Scenario
 from world.kinematics import VehicleLimits, step_vehicles
-from world.mavlink_fence import AutopilotFence
+from world.mavlink_fence import AutopilotFence, scenario_fence
 from world.mavlink_profiles import PROFILES
 from world.mavlink_rules import Autopilot
 from world.mavlink_telemetry import Sample, encode
@@ -227,19 +227,23 @@ def fleet_on(
 ) -> Fleet:
     """The scenario's vehicles as autopilots on `links` (open already: UDP, or memory links in
     tests), each on the ground below its bus-flight start position (home), flavour i from
-    `scenario.mavlink.autopilots`. With the agents climbing to `takeoff_altitudes`, a MAVLink
-    flight starts where the bus flight starts, hovering."""
+    `scenario.mavlink.autopilots`, its fence parameters from `scenario.fence`
+    (`world.mavlink_fence.scenario_fence`). With the agents climbing to `takeoff_altitudes`, a
+    MAVLink flight starts where the bus flight starts, hovering."""
     m = scenario.mavlink
     start, _ = spawn(scenario.agents, np.random.default_rng(scenario.seed))
     homes = start * np.array([1.0, 1.0, 0.0])
     n = scenario.agents.count
+    flavours = [m.autopilots[i % len(m.autopilots)].value for i in range(n)]
+    fences = {i: scenario_fence(f, scenario.fence, homes[i]) for i, f in enumerate(flavours)}
     return Fleet(
-        [m.autopilots[i % len(m.autopilots)].value for i in range(n)],
+        flavours,
         links,
         GeodeticOrigin(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m),
         homes,
         sensor_range_m=scenario.sensor.range_m,
         reject=reject,
+        fence={i: f for i, f in fences.items() if f is not None},
     )
 
 
