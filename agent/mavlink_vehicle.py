@@ -38,6 +38,9 @@ on a fake clock.
 Lockstep pacing: the world stamps each tick's telemetry with `time_boot_ms = start + tick * dt`,
 and this vehicle answers with the same `time_boot_ms` in its setpoint, so simulated flights over
 MAVLink are as reproducible as over the bus. On real aircraft the pacing is `realtime`.
+
+A little over 400 lines: the seam's methods and the link's service read best in one class; the
+sequences, the state machine, the channel and the fence live in their own modules already.
 """
 
 from __future__ import annotations
@@ -56,7 +59,8 @@ from agent.autopilot_channel import (
     AutopilotChannel,
     VehicleCommandError,
 )
-from agent.mavlink_fence import AutopilotFence, load_fence, note_position, report_breach
+from agent.fence import Fence
+from agent.mavlink_fence import AutopilotFence, combine, load_fence, note_position, report_breach
 from agent.mavlink_phase import (
     COMMANDED,
     STREAMING,
@@ -398,6 +402,10 @@ class MavlinkVehicle:
         if not land or self.phase is Phase.LOST or self.ap.heartbeat is None:
             return
         land_and_disarm(self)
+
+    def fence_for(self, mission: Fence) -> Fence:
+        """The tighter of the mission's fence and the autopilot's (read in `prepare`)."""
+        return combine(mission, self.fence)
 
     def degrade(self, reason: str) -> None:
         """The vehicle is no longer ours to command: say so to the peers, send nothing."""

@@ -9,6 +9,9 @@ The node calls, in this order:
   tick), or None when nothing new has arrived;
 - `command(cmd)` once per tick with the velocity setpoint;
 - `hold()` and `resume()` on the operator's order, `finish(land)` when the flight ends;
+- `fence_for(mission)` after `prepare`: the fence the agent flies on this vehicle, given the
+  mission's (the bus vehicle: the mission's; a MAVLink vehicle: the tighter of the mission's and
+  its autopilot's, `agent.mavlink_fence.combine`);
 - `status`: "ok", "degraded" (the vehicle refused a command; not commanded any more) or "lost"
   (no link; not commanded until it returns). The node broadcasts it to its peers.
 A `VehicleError` from `prepare` makes the node call `degrade(reason)` and fly on without
@@ -21,6 +24,7 @@ import logging
 from collections.abc import Callable
 from typing import Protocol
 
+from agent.fence import Fence
 from protocol.bus import Bus
 from protocol.errors import PeerMessageError, SkyflockError
 from protocol.keys import Keys
@@ -53,6 +57,8 @@ class Vehicle(Protocol):
     def resume(self) -> None: ...
 
     def finish(self, land: bool) -> None: ...
+
+    def fence_for(self, mission: Fence) -> Fence: ...
 
     def close(self) -> None: ...
 
@@ -109,6 +115,9 @@ class BusVehicle:
 
     def finish(self, land: bool) -> None:
         return None
+
+    def fence_for(self, mission: Fence) -> Fence:
+        return mission
 
     def degrade(self, reason: str) -> None:
         log.error("agent %d: vehicle degraded: %s", self.id, reason)
