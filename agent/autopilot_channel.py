@@ -92,6 +92,8 @@ class AutopilotChannel:
         self._obstacles_ms = -1
         self.home_enu_m: np.ndarray | None = None  # world position of home, once known
         self.params: dict[str, float] = {}  # PARAM_VALUEs received, decoded, by id
+        self.fence_count: int | None = None  # MISSION_COUNT of the fence items
+        self.fence_items: dict[int, Any] = {}  # their MISSION_ITEM_INTs, by sequence number
 
     @property
     def heartbeat(self) -> Any:
@@ -137,6 +139,10 @@ class AutopilotChannel:
             value = self.profile.param_value(msg.param_type, msg.param_value)
             if math.isfinite(value):
                 self.params[param_id(msg.param_id)] = value
+        elif kind == "MISSION_COUNT" and msg.mission_type == M.MAV_MISSION_TYPE_FENCE:
+            self.fence_count = int(msg.count)
+        elif kind == "MISSION_ITEM_INT" and msg.mission_type == M.MAV_MISSION_TYPE_FENCE:
+            self.fence_items[int(msg.seq)] = msg
         elif kind == "EXTENDED_SYS_STATE":
             self.landed_state = msg.landed_state
         elif kind == "OBSTACLE_DISTANCE_3D" and msg.frame == M.MAV_FRAME_LOCAL_NED:
@@ -244,6 +250,18 @@ class AutopilotChannel:
     def send_param_read(self, name: str) -> None:
         """PARAM_REQUEST_READ of parameter `name` (by id: index -1)."""
         self.link.mav.param_request_read_send(self.target, AUTOPILOT, name.encode("ascii"), -1)
+
+    def send_fence_request(self, seq: int | None) -> None:
+        """MISSION_REQUEST_LIST (None) or MISSION_REQUEST_INT `seq` of the fence items."""
+        fence = M.MAV_MISSION_TYPE_FENCE
+        if seq is None:
+            self.link.mav.mission_request_list_send(self.target, AUTOPILOT, fence)
+        else:
+            self.link.mav.mission_request_int_send(self.target, AUTOPILOT, seq, fence)
+
+    def send_fence_ack(self) -> None:
+        fence = M.MAV_MISSION_TYPE_FENCE
+        self.link.mav.mission_ack_send(self.target, AUTOPILOT, M.MAV_MISSION_ACCEPTED, fence)
 
     def send_command(self, command: int, params: tuple[float, ...], confirmation: int) -> None:
         p = (*params, *([0.0] * (7 - len(params))))

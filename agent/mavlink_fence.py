@@ -1,34 +1,32 @@
-"""The autopilot's fence, read by its companion: parameters in, the agent's fence out.
+"""The autopilot's fence as the agent sees it, and the fence the agent flies on its vehicle.
 
-Before the takeoff the MAVLink vehicle reads its autopilot's fence parameters (the profile's:
-ArduPilot's FENCE_ENABLE, FENCE_TYPE, FENCE_ACTION, FENCE_ALT_MAX, FENCE_ALT_MIN, FENCE_RADIUS,
-FENCE_MARGIN; PX4's GF_ACTION, GF_MAX_HOR_DIST, GF_MAX_VER_DIST) with PARAM_REQUEST_READ, each
-by its id, up to `PARAM_TRIES` tries of `PARAM_TIMEOUT_S` (`read_fence`). The values describe
-limits relative to home (`protocol.mavlink_fence.FenceLimits`); `AutopilotFence` places them in
-the swarm's world frame around the autopilot's home and takes the margin the autopilot asks for
-(FENCE_MARGIN) off every limit: a ceiling and a floor (world z), a circle around home. What is
-past it is past the autopilot's fence; the agent's own constraint keeps its braking distance
-inside it, so that the autopilot's fence action (a mode change the agent did not ask for) is
-never what stops it.
+`AutopilotFence` is what the vehicle read before the takeoff (`agent.mavlink_fence_read`): the
+autopilot's limits (`protocol.mavlink_fence.FenceLimits`, relative to home) placed in the
+swarm's world frame around its home, less the margin the autopilot asks for (FENCE_MARGIN): a
+ceiling and a floor (world z), a circle around home; and its fence items as zones (world x, y).
+What is past it is past the autopilot's fence; the agent's own constraint keeps its braking
+distance inside it, so that the autopilot's fence action (a mode change the agent did not ask
+for) is never what stops it.
 
 `combine(mission, autopilot)` is the fence the agent flies: the tighter of the mission's
-(`agent.fence.Fence`) and the autopilot's. The autopilot's limits are heights above its home and
-a circle around it, so they join the mission's keep-in volume (a vertical prism in absolute
-world z, `protocol.geofence.Prism`): its ceiling is the lower of the two, its floor the higher,
-and its polygon is the mission's keep-in clipped by a polygon of `CIRCLE_SIDES` sides inscribed
-in the autopilot's circle (inside the circle, so never looser; without a mission keep-in, that
-polygon alone). Everything else (the ground, the mission's altitude limits above ground, its
-keep-out volumes, its margin and braking) stays the mission's.
+(`agent.fence.Fence`) and the autopilot's. The autopilot's limits join the mission's keep-in
+volume (a vertical prism in absolute world z, `protocol.geofence.Prism`): its ceiling is the
+lower of the two, its floor the higher, and its polygon is the mission's keep-in clipped by the
+polygon of `CIRCLE_SIDES` sides inscribed in the autopilot's circle and by every inclusion zone
+less the margin (without a mission keep-in, those alone); each exclusion zone, grown by the
+margin (a circle: the polygon around it), is one more keep-out column. Never looser than either
+fence. Everything else (the ground, the mission's altitude limits above ground, its margin and
+braking) stays the mission's.
 
-An autopilot that does not answer every parameter has an unreadable fence: the vehicle says so in
-its log and flies with the mission's fence alone.
+`note_position` and `report_breach` tell a fence action from any other mode change the agent
+did not ask for: one seen within `BREACH_RECENT_S` of being past the autopilot's fence.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Final
 
@@ -36,27 +34,22 @@ import numpy as np
 
 from agent.fence import Fence
 from protocol.geofence import Prism
-from protocol.mavlink_fence import FenceAction, FenceLimits
+from protocol.mavlink_fence import FenceAction, FenceLimits, FenceZone, offset_polygon
 
 if TYPE_CHECKING:
     from agent.mavlink_vehicle import MavlinkVehicle
 
 __all__ = [
-    "PARAM_TIMEOUT_S",
-    "PARAM_TRIES",
     "CIRCLE_SIDES",
     "AutopilotFence",
+    "clip_polygon",
     "combine",
-    "load_fence",
     "note_position",
-    "read_fence",
     "report_breach",
 ]
 
 log = logging.getLogger(__name__)
 
-PARAM_TIMEOUT_S: Final = 1.0
-PARAM_TRIES: Final = 3
 CIRCLE_SIDES: Final = 32  # the autopilot's circle as the polygon inscribed in it
 # Far enough to be no limit: the side of the square a keep-in without a horizontal limit gets.
 NO_LIMIT_M: Final = 1e6
@@ -74,9 +67,12 @@ class AutopilotFence:
     floor_z_m: float | None
     ceiling_z_m: float | None
     radius_m: float | None  # around home, horizontally
+    zones: tuple[FenceZone, ...] = ()  # its fence items (world x, y; as the autopilot has them)
 
     @classmethod
-    def at_home(cls, limits: FenceLimits, home_enu_m: np.ndarray) -> AutopilotFence:
+    def at_home(
+        cls, limits: FenceLimits, home_enu_m: np.ndarray, zones: Sequence[FenceZone] = ()
+    ) -> AutopilotFence:
         hx, hy, hz = map(float, home_enu_m)
         m = limits.margin_m
         return cls(
@@ -85,7 +81,12 @@ class AutopilotFence:
             floor_z_m=None if limits.floor_m is None else hz + limits.floor_m + m,
             ceiling_z_m=None if limits.ceiling_m is None else hz + limits.ceiling_m - m,
             radius_m=None if limits.radius_m is None else max(0.0, limits.radius_m - m),
+            zones=tuple(zones) if limits.items else (),
         )
+
+    @property
+    def any(self) -> bool:
+        return self.limits.any or bool(self.zones)
 
     @property
     def action(self) -> FenceAction:
@@ -93,8 +94,13 @@ class AutopilotFence:
 
     def past(self, pos_m: np.ndarray) -> list[str]:
         """The autopilot's own limits (without the margin) that `pos_m` (world ENU) is past."""
-        rel = tuple(map(float, np.asarray(pos_m, dtype=np.float64) - np.array(self.home_enu_m)))
-        return sorted(self.limits.breached(rel))  # type: ignore[arg-type]
+        p = np.asarray(pos_m, dtype=np.float64)
+        rel = tuple(map(float, p - np.array(self.home_enu_m)))
+        past = self.limits.breached(rel)  # type: ignore[arg-type]
+        x, y = float(p[0]), float(p[1])
+        if any(z.contains(x, y) != z.inclusion for z in self.zones):
+            past.add("zone")
+        return sorted(past)
 
     def describe(self) -> str:
         parts = []
@@ -105,59 +111,12 @@ class AutopilotFence:
         if self.radius_m is not None:
             hx, hy, _ = self.home_enu_m
             parts.append(f"within {self.radius_m:.1f} m of ({hx:.1f}, {hy:.1f})")
+        if self.zones:
+            inside = sum(z.inclusion for z in self.zones)
+            parts.append(f"{inside} inclusion, {len(self.zones) - inside} exclusion zones")
         what = ", ".join(parts) if parts else "off"
         margin = self.limits.margin_m
         return f"{what} (margin {margin:.1f} m taken off; on breach: {self.action.value})"
-
-
-def read_fence(v: MavlinkVehicle, service: Callable[[], None]) -> FenceLimits | None:
-    """The autopilot's fence from its parameters, or None (logged) if it is unreadable."""
-    profile = v.ap.flown()
-    names = [p.name for p in profile.fence_params]
-    for name in names:
-        v.ap.params.pop(name, None)
-    for _ in range(PARAM_TRIES):
-        for name in names:
-            if name not in v.ap.params:
-                v.ap.send_param_read(name)
-        deadline = v.now() + PARAM_TIMEOUT_S
-        while v.now() < deadline and not all(n in v.ap.params for n in names):
-            v._pump()
-            service()
-            v.clock.sleep(v.dt_s / 4.0)
-        if all(n in v.ap.params for n in names):
-            break
-    missing = [n for n in names if n not in v.ap.params]
-    if missing:
-        log.warning(
-            "agent %d: the autopilot's fence is unreadable (no PARAM_VALUE for %s after %d "
-            "tries of %.0f s); flying with the mission's fence only",
-            v.id,
-            ", ".join(missing),
-            PARAM_TRIES,
-            PARAM_TIMEOUT_S,
-        )
-        return None
-    limits = profile.fence_of({n: v.ap.params[n] for n in names})
-    if not all(
-        x is None or math.isfinite(x) for x in (limits.ceiling_m, limits.floor_m, limits.radius_m)
-    ):
-        log.warning("agent %d: the autopilot's fence has a non-finite limit; ignored", v.id)
-        return None
-    return limits
-
-
-def load_fence(v: MavlinkVehicle, service: Callable[[], None]) -> None:
-    """Read the autopilot's fence into `v.fence` (once home is known), and log it."""
-    limits = read_fence(v, service)
-    home = v.ap.home_enu_m
-    if limits is None or home is None:
-        return
-    if not limits.any:
-        log.info("agent %d: the autopilot's fence is off", v.id)
-        return
-    v.fence = AutopilotFence.at_home(limits, home)
-    log.info("agent %d: the autopilot's fence: %s", v.id, v.fence.describe())
 
 
 def note_position(v: MavlinkVehicle, pos_m: np.ndarray) -> None:
@@ -220,9 +179,51 @@ def clip_polygon(subject: np.ndarray, convex: np.ndarray) -> np.ndarray:
     return np.array(out, dtype=np.float64)
 
 
+def _convex(v: np.ndarray) -> bool:
+    d = np.roll(v, -1, axis=0) - v
+    e = np.roll(d, -1, axis=0)
+    cross = d[:, 0] * e[:, 1] - d[:, 1] * e[:, 0]
+    return bool((cross >= -1e-9).all() or (cross <= 1e-9).all())
+
+
+def _ccw(v: np.ndarray) -> np.ndarray:
+    area2 = float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
+    return v if area2 >= 0 else v[::-1].copy()
+
+
+def _zone_polygon(zone: FenceZone, margin_m: float) -> np.ndarray:
+    """(V, 2) counter-clockwise: an inclusion zone less the margin (a circle: inscribed), an
+    exclusion zone grown by it (a circle: circumscribed), so neither is looser than the zone."""
+    by = -margin_m if zone.inclusion else margin_m
+    if zone.circle:
+        r = max(0.0, zone.radius_m + by)
+        if not zone.inclusion:
+            r /= math.cos(math.pi / CIRCLE_SIDES)
+        return _circle(zone.centre_m, r)
+    return _ccw(np.array(offset_polygon(zone.vertices_m, by), dtype=np.float64))
+
+
+def _clip(base: np.ndarray | None, clip: np.ndarray) -> np.ndarray:
+    """The part of `base` inside `clip` (None: `clip` alone) where either is convex; else, and
+    where they do not overlap, `clip` (the autopilot's, the hard one) alone, logged."""
+    if base is None:
+        return clip
+    if _convex(clip):
+        out = clip_polygon(base, clip)
+    elif _convex(base):
+        out = clip_polygon(clip, base)
+    else:
+        log.warning("two non-convex keep-in polygons: the autopilot's alone is kept")
+        return clip
+    if out.shape[0] < 3:
+        log.error("the mission's keep-in and the autopilot's fence do not overlap")
+        return clip
+    return out
+
+
 def combine(mission: Fence, autopilot: AutopilotFence | None) -> Fence:
     """The tighter of the mission's fence and the autopilot's (module docstring)."""
-    if autopilot is None or not autopilot.limits.any:
+    if autopilot is None or not autopilot.any:
         return mission
     geo = mission.geo
     own = geo.keep_in
@@ -233,18 +234,22 @@ def combine(mission: Fence, autopilot: AutopilotFence | None) -> Fence:
         floor = max(floor, autopilot.floor_z_m)
     if autopilot.ceiling_z_m is not None:
         ceiling = min(ceiling, autopilot.ceiling_z_m)
+    vertices = None if own is None else own.vertices_m
+    margin = autopilot.limits.margin_m
     if autopilot.radius_m is not None:
-        circle = _circle(autopilot.home_enu_m[:2], autopilot.radius_m)
-        vertices = circle if own is None else clip_polygon(own.vertices_m, circle)
-        if vertices.shape[0] < 3:  # no room in both: the autopilot's own fence is the hard one
-            log.error("the mission's keep-in and the autopilot's fence do not overlap")
-            vertices = circle
-    elif own is not None:
-        vertices = own.vertices_m
-    else:
+        vertices = _clip(vertices, _circle(autopilot.home_enu_m[:2], autopilot.radius_m))
+    for zone in autopilot.zones:
+        if zone.inclusion:
+            vertices = _clip(vertices, _zone_polygon(zone, margin))
+    if vertices is None:
         hx, hy, _ = autopilot.home_enu_m
         square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
         vertices = np.array([hx, hy]) + NO_LIMIT_M * square
     name = "keep-in and autopilot fence" if own is not None else "autopilot fence"
     keep_in = Prism(vertices, float(floor), float(ceiling), name)
-    return replace(mission, geo=replace(geo, keep_in=keep_in))
+    keep_out = geo.keep_out + tuple(
+        Prism(_zone_polygon(z, margin), hz - NO_LIMIT_M, hz + NO_LIMIT_M, "autopilot exclusion")
+        for z in autopilot.zones
+        if not z.inclusion
+    )
+    return replace(mission, geo=replace(geo, keep_in=keep_in, keep_out=keep_out))

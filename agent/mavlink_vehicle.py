@@ -21,7 +21,8 @@ link pymavlink opens (`udpin:`, `udpout:`, `tcp:`, a serial device with its baud
   to hold after 1 s) and the agent tells its peers. When messages return it re-enters GUIDED or
   OFFBOARD (PX4: after a new setpoint stream) and is "ok" again;
 - hold and land on the operator's order or at the end of the flight;
-- the autopilot's fence, read from its parameters before the takeoff (`agent.mavlink_fence`):
+- the autopilot's fence, read from its parameters and fence items before the takeoff
+  (`agent.mavlink_fence_read`, `agent.mavlink_fence`):
   `fence` is it in the world frame (None: off or unreadable), which the agent keeps inside; a
   mode change it did not ask for while past that fence is logged as the autopilot's fence action.
 
@@ -60,7 +61,8 @@ from agent.autopilot_channel import (
     VehicleCommandError,
 )
 from agent.fence import Fence
-from agent.mavlink_fence import AutopilotFence, combine, load_fence, note_position, report_breach
+from agent.mavlink_fence import AutopilotFence, combine, note_position, report_breach
+from agent.mavlink_fence_read import load_fence
 from agent.mavlink_phase import (
     COMMANDED,
     STREAMING,

@@ -23,9 +23,17 @@ the flavours' own:
   (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
 
 `fence_limits(flavour, values)` reads a flavour's parameter values as `FenceLimits`: heights
-above home and a horizontal distance from home (both metres), the margin and the action, one
-description for both flavours. `fence_params(flavour, limits)` is its inverse (what a scenario's
-fence sets on a simulated autopilot).
+above home and a horizontal distance from home (both metres), the margin, the action and whether
+the fence items count, one description for both flavours. `fence_params(flavour, limits)` is
+its inverse (what a scenario's fence sets on a simulated autopilot).
+
+Fence items travel in the mission protocol (mission_type MAV_MISSION_TYPE_FENCE), one
+MISSION_ITEM_INT each, latitude and longitude in 1e-7 degrees: a polygon is `param1` consecutive
+MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION (or _EXCLUSION) items, a circle one
+MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION (or _EXCLUSION) item of radius `param1` metres. They count on
+ArduPilot with FENCE_TYPE's polygon bit (4), on PX4 always. `FenceZone` is one of them in a
+local horizontal frame (metres); `zones_of` and `items_of` convert, `FenceZone.contains` says
+whether a point is inside it (the zones are vertical columns: no altitude).
 """
 
 from __future__ import annotations
@@ -33,7 +41,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Final
 
@@ -47,14 +55,20 @@ __all__ = [
     "ARDUPILOT_ACTIONS",
     "FENCE_PARAMS",
     "PX4_ACTIONS",
+    "FENCE_ITEM_COMMANDS",
     "FenceAction",
+    "FenceItem",
     "FenceLimits",
+    "FenceZone",
     "ParamSpec",
     "decode_param",
     "encode_param",
     "fence_limits",
     "fence_params",
+    "items_of",
+    "offset_polygon",
     "param_id",
+    "zones_of",
 ]
 
 # FENCE_TYPE's bits (AC_Fence.h).
@@ -164,6 +178,7 @@ class FenceLimits:
     radius_m: float | None
     margin_m: float
     action: FenceAction
+    items: bool = False  # the fence items (polygons, circles) count
 
     @property
     def any(self) -> bool:
@@ -211,6 +226,7 @@ def fence_limits(flavour: str, values: Mapping[str, float]) -> FenceLimits:
             radius_m=values["FENCE_RADIUS"] if kinds & AC_FENCE_CIRCLE else None,
             margin_m=max(0.0, float(values["FENCE_MARGIN"])),
             action=_action(flavour, values["FENCE_ACTION"]),
+            items=bool(kinds & AC_FENCE_POLYGON),
         )
     hor, ver = float(values["GF_MAX_HOR_DIST"]), float(values["GF_MAX_VER_DIST"])
     return FenceLimits(
@@ -219,6 +235,7 @@ def fence_limits(flavour: str, values: Mapping[str, float]) -> FenceLimits:
         radius_m=hor if hor > 0 else None,
         margin_m=0.0,
         action=_action(flavour, values["GF_ACTION"]),
+        items=True,
     )
 
 
@@ -243,6 +260,8 @@ def fence_params(flavour: str, limits: FenceLimits) -> dict[str, float]:
             if value is not None:
                 kinds |= bit
                 values[name] = float(value)
+        if limits.items:
+            kinds |= AC_FENCE_POLYGON
         values["FENCE_ENABLE"] = 1.0 if kinds else 0.0
         values["FENCE_TYPE"] = float(kinds)
         values["FENCE_MARGIN"] = float(limits.margin_m)
@@ -254,3 +273,128 @@ def fence_params(flavour: str, limits: FenceLimits) -> dict[str, float]:
     values["GF_MAX_HOR_DIST"] = 0.0 if limits.radius_m is None else float(limits.radius_m)
     values["GF_ACTION"] = float(_action_value(flavour, limits.action))
     return values
+
+
+# --- fence items ------------------------------------------------------------------------------
+
+_POLY_IN: Final = M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+_POLY_OUT: Final = M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
+_CIRCLE_IN: Final = M.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION
+_CIRCLE_OUT: Final = M.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION
+FENCE_ITEM_COMMANDS: Final = frozenset({_POLY_IN, _POLY_OUT, _CIRCLE_IN, _CIRCLE_OUT})
+
+
+@dataclass(frozen=True)
+class FenceItem:
+    """One fence item as MISSION_ITEM_INT carries it."""
+
+    command: int
+    param1: float  # a polygon's vertex count, or a circle's radius (m)
+    lat_e7: int
+    lon_e7: int
+
+
+@dataclass(frozen=True)
+class FenceZone:
+    """An inclusion or exclusion zone in a local horizontal frame (x east, y north, metres): a
+    polygon (`vertices_m`) or a circle (`centre_m`, `radius_m`)."""
+
+    inclusion: bool
+    vertices_m: tuple[tuple[float, float], ...] = ()
+    centre_m: tuple[float, float] = (0.0, 0.0)
+    radius_m: float = 0.0
+
+    @property
+    def circle(self) -> bool:
+        return not self.vertices_m
+
+    def contains(self, x: float, y: float) -> bool:
+        """Whether (x, y) is inside the polygon (even-odd rule) or the circle."""
+        if self.circle:
+            return math.hypot(x - self.centre_m[0], y - self.centre_m[1]) <= self.radius_m
+        inside = False
+        v = self.vertices_m
+        for (ax, ay), (bx, by) in zip(v, v[1:] + v[:1], strict=True):
+            if (ay > y) != (by > y) and x < ax + (y - ay) * (bx - ax) / (by - ay):
+                inside = not inside
+        return inside
+
+
+def zones_of(
+    items: Sequence[FenceItem], to_xy: Callable[[float, float], tuple[float, float]]
+) -> list[FenceZone]:
+    """The zones that fence items describe; `to_xy(lat, lon)` places a point. A polygon whose
+    items disagree on their count, or run short, is a ValueError naming the item."""
+    zones, k = [], 0
+    while k < len(items):
+        item = items[k]
+        inclusion = item.command in (_POLY_IN, _CIRCLE_IN)
+        if item.command in (_CIRCLE_IN, _CIRCLE_OUT):
+            if not (math.isfinite(item.param1) and item.param1 > 0):
+                raise ValueError(f"fence item {k}: circle radius {item.param1}")
+            centre = to_xy(item.lat_e7 * 1e-7, item.lon_e7 * 1e-7)
+            zones.append(FenceZone(inclusion, centre_m=centre, radius_m=float(item.param1)))
+            k += 1
+            continue
+        if item.command not in (_POLY_IN, _POLY_OUT):
+            raise ValueError(f"fence item {k}: command {item.command} is not a fence item")
+        count = int(item.param1) if math.isfinite(item.param1) else 0
+        group = items[k : k + count]
+        if (
+            count < 3
+            or len(group) < count
+            or any((g.command, g.param1) != (item.command, item.param1) for g in group)
+        ):
+            raise ValueError(f"fence item {k}: a polygon of {item.param1} vertices is malformed")
+        vertices = tuple(to_xy(g.lat_e7 * 1e-7, g.lon_e7 * 1e-7) for g in group)
+        zones.append(FenceZone(inclusion, vertices_m=vertices))
+        k += count
+    return zones
+
+
+def items_of(
+    zones: Sequence[FenceZone], to_latlon: Callable[[float, float], tuple[float, float]]
+) -> list[FenceItem]:
+    """The fence items of `zones` (`zones_of`' inverse); `to_latlon(x, y)` places a point."""
+
+    def e7(deg: float) -> int:
+        return int(round(deg * 1e7))
+
+    out = []
+    for z in zones:
+        if z.circle:
+            lat, lon = to_latlon(*z.centre_m)
+            command = _CIRCLE_IN if z.inclusion else _CIRCLE_OUT
+            out.append(FenceItem(command, float(z.radius_m), e7(lat), e7(lon)))
+            continue
+        command = _POLY_IN if z.inclusion else _POLY_OUT
+        for x, y in z.vertices_m:
+            lat, lon = to_latlon(x, y)
+            out.append(FenceItem(command, float(len(z.vertices_m)), e7(lat), e7(lon)))
+    return out
+
+
+def offset_polygon(
+    vertices: Sequence[tuple[float, float]], by_m: float
+) -> tuple[tuple[float, float], ...]:
+    """A polygon's vertices moved `by_m` out (negative: in) along their corner bisectors, so
+    each edge moves `by_m` (either winding; sharp corners are capped at five times `by_m`)."""
+    v = [tuple(map(float, p)) for p in vertices]
+    n = len(v)
+    area2 = sum(v[i][0] * v[(i + 1) % n][1] - v[(i + 1) % n][0] * v[i][1] for i in range(n))
+    sign = 1.0 if area2 > 0 else -1.0  # counter-clockwise: the right-hand normal points out
+
+    def normal(i: int) -> tuple[float, float]:
+        (ax, ay), (bx, by) = v[i], v[(i + 1) % n]
+        length = math.hypot(bx - ax, by - ay) or 1.0
+        return sign * (by - ay) / length, -sign * (bx - ax) / length
+
+    out = []
+    for i in range(n):
+        (px, py), (qx, qy) = normal(i - 1), normal(i)
+        bx, by = px + qx, py + qy
+        length = math.hypot(bx, by) or 1.0
+        bx, by = bx / length, by / length
+        scale = by_m / max(bx * qx + by * qy, 0.2)
+        out.append((v[i][0] + bx * scale, v[i][1] + by * scale))
+    return tuple(out)

@@ -19,8 +19,9 @@ from test_mavlink_rules import GCS, ORIGIN, received
 from test_mavlink_vehicle import Rig, scenario
 
 from agent.fence import Fence, limit_command
-from agent.mavlink_fence import PARAM_TRIES, combine
 from agent.mavlink_fence import AutopilotFence as AutopilotFenceWorld
+from agent.mavlink_fence import combine
+from agent.mavlink_fence_read import PARAM_TRIES
 from agent.mavlink_phase import Phase
 from protocol.mavlink import (
     ARDUPILOT,
@@ -34,16 +35,21 @@ from protocol.mavlink import (
 from protocol.mavlink_fence import (
     FENCE_PARAMS,
     FenceAction,
+    FenceItem,
     FenceLimits,
+    FenceZone,
     decode_param,
     fence_limits,
     fence_params,
+    items_of,
+    zones_of,
 )
 from protocol.messages import VelocityCommand
 from protocol.scenario import FenceVolume, FenceVolumeKind, VehicleConfig
 from world.autopilot import PROFILES, Autopilot, Fleet, FleetFlight, fleet_on
 from world.kinematics import VehicleLimits
 from world.mavlink_fence import AutopilotFence
+from world.mavlink_fleet import set_zones
 
 COPTER_FENCE = {
     "FENCE_ENABLE": 1,
@@ -135,7 +141,7 @@ def test_the_parameters_mean_what_the_flavours_document() -> None:
         None,
     )
     px4 = fence_limits(PX4, PX4_FENCE)
-    assert px4 == FenceLimits(12.5, None, 40.0, 0.0, FenceAction.RTL)
+    assert px4 == FenceLimits(12.5, None, 40.0, 0.0, FenceAction.RTL, items=True)  # always
     assert fence_limits(PX4, {**PX4_FENCE, "GF_MAX_HOR_DIST": 0.0}).radius_m is None  # 0: off
     for flavour, limits in ((ARDUPILOT, copter), (PX4, px4)):
         assert fence_limits(flavour, fence_params(flavour, limits)) == limits
@@ -391,7 +397,7 @@ def test_the_scenarios_fence_sets_the_simulated_autopilots_a_backstop_beyond_it(
     for ap in (copter, px4):
         far = np.hypot(*(corners - ap.home_enu_m[:2]).T).max()
         limits = ap.fence.limits()  # type: ignore[union-attr]
-        assert limits.ceiling_m == 31.0 and limits.radius_m == pytest.approx(far + 1.0)
+        assert limits.ceiling_m == 31.0 and limits.radius_m == pytest.approx(1.01 * far + 1.0)
     assert copter.fence.limits().floor_m == 2.0 and copter.fence.limits().margin_m == 1.0  # type: ignore[union-attr]
     assert copter.fence.limits().action is FenceAction.RTL  # type: ignore[union-attr]
     assert px4.fence.limits().floor_m is None  # type: ignore[union-attr]
@@ -400,5 +406,174 @@ def test_the_scenarios_fence_sets_the_simulated_autopilots_a_backstop_beyond_it(
     # the mission's (the agent keeps its margin inside, the autopilot acts a margin beyond).
     ap = AutopilotFenceWorld.at_home(copter.fence.limits(), copter.home_enu_m)  # type: ignore[union-attr]
     assert (ap.floor_z_m, ap.ceiling_z_m) == (3.0, 30.0)
+    # The keep-in as a fence item too: an inclusion polygon one margin outside it, which the
+    # agent takes the margin off again: the mission's keep-in, exactly.
+    zone = copter.fence.zones[0]  # type: ignore[union-attr]
+    world = np.array(zone.vertices_m) + copter.home_enu_m[:2]
+    np.testing.assert_allclose(world, [[-21.0, -21.0], [41.0, -21.0], [41.0, 21.0], [-21.0, 21.0]])
+    assert copter.fence.limits().items and px4.fence.limits().items  # type: ignore[union-attr]
+    read_back = AutopilotFenceWorld.at_home(
+        copter.fence.limits(),  # type: ignore[union-attr]
+        copter.home_enu_m,
+        [FenceZone(True, vertices_m=tuple(map(tuple, world)))],
+    )
+    flown = combine(Fence.from_scenario(s), read_back).geo.keep_in
+    assert flown is not None
+    distinct = np.unique(np.round(flown.vertices_m, 6), axis=0)
+    np.testing.assert_allclose(distinct, np.unique(corners, axis=0), atol=1e-6)
     unfenced = replace(s, fence=replace(s.fence, enabled=False))
     assert not any(ap.fence.limits().any for ap in fleet_on(unfenced, links).autopilots)  # type: ignore[union-attr]
+
+
+# Fence items over the mission protocol -------------------------------------------------------
+
+SQUARE = ((-30.0, -30.0), (30.0, -30.0), (30.0, 30.0), (-30.0, 30.0))
+NO_FLY = ((10.0, -5.0), (20.0, -5.0), (20.0, 5.0), (10.0, 5.0))
+ZONES = [
+    FenceZone(True, vertices_m=SQUARE),
+    FenceZone(False, vertices_m=NO_FLY),
+    FenceZone(False, centre_m=(-15.0, 15.0), radius_m=4.0),
+]
+ITEM_FENCE = {
+    ARDUPILOT: {**COPTER_FENCE, "FENCE_TYPE": 1 | 4, "FENCE_ACTION": 4},  # ceiling, items; brake
+    PX4: {**PX4_FENCE, "GF_MAX_HOR_DIST": 0.0, "GF_ACTION": 2},  # ceiling (items: always); hold
+}
+ITEM_ACTION = {ARDUPILOT: COPTER_MODES["BRAKE"], PX4: PX4_AUTO_LOITER}
+
+
+def test_zones_and_items_convert_both_ways_and_malformed_items_are_refused() -> None:
+    def to_latlon(x: float, y: float) -> tuple[float, float]:
+        lat, lon, _ = ORIGIN.to_geodetic(np.array([x, y, 0.0]))
+        return float(lat), float(lon)
+
+    def to_xy(lat: float, lon: float) -> tuple[float, float]:
+        p = ORIGIN.to_enu(lat, lon, 488.0)
+        return float(p[0]), float(p[1])
+
+    items = items_of(ZONES, to_latlon)
+    assert [i.command for i in items] == [5001] * 4 + [5002] * 4 + [5004]
+    assert [i.param1 for i in items] == [4.0] * 8 + [4.0]
+    back = zones_of(items, to_xy)
+    assert [(z.inclusion, z.circle) for z in back] == [(True, False), (False, False), (False, True)]
+    np.testing.assert_allclose(back[0].vertices_m, SQUARE, atol=0.02)  # 1e-7 degrees: ~1 cm
+    np.testing.assert_allclose(back[2].centre_m, (-15.0, 15.0), atol=0.02)
+    assert back[2].radius_m == 4.0
+    with pytest.raises(ValueError, match="fence item 4: a polygon of 4.0 vertices is malformed"):
+        zones_of(items[:7], to_xy)
+    with pytest.raises(ValueError, match="fence item 0: command 16 is not a fence item"):
+        zones_of([FenceItem(16, 0.0, 0, 0)], to_xy)
+    assert ZONES[0].contains(0.0, 0.0) and not ZONES[0].contains(31.0, 0.0)
+    assert ZONES[2].contains(-15.0, 18.9) and not ZONES[2].contains(-15.0, 19.1)
+
+
+def test_the_fence_items_download_exactly() -> None:
+    link, _ = memory_pair((1, 1), (1, M.MAV_COMP_ID_ONBOARD_COMPUTER))
+    fleet = Fleet(
+        [PX4], [link], ORIGIN, np.array([[5.0, 5.0, 0.0]]), sensor_range_m=15.0, zones=ZONES
+    )
+    ap = fleet.autopilots[0]
+    fence_type = M.MAV_MISSION_TYPE_FENCE
+    (count,) = values(ap, received(GCS.mission_request_list_encode(1, 1, fence_type)))
+    assert (count["mavpackettype"], count["count"], count["mission_type"]) == (
+        "MISSION_COUNT",
+        9,
+        fence_type,
+    )
+    for seq, item in enumerate(ap.fence.items):  # type: ignore[union-attr]
+        (got,) = values(ap, received(GCS.mission_request_int_encode(1, 1, seq, fence_type)))
+        assert got["mavpackettype"] == "MISSION_ITEM_INT" and got["seq"] == seq
+        assert (got["command"], got["param1"], got["x"], got["y"]) == (
+            item.command,
+            item.param1,
+            item.lat_e7,
+            item.lon_e7,
+        )
+        assert got["mission_type"] == fence_type and got["frame"] == M.MAV_FRAME_GLOBAL
+    (bad,) = values(ap, received(GCS.mission_request_int_encode(1, 1, 9, fence_type)))
+    assert bad["type"] == M.MAV_MISSION_INVALID_SEQUENCE
+    (none,) = values(ap, received(GCS.mission_request_list_encode(1, 1, 0)))
+    assert none["count"] == 0  # no waypoint mission
+    (upload,) = values(ap, received(GCS.mission_count_encode(1, 1, 3, fence_type)))
+    assert upload["type"] == M.MAV_MISSION_DENIED
+    # Home-relative on board: the square around the world origin is off-centre around home.
+    assert ap.fence.zones[0].vertices_m[0] == (-35.0, -35.0)  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("flavour", [ARDUPILOT, PX4])
+def test_a_zone_breach_performs_the_fence_action(flavour: str) -> None:
+    ap = airborne(flavour, ITEM_FENCE[flavour])
+    ap.fence.zones = list(ZONES)  # type: ignore[union-attr]
+    ap.control(1.0, np.array([9.0, 0.0, 6.0]))
+    assert ap.fence_events == []
+    ap.control(1.1, np.array([11.0, 0.0, 6.0]))  # into the no-fly polygon
+    assert [set(w) for _, w, _ in ap.fence_events] == [{"zone"}]
+    assert ap.custom_mode == ITEM_ACTION[flavour]
+    off = airborne(ARDUPILOT, {**ITEM_FENCE[ARDUPILOT], "FENCE_TYPE": 1})  # items do not count
+    off.fence.zones = list(ZONES)  # type: ignore[union-attr]
+    off.control(1.0, np.array([11.0, 0.0, 6.0]))
+    assert off.fence_events == []
+
+
+def zoned_rig(flavour: str) -> Rig:
+    rig = fenced_rig(flavour, ITEM_FENCE[flavour])
+    set_zones(rig.ap, ZONES, ORIGIN)
+    return rig
+
+
+@pytest.mark.parametrize("flavour", [ARDUPILOT, PX4])
+def test_the_vehicle_reads_the_fence_items_and_keeps_out_of_the_zones(flavour: str) -> None:
+    rig = zoned_rig(flavour)
+    rig.prepare()
+    f = rig.v.fence
+    assert f is not None and len(f.zones) == 3
+    np.testing.assert_allclose(f.zones[1].vertices_m, NO_FLY, atol=0.02)
+    acks = [k for _, k in rig.sent if k == "MISSION_ACK"]
+    assert acks == ["MISSION_ACK"]  # the download is acknowledged once
+    fence = combine(Fence.from_scenario(scenario()), f)
+    assert len(fence.geo.keep_out) == 2  # the two exclusion zones
+    assert fence.geo.outside(np.array([[12.0, 0.0, 6.0], [0.0, 0.0, 6.0]])).tolist() == [
+        True,
+        False,
+    ]
+    far = 0.0
+    for _ in range(6):  # 12 s towards the no-fly polygon, pressing on
+        fly_limited(rig, fence, 2.0, (4.0, 0.0, 0.0))
+        far = max(far, float(rig.flight.pos[0, 0]))
+    assert rig.ap.fence_events == [] and rig.v.phase is Phase.FLYING
+    margin = fence_limits(flavour, ITEM_FENCE[flavour]).margin_m
+    assert 10.0 - margin - 3.0 <= far <= 10.0 - margin  # stopped before it, not short of it
+
+
+@pytest.mark.parametrize("flavour", [ARDUPILOT, PX4])
+def test_a_vehicle_pushed_into_a_zone_gets_the_action_and_the_agent_says_so(
+    flavour: str,
+) -> None:
+    rig = zoned_rig(flavour)
+    rig.prepare()
+    fence = combine(Fence.from_scenario(scenario()), rig.v.fence)
+    fly_limited(rig, fence, 1.0, (0.0, 0.0, 0.0))
+    rig.flight.pos[0, :2] = (12.0, 0.0)  # pushed into the no-fly polygon
+    fly_limited(rig, fence, 6.0, (0.0, 0.0, 0.0))
+    (event,) = rig.ap.fence_events
+    assert set(event[1]) == {"zone"}
+    assert [mode for _, mode in rig.v.fence_actions] == [event[2]]
+    assert rig.ap.in_flight_mode() and rig.v.phase is Phase.FLYING  # taken back
+    assert not NO_FLY_ZONE.contains(*map(float, rig.flight.pos[0, :2]))  # and flown out of it
+
+
+NO_FLY_ZONE = ZONES[1]
+
+
+def test_unreadable_fence_items_keep_the_parameters_fence(caplog: pytest.LogCaptureFixture) -> None:
+    rig = zoned_rig(ARDUPILOT)
+    handle = rig.ap.fence.handle  # type: ignore[union-attr]
+
+    def no_items(msg: Any) -> list[Any]:
+        return [] if msg.get_type() == "MISSION_REQUEST_INT" else handle(msg)
+
+    rig.ap.fence.handle = no_items  # type: ignore[union-attr, method-assign]
+    with caplog.at_level(logging.WARNING, logger="agent.mavlink_fence_read"):
+        rig.prepare()
+    assert "the autopilot's fence items are unreadable (0 of 9 items)" in caplog.text
+    f = rig.v.fence
+    assert f is not None and f.zones == () and f.ceiling_z_m == pytest.approx(11.0)

@@ -8,15 +8,22 @@ parameter protocol as the flavours do:
   not answered, as neither flavour answers one;
 - PARAM_SET of a known id with a finite value: set, and answered with the new PARAM_VALUE;
 - integer values in the flavour's encoding (ArduPilot casts them to the float, PX4 sends their
-  bytes).
+  bytes);
+- its fence items (`zones`, home-relative, and their wire form `items`) downloaded with the
+  mission protocol, mission_type FENCE: MISSION_REQUEST_LIST -> MISSION_COUNT, MISSION_REQUEST_INT
+  (or MISSION_REQUEST) -> MISSION_ITEM_INT, a sequence number out of range -> MISSION_ACK
+  MAV_MISSION_INVALID_SEQUENCE; another mission type has no items (count 0); an upload is
+  refused (MAV_MISSION_DENIED): the items are the scenario's.
 
-`check(rel_m)` says which limits are newly breached (ceiling, floor, radius) for a vehicle at
+`check(rel_m)` says which limits are newly breached (ceiling, floor, radius, zone: outside an
+inclusion zone or inside an exclusion one, when the items count) for a vehicle at
 `rel_m` from home: a breach acts once, when it begins, and is cleared once the vehicle is back
 inside, as ArduPilot's AC_Fence and PX4's geofence do. The floor is armed only once the vehicle
 has been above it (ArduPilot: the minimum-altitude fence is enabled on reaching it), so a takeoff
 from below the floor is no breach. What the autopilot then does (the action) is the rules'
-(`world.mavlink_rules`). Not simulated: ArduPilot's polygon fence, its backup fence 20 m beyond
-a breached one, its avoidance that slows the vehicle inside FENCE_MARGIN.
+(`world.mavlink_rules`). Not simulated: ArduPilot's backup fence 20 m beyond a breached one,
+its avoidance that slows the vehicle inside FENCE_MARGIN, FENCE_OPTIONS (the union of inclusion
+zones).
 
 `scenario_fence(flavour, fence, home)` is what a scenario's `[fence]` sets on a simulated
 autopilot: the autopilot's fence as a backstop just beyond the mission's, by the mission's
@@ -24,7 +31,8 @@ autopilot: the autopilot's fence as a backstop just beyond the mission's, by the
 never meets it, and one pushed past it by more than the margin does. The ceiling and the floor
 (ArduPilot only: PX4 has none) are the mission's altitude limits above the ground at home; the
 keep-in (a polygon or a box, which neither flavour's parameters can draw) becomes the circle
-around home through its farthest corner. The fence action is the flavour's default (ArduPilot
+around home just beyond its farthest corner and, as a fence item, an inclusion polygon one margin
+outside it (`scenario_zones`). The fence action is the flavour's default (ArduPilot
 RTL, PX4 hold). `[fence]` off: the autopilots' fence stays off, their default.
 
 No socket, no clock: pymavlink message objects in, message objects out.
@@ -44,12 +52,15 @@ from protocol.mavlink import M
 from protocol.mavlink_fence import (
     FENCE_PARAMS,
     FenceAction,
+    FenceItem,
     FenceLimits,
+    FenceZone,
     ParamSpec,
     decode_param,
     encode_param,
     fence_limits,
     fence_params,
+    offset_polygon,
     param_id,
 )
 from protocol.scenario import FenceConfig
@@ -57,9 +68,24 @@ from protocol.scenario import FenceConfig
 if TYPE_CHECKING:
     from world.mavlink_profiles import Profile
 
-__all__ = ["AutopilotFence", "action_mode", "scenario_fence"]
+__all__ = ["AutopilotFence", "action_mode", "scenario_fence", "scenario_zones", "shifted"]
 
 _ENC: Final[Any] = M.MAVLink(None)
+# The scenario's circle passes 1 % beyond the keep-in's farthest corner, so that a companion
+# that reads it as an inscribed polygon (32 sides or more: cos(pi / 32) > 1 / 1.01) still
+# has all of the keep-in inside.
+CIRCLE_SLACK: Final = 1.01
+_FENCE: Final = M.MAV_MISSION_TYPE_FENCE
+
+
+def shifted(zone: FenceZone, dx: float, dy: float) -> FenceZone:
+    """`zone` moved by (dx, dy) m."""
+    return FenceZone(
+        zone.inclusion,
+        tuple((x + dx, y + dy) for x, y in zone.vertices_m),
+        (zone.centre_m[0] + dx, zone.centre_m[1] + dy),
+        zone.radius_m,
+    )
 
 
 @dataclass
@@ -71,6 +97,8 @@ class AutopilotFence:
     breaches: set[str] = field(default_factory=set)
     floor_armed: bool = False
     breach_count: int = 0
+    zones: list[FenceZone] = field(default_factory=list)  # home-relative x, y
+    items: list[FenceItem] = field(default_factory=list)  # the zones on the wire
 
     def __post_init__(self) -> None:
         self.specs: tuple[ParamSpec, ...] = FENCE_PARAMS[self.flavour]
@@ -116,6 +144,8 @@ class AutopilotFence:
             else:
                 index = self._index(param_id(msg.param_id))
             return [] if index is None else [self._value(index)]
+        if kind.startswith("MISSION_"):
+            return self._mission(msg, kind)
         if kind == "PARAM_SET":
             index = self._index(param_id(msg.param_id))
             if index is None:
@@ -127,6 +157,43 @@ class AutopilotFence:
             return [self._value(index)]
         return []
 
+    def _mission(self, msg: Any, kind: str) -> list[Any]:
+        to = (msg.get_srcSystem(), msg.get_srcComponent())
+        fence = msg.mission_type == _FENCE
+        if kind == "MISSION_REQUEST_LIST":
+            count = len(self.items) if fence else 0
+            return [_ENC.mission_count_encode(*to, count, msg.mission_type)]
+        if kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            if not fence or not 0 <= msg.seq < len(self.items):
+                bad = M.MAV_MISSION_INVALID_SEQUENCE
+                return [_ENC.mission_ack_encode(*to, bad, msg.mission_type)]
+            item = self.items[msg.seq]
+            return [
+                _ENC.mission_item_int_encode(
+                    *to,
+                    msg.seq,
+                    M.MAV_FRAME_GLOBAL,
+                    item.command,
+                    0,
+                    0,
+                    item.param1,
+                    0.0,
+                    0.0,
+                    0.0,
+                    item.lat_e7,
+                    item.lon_e7,
+                    0.0,
+                    _FENCE,
+                )
+            ]
+        if kind == "MISSION_COUNT":
+            return [_ENC.mission_ack_encode(*to, M.MAV_MISSION_DENIED, msg.mission_type)]
+        return []
+
+    def _in_zones(self, x: float, y: float) -> bool:
+        """Inside every inclusion zone and outside every exclusion zone."""
+        return all(z.contains(x, y) == z.inclusion for z in self.zones)
+
     # Breaches ----------------------------------------------------------------------------
     def check(self, rel_m: tuple[float, float, float]) -> set[str]:
         """The limits newly breached at `rel_m` (ENU m from home); clears those left."""
@@ -134,6 +201,8 @@ class AutopilotFence:
         if limits.floor_m is not None and rel_m[2] >= limits.floor_m:
             self.floor_armed = True
         now = limits.breached(rel_m, self.floor_armed)
+        if limits.items and not self._in_zones(rel_m[0], rel_m[1]):
+            now.add("zone")
         new = now - self.breaches
         self.breaches = now
         if new:
@@ -183,7 +252,7 @@ def scenario_fence(
     radius = None
     if fence.keep_in:
         corners = prism_of(fence.keep_in[0]).vertices_m - np.asarray(home_enu_m)[:2]
-        radius = float(np.hypot(corners[:, 0], corners[:, 1]).max()) + margin
+        radius = CIRCLE_SLACK * float(np.hypot(corners[:, 0], corners[:, 1]).max()) + margin
     floor = float(fence.min_altitude_m) - margin if fence.min_altitude_m > 0.0 else None
     limits = FenceLimits(
         ceiling_m=float(fence.max_altitude_m) + margin,
@@ -191,10 +260,20 @@ def scenario_fence(
         radius_m=radius,
         margin_m=margin,
         action=default.action,
+        items=bool(fence.keep_in),
     )
     try:
         return fence_params(flavour, limits)
     except ValueError:  # a limit the flavour has no parameter for (PX4's floor): without it
-        return fence_params(
-            flavour, FenceLimits(limits.ceiling_m, None, radius, 0.0, limits.action)
-        )
+        ceiling, action, items = limits.ceiling_m, limits.action, limits.items
+        return fence_params(flavour, FenceLimits(ceiling, None, radius, 0.0, action, items))
+
+
+def scenario_zones(fence: FenceConfig) -> list[FenceZone]:
+    """The fence items a scenario's `[fence]` gives the autopilots (world x, y): its keep-in
+    as an inclusion polygon one `margin_m` outside it; none with the fence off."""
+    if not fence.enabled or not fence.keep_in:
+        return []
+    corners = prism_of(fence.keep_in[0]).vertices_m
+    outside = offset_polygon([(float(x), float(y)) for x, y in corners], float(fence.margin_m))
+    return [FenceZone(True, vertices_m=outside)]

@@ -24,9 +24,10 @@ import numpy as np
 from protocol.clock import Clock
 from protocol.frames import GeodeticOrigin
 from protocol.mavlink import Link, M, MavlinkLink
+from protocol.mavlink_fence import FenceZone, items_of
 from protocol.scenario import Scenario
 from world.kinematics import VehicleLimits, step_vehicles
-from world.mavlink_fence import AutopilotFence, scenario_fence
+from world.mavlink_fence import AutopilotFence, scenario_fence, scenario_zones, shifted
 from world.mavlink_profiles import PROFILES
 from world.mavlink_rules import Autopilot
 from world.mavlink_telemetry import Sample, encode
@@ -40,6 +41,7 @@ __all__ = [
     "fleet_for",
     "fleet_on",
     "serve",
+    "set_zones",
     "takeoff_altitudes",
     "udp_links",
 ]
@@ -62,8 +64,22 @@ def udp_links(ports: Sequence[int], host: str = "127.0.0.1") -> list[MavlinkLink
     ]
 
 
+def set_zones(ap: Autopilot, zones: Sequence[FenceZone], origin: GeodeticOrigin) -> None:
+    """Give autopilot `ap` the fence items `zones` (world x, y), home-relative and on the wire."""
+    assert ap.fence is not None
+    hx, hy, hz = map(float, ap.home_enu_m)
+    ap.fence.zones = [shifted(z, -hx, -hy) for z in zones]
+
+    def to_latlon(x: float, y: float) -> tuple[float, float]:
+        lat, lon, _ = origin.to_geodetic(np.array([x, y, hz]))
+        return float(lat), float(lon)
+
+    ap.fence.items = items_of(zones, to_latlon)
+
+
 class Fleet:
-    """N autopilots on N links: autopilot i (system i + 1) on `links[i]`."""
+    """N autopilots on N links: autopilot i (system i + 1) on `links[i]`; `fence` the fence
+    parameters of some (by index), `zones` the fence items of all (world x, y)."""
 
     def __init__(
         self,
@@ -75,6 +91,7 @@ class Fleet:
         sensor_range_m: float,
         reject: dict[int, frozenset[int]] | None = None,
         fence: Mapping[int, Mapping[str, float]] | None = None,
+        zones: Sequence[FenceZone] = (),
     ) -> None:
         self.links = list(links)
         self.autopilots = [
@@ -89,6 +106,8 @@ class Fleet:
             )
             for i, flavour in enumerate(flavours)
         ]
+        for ap in self.autopilots:
+            set_zones(ap, zones, origin)
         if len(self.links) != len(self.autopilots):
             raise ValueError(f"{len(self.autopilots)} autopilots on {len(self.links)} links")
 
@@ -104,6 +123,7 @@ class Fleet:
         host: str = "127.0.0.1",
         reject: dict[int, frozenset[int]] | None = None,
         fence: Mapping[int, Mapping[str, float]] | None = None,
+        zones: Sequence[FenceZone] = (),
     ) -> Fleet:
         """Autopilot i sends to a companion at `host:ports[i]`."""
         return cls(
@@ -114,6 +134,7 @@ class Fleet:
             sensor_range_m=sensor_range_m,
             reject=reject,
             fence=fence,
+            zones=zones,
         )
 
     def __len__(self) -> int:
@@ -244,6 +265,7 @@ def fleet_on(
         sensor_range_m=scenario.sensor.range_m,
         reject=reject,
         fence={i: f for i, f in fences.items() if f is not None},
+        zones=scenario_zones(scenario.fence),
     )
 
 

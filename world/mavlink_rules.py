@@ -23,11 +23,12 @@ defaults:
 - LAND (ArduCopter mode LAND, PX4 AUTO.LAND or MAV_CMD_NAV_LAND) descends, touches down and
   disarms;
 - the fence (`world.mavlink_fence`): PARAM_REQUEST_READ, PARAM_REQUEST_LIST and PARAM_SET of
-  its parameters are answered with PARAM_VALUE; armed and airborne, a new breach of an enabled
-  limit performs the fence action (`protocol.mavlink_fence.FenceAction`), a mode change nobody
-  asked for: hold (PX4 AUTO.LOITER), brake (ArduCopter BRAKE), return (RTL, AUTO.RTL) or land;
-  report only changes nothing. ArduCopter lands instead when the breach is over 100 m past the
-  fence. No action is taken while the autopilot is already returning or landing;
+  its parameters are answered with PARAM_VALUE, its fence items with the mission protocol;
+  armed and airborne, a new breach of an enabled limit performs the fence action
+  (`protocol.mavlink_fence.FenceAction`), a mode change nobody asked for: hold (PX4
+  AUTO.LOITER), brake (ArduCopter BRAKE), return (RTL, AUTO.RTL) or land; report only changes
+  nothing. ArduCopter lands instead when the breach is over 100 m past the fence. No action is
+  taken while the autopilot is already returning or landing;
 - RTL (ArduCopter RTL, PX4 AUTO.RTL), simplified: back above home at the current altitude,
   kept within the fence's altitude limits less its margin, then down as LAND.
 """
@@ -87,7 +88,10 @@ _INT_PARAMS: Final = {
     M.MAV_CMD_REQUEST_MESSAGE: (0,),
 }
 _ENC: Final[Any] = M.MAVLink(None)
-_PARAM_MESSAGES: Final = frozenset({"PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"})
+_FENCE_MESSAGES: Final = frozenset(
+    {"PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET", "MISSION_REQUEST_LIST"}
+    | {"MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_COUNT", "MISSION_ACK"}
+)
 
 
 def _toward(target_m: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
@@ -198,7 +202,7 @@ class Autopilot:
             return [self._ack(msg, M.MAVLINK_MSG_ID_SET_MODE, result)]
         elif kind == "SET_POSITION_TARGET_LOCAL_NED" and self._for_me(msg):
             self._setpoint(msg, now_s)
-        elif kind in _PARAM_MESSAGES and self._for_me(msg):
+        elif kind in _FENCE_MESSAGES and self._for_me(msg):
             assert self.fence is not None
             return self.fence.handle(msg)
         elif kind == "TIMESYNC" and msg.tc1 == 0:
