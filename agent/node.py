@@ -266,13 +266,16 @@ class AgentNode:
         return state
 
     def run(self, idle_timeout_s: float = 30.0, start_timeout_s: float = 120.0) -> None:
-        """Prepare the vehicle, then tick until the world or an operator says done (or nothing
-        arrives for `idle_timeout_s`, or for `start_timeout_s` before the first vehicle state:
-        the world waits for every agent); then land the vehicle if it is a MAVLink one."""
+        """Prepare the vehicle (and fly within its fence too: `Vehicle.fence_for`), then tick
+        until the world or an operator says done (or nothing arrives for `idle_timeout_s`, or
+        for `start_timeout_s` before the first vehicle state: the world waits for every agent);
+        then land the vehicle if it is a MAVLink one."""
         try:
             self.vehicle.prepare(self._service, lambda: self.started or self.done)
         except VehicleError as exc:
             self.vehicle.degrade(str(exc))
+        if self.brains.fence is not None:  # the vehicle's own fence, read while preparing
+            self.brains.fence = self.vehicle.fence_for(self.brains.fence)
         try:
             self._loop(idle_timeout_s, start_timeout_s)
         finally:

@@ -577,3 +577,44 @@ def test_unreadable_fence_items_keep_the_parameters_fence(caplog: pytest.LogCapt
     assert "the autopilot's fence items are unreadable (0 of 9 items)" in caplog.text
     f = rig.v.fence
     assert f is not None and f.zones == () and f.ceiling_z_m == pytest.approx(11.0)
+
+
+@pytest.mark.parametrize("flavour", [ARDUPILOT, PX4])
+def test_an_agent_node_flies_within_its_autopilots_fence(flavour: str) -> None:
+    """The whole agent (its algorithm, its fence) on a MAVLink vehicle: a route that climbs
+    to 30 m under an autopilot ceiling of 12.5 m levels off below it, with no fence action."""
+    from agent.node import AgentNode
+    from protocol.bus import MemoryHub
+    from protocol.keys import Keys
+    from protocol.messages import RunControl, encode
+
+    rig = fenced_rig(flavour, FENCES[flavour])
+    s = scenario()
+    s = replace(
+        s,
+        agents=replace(s.agents, count=1),
+        route=replace(s.route, destination_m=(10.0, 0.0, 30.0)),
+    )
+    hub = MemoryHub()
+    operator = hub.client().publisher(Keys("t").control())
+    node = AgentNode(0, s, hub.client(), swarm="t", clock=rig.clock, vehicle=rig.v)
+    high = [0.0]
+
+    def watch(_: float) -> None:
+        if rig.v.phase is Phase.READY and not node.started:
+            operator.put(encode(RunControl(1, "running", 0, 0.0)))
+        high[0] = max(high[0], float(rig.flight.pos[0, 2]))
+        if rig.t() > 40.0:
+            node.done = True
+
+    rig.clock.on_sleep(watch)
+    try:
+        node.run(idle_timeout_s=5.0)
+    finally:
+        node.close()
+    assert node.stats.ticks > 200  # it flew
+    keep_in = node.brains.fence.geo.keep_in  # type: ignore[union-attr]
+    margin = fence_limits(flavour, FENCES[flavour]).margin_m
+    assert keep_in is not None and keep_in.ceiling_m == pytest.approx(12.5 - margin)
+    assert rig.ap.fence_events == [] and rig.v.fence_actions == []
+    assert 12.5 - margin - 2.5 <= high[0] <= 12.5 - margin
