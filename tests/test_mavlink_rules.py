@@ -204,6 +204,7 @@ FLAVOUR_NAMES = {"flavour", "ARDUPILOT", "PX4"}
 # What differs per flavour is profile data: only the profiles read a flavour's name.
 NO_FLAVOUR_BRANCH = [
     "world/mavlink_rules.py",
+    "world/mavlink_fence.py",
     "world/mavlink_telemetry.py",
     "world/mavlink_fleet.py",
     *sorted(
@@ -252,6 +253,8 @@ def test_the_flavour_check_finds_a_branch() -> None:
         "world/mavlink_rules.py",
         "world/mavlink_profiles.py",
         "world/mavlink_telemetry.py",
+        "world/mavlink_fence.py",
+        "protocol/mavlink_fence.py",
         "agent/mavlink_phase.py",
     ],
 )
