@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Final
 
 from agent.mavlink_fence import AutopilotFence
+from agent.vehicle import VehicleError
 from protocol.mavlink_fence import FenceItem, FenceLimits, FenceZone, zones_of
 
 if TYPE_CHECKING:
@@ -36,13 +37,12 @@ PARAM_TRIES: Final = 3
 
 
 def _until(v: MavlinkVehicle, service: Callable[[], None], done: Callable[[], bool]) -> bool:
-    """Pump the link until `done()` or `PARAM_TIMEOUT_S`; whether it is done."""
-    deadline = v.now() + PARAM_TIMEOUT_S
-    while v.now() < deadline and not done():
-        v._pump()
-        service()
-        v.clock.sleep(v.dt_s / 4.0)
-    return done()
+    """Pump the link until `done()`, for `PARAM_TIMEOUT_S` at most; whether it is done."""
+    try:
+        v.wait("(a fence reply)", done, PARAM_TIMEOUT_S, service)
+    except VehicleError:
+        return False
+    return True
 
 
 def read_fence(v: MavlinkVehicle, service: Callable[[], None]) -> FenceLimits | None:
