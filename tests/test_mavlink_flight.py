@@ -13,6 +13,8 @@ from deploy.outputs import fly, scenario_metrics
 from protocol.scenario import (
     AgentsConfig,
     AutopilotKind,
+    FenceVolume,
+    FenceVolumeKind,
     ObstacleConfig,
     ObstacleKind,
     RouteConfig,
@@ -76,3 +78,29 @@ def test_mixed_ardupilot_and_px4_swarm_flies_like_the_bus_flight(tmp_path: Path)
         flavour = "ardupilot" if i % 2 == 0 else "px4"
         assert f"{flavour} autopilot, system {i + 1}" in text
         assert "landed" in text
+
+
+def test_a_fenced_swarm_over_mavlink_keeps_inside_both_fences(tmp_path: Path) -> None:
+    """`[fence]` on: the world's autopilots get their backstop fence (parameters and a fence
+    item), every agent reads it and flies the mission's fence, with no breach and no fence
+    action, as the bus flight does."""
+    s = pole_scenario()
+    keep_in = FenceVolume(
+        FenceVolumeKind.BOX, centre_m=(50.0, 0.0, 10.0), size_m=(160.0, 60.0, 20.0)
+    )
+    fence = replace(s.fence, enabled=True, min_altitude_m=3.0, max_altitude_m=12.0)
+    s = replace(s, name="fenced-pole", fence=replace(fence, keep_in=(keep_in,)))
+    bus = scenario_metrics(fly(s, backend="inproc"))
+    mav = scenario_metrics(
+        fly(s, backend="processes", out_dir=tmp_path / "mav", vehicles="mavlink")
+    )
+    for m in (bus, mav):
+        assert m["collisions"]["total"] == 0 and m["arrived"]
+        assert m["fence"]["breaches"] == 0
+    assert abs(mav["frames"] - bus["frames"]) <= 0.15 * bus["frames"]
+    logs = tmp_path / "mav" / "logs"
+    assert "fence breach" not in (logs / "world.log").read_text()
+    for i in range(4):
+        text = (logs / f"agent-{i}.log").read_text()
+        assert "the autopilot's fence: ceiling z" in text and "1 inclusion" in text
+        assert "fence breach" not in text and "not under the agent" not in text
