@@ -17,15 +17,17 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
 from protocol.clock import Clock
 from protocol.frames import GeodeticOrigin
 from protocol.mavlink import Link, M, MavlinkLink
+from protocol.mavlink_fence import FenceZone, items_of
 from protocol.scenario import Scenario
 from world.kinematics import VehicleLimits, step_vehicles
+from world.mavlink_fence import AutopilotFence, scenario_fence, scenario_zones, shifted
 from world.mavlink_profiles import PROFILES
 from world.mavlink_rules import Autopilot
 from world.mavlink_telemetry import Sample, encode
@@ -39,6 +41,7 @@ __all__ = [
     "fleet_for",
     "fleet_on",
     "serve",
+    "set_zones",
     "takeoff_altitudes",
     "udp_links",
 ]
@@ -61,8 +64,22 @@ def udp_links(ports: Sequence[int], host: str = "127.0.0.1") -> list[MavlinkLink
     ]
 
 
+def set_zones(ap: Autopilot, zones: Sequence[FenceZone], origin: GeodeticOrigin) -> None:
+    """Give autopilot `ap` the fence items `zones` (world x, y), home-relative and on the wire."""
+    assert ap.fence is not None
+    hx, hy, hz = map(float, ap.home_enu_m)
+    ap.fence.zones = [shifted(z, -hx, -hy) for z in zones]
+
+    def to_latlon(x: float, y: float) -> tuple[float, float]:
+        lat, lon, _ = origin.to_geodetic(np.array([x, y, hz]))
+        return float(lat), float(lon)
+
+    ap.fence.items = items_of(zones, to_latlon)
+
+
 class Fleet:
-    """N autopilots on N links: autopilot i (system i + 1) on `links[i]`."""
+    """N autopilots on N links: autopilot i (system i + 1) on `links[i]`; `fence` the fence
+    parameters of some (by index), `zones` the fence items of all (world x, y)."""
 
     def __init__(
         self,
@@ -73,6 +90,8 @@ class Fleet:
         *,
         sensor_range_m: float,
         reject: dict[int, frozenset[int]] | None = None,
+        fence: Mapping[int, Mapping[str, float]] | None = None,
+        zones: Sequence[FenceZone] = (),
     ) -> None:
         self.links = list(links)
         self.autopilots = [
@@ -83,9 +102,12 @@ class Fleet:
                 homes_enu_m[i],
                 sensor_range_m=sensor_range_m,
                 reject=(reject or {}).get(i, frozenset()),
+                fence=AutopilotFence.of(flavour, (fence or {}).get(i)),
             )
             for i, flavour in enumerate(flavours)
         ]
+        for ap in self.autopilots:
+            set_zones(ap, zones, origin)
         if len(self.links) != len(self.autopilots):
             raise ValueError(f"{len(self.autopilots)} autopilots on {len(self.links)} links")
 
@@ -100,6 +122,8 @@ class Fleet:
         sensor_range_m: float,
         host: str = "127.0.0.1",
         reject: dict[int, frozenset[int]] | None = None,
+        fence: Mapping[int, Mapping[str, float]] | None = None,
+        zones: Sequence[FenceZone] = (),
     ) -> Fleet:
         """Autopilot i sends to a companion at `host:ports[i]`."""
         return cls(
@@ -109,6 +133,8 @@ class Fleet:
             homes_enu_m,
             sensor_range_m=sensor_range_m,
             reject=reject,
+            fence=fence,
+            zones=zones,
         )
 
     def __len__(self) -> int:
@@ -134,9 +160,12 @@ class Fleet:
         out = []
         for i, ap in enumerate(self.autopilots):
             losses = ap.counts.get("offboard_loss", 0)
+            breaches = len(ap.fence_events)
             out.append(ap.control(now_s, pos_m[i]))
             if ap.counts.get("offboard_loss", 0) > losses:
                 log.warning("vehicle %d: setpoints lost; falling back to %s", i, ap.mode)
+            for _, limits, mode in ap.fence_events[breaches:]:
+                log.warning("vehicle %d: fence breach (%s); %s", i, ", ".join(sorted(limits)), mode)
         return np.array([v for v, _ in out]).reshape(-1, 3), np.array(
             [g for _, g in out], dtype=np.bool_
         )
@@ -219,19 +248,24 @@ def fleet_on(
 ) -> Fleet:
     """The scenario's vehicles as autopilots on `links` (open already: UDP, or memory links in
     tests), each on the ground below its bus-flight start position (home), flavour i from
-    `scenario.mavlink.autopilots`. With the agents climbing to `takeoff_altitudes`, a MAVLink
-    flight starts where the bus flight starts, hovering."""
+    `scenario.mavlink.autopilots`, its fence parameters from `scenario.fence`
+    (`world.mavlink_fence.scenario_fence`). With the agents climbing to `takeoff_altitudes`, a
+    MAVLink flight starts where the bus flight starts, hovering."""
     m = scenario.mavlink
     start, _ = spawn(scenario.agents, np.random.default_rng(scenario.seed))
     homes = start * np.array([1.0, 1.0, 0.0])
     n = scenario.agents.count
+    flavours = [m.autopilots[i % len(m.autopilots)].value for i in range(n)]
+    fences = {i: scenario_fence(f, scenario.fence, homes[i]) for i, f in enumerate(flavours)}
     return Fleet(
-        [m.autopilots[i % len(m.autopilots)].value for i in range(n)],
+        flavours,
         links,
         GeodeticOrigin(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m),
         homes,
         sensor_range_m=scenario.sensor.range_m,
         reject=reject,
+        fence={i: f for i, f in fences.items() if f is not None},
+        zones=scenario_zones(scenario.fence),
     )
 
 
