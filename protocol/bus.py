@@ -8,6 +8,12 @@ transport callback (measured: callbacks that do work collapse past about 60 proc
 Key expressions follow Zenoh's: chunks separated by '/', `*` matches one chunk, `**` any number.
 `MemoryBus.open_handles()` lists what a client opened and has not closed yet, so a test can check
 that a node closes everything it opened. This module imports the standard library only.
+
+Bus loss is a state, not an exit: `Bus.up()` says whether the client reaches the swarm (a client
+session has a router). When a router goes, every liveliness token seen through it vanishes at once
+and comes back when the session reconnects; `Departures` holds such a departure until the member
+has been gone for a grace period of bus-up time, so that a brief loss re-slots nobody.
+`MemoryHub.outage()` plays a router loss in memory.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ T = TypeVar("T")
 
 __all__ = [
     "Bus",
+    "Departures",
     "LivelinessWatch",
     "MemoryBus",
     "MemoryHub",
@@ -68,7 +75,44 @@ class Bus(Protocol):
 
     def watch(self, keyexpr: str) -> LivelinessWatch: ...
 
+    def up(self) -> bool:
+        """Whether the client reaches the swarm now (a client session: it has a router)."""
+        ...
+
     def close(self) -> None: ...
+
+
+class Departures:
+    """Members whose liveliness vanished, held until they have been gone for `grace_s` seconds
+    while the bus was up (time while the bus is down does not count: a lost router takes every
+    token with it, and gives them back on reconnection)."""
+
+    def __init__(self, grace_s: float) -> None:
+        if not grace_s >= 0.0:
+            raise ValueError(f"grace_s: expected >= 0, got {grace_s!r}")
+        self.grace_s = float(grace_s)
+        self._since: dict[int, float] = {}
+
+    def vanished(self, member: int, now_s: float) -> None:
+        self._since.setdefault(member, now_s)
+
+    def returned(self, member: int) -> bool:
+        """The member is alive again: whether it was pending (so nothing changed)."""
+        return self._since.pop(member, None) is not None
+
+    def pending(self) -> list[int]:
+        return sorted(self._since)
+
+    def due(self, now_s: float, up: bool) -> list[int]:
+        """The members that have now left for good (sorted); while down, the wait restarts."""
+        if not up:
+            for m in self._since:
+                self._since[m] = now_s
+            return []
+        out = sorted(m for m, t in self._since.items() if now_s - t >= self.grace_s)
+        for m in out:
+            del self._since[m]
+        return out
 
 
 def key_matches(keyexpr: str, key: str) -> bool:
@@ -148,12 +192,15 @@ class MemoryHub:
         self.subs: list[_MemQueue[tuple[str, bytes]]] = []
         self.watches: list[_MemQueue[tuple[str, bool]]] = []
         self.alive: set[str] = set()
+        self.down = False  # a router loss: nothing is delivered, every token looks gone
         self.deliveries = 0
         # key -> the subscriptions it matches, kept up to date as subscriptions come and go
         self.routes: dict[str, list[_MemQueue[Any]]] = {}
 
     def publish(self, key: str, payload: bytes) -> None:
         with self.lock:
+            if self.down:
+                return
             route = self.routes.get(key)
             if route is None:
                 if len(self.routes) >= ROUTES_MAX:  # keys of moving or departed publishers
@@ -185,9 +232,22 @@ class MemoryHub:
     def liveliness(self, key: str, alive: bool) -> None:
         with self.lock:
             (self.alive.add if alive else self.alive.discard)(key)
+            if self.down:
+                return  # told when the router is back (or not: it was gone already)
             for w in self.watches:
                 if key_matches(w.keyexpr, key):
                     w.queue.append((key, alive))
+
+    def outage(self, down: bool) -> None:
+        """A router loss (`down`) or its return: every watch sees every token vanish, then the
+        live ones come back; nothing published meanwhile is delivered."""
+        with self.lock:
+            if down == self.down:
+                return
+            self.down = down
+            for w in self.watches:
+                live = sorted(k for k in self.alive if key_matches(w.keyexpr, k))
+                w.queue.extend((k, not down) for k in live)
 
     def client(self) -> MemoryBus:
         return MemoryBus(self)
@@ -230,9 +290,13 @@ class MemoryBus:
         w: _MemQueue[tuple[str, bool]] = _MemQueue(self.hub, keyexpr, self.hub.watches, owner=self)
         with self.hub.lock:
             self.hub.watches.append(w)
-            w.queue.extend((k, True) for k in sorted(self.hub.alive) if key_matches(keyexpr, k))
+            if not self.hub.down:
+                w.queue.extend((k, True) for k in sorted(self.hub.alive) if key_matches(keyexpr, k))
         self._opened[id(w)] = (w, "watch", keyexpr)
         return w
+
+    def up(self) -> bool:
+        return not self.hub.down
 
     def open_handles(self) -> list[tuple[str, str]]:
         """(kind, key or key expression) of every publisher, subscription, token and watch this

@@ -5,6 +5,13 @@ endpoints (loopback by default), so nothing is sent on the machine's real networ
 unless the user asks for it with `--connect`/`--listen`. Zenoh's exceptions are mapped to
 `BusError` here. Samples are queued in a ring channel per subscription and drained by the
 owner once per tick; no user code runs on Zenoh's threads.
+
+A lost router is ridden through, not fatal: a client keeps retrying its endpoints every
+`RETRY_MAX_MS` at most (Zenoh's `connect/retry`), never exits on a failed connection once it is
+up, and `ZenohBus.up()` tells whether it has a router now. On reconnection Zenoh declares the
+session's subscriptions and liveliness tokens again, so the owner keeps its handles. A router
+can join other routers (`open_router(connect=...)`: a router-to-router mesh), and a client
+given several endpoints connects to the first it reaches.
 """
 
 from __future__ import annotations
@@ -27,6 +34,10 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# Reconnection: first retry after RETRY_INIT_MS, then doubling up to RETRY_MAX_MS (Zenoh's default
+# is 1 s to 4 s: measured here, a router restarted after 3 s was found again 4 s later).
+RETRY_INIT_MS = 250
+RETRY_MAX_MS = 1000
 
 
 class BusError(SkyflockError):
@@ -52,18 +63,26 @@ def zenoh_config(
         elif mode != "client":
             # Zenoh's default would listen on every interface: loopback unless asked otherwise.
             conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-        if mode == "client" and config_file is None:
-            # Keep trying the router instead of failing when it starts a moment later.
-            conf.insert_json5("connect/timeout_ms", "10000")
+        if config_file is None and (mode == "client" or connect):
+            # Keep trying the router instead of failing when it starts a moment later, and
+            # come back to it (or another endpoint) soon after it is lost.
+            if mode == "client":
+                conf.insert_json5("connect/timeout_ms", "10000")
+            conf.insert_json5("connect/exit_on_failure", "false")
+            retry = {"period_init_ms": RETRY_INIT_MS, "period_max_ms": RETRY_MAX_MS}
+            conf.insert_json5("connect/retry", json.dumps({**retry, "period_increase_factor": 2}))
     except Exception as exc:  # zenoh raises its own ZError for any bad value
         raise BusError(f"bad Zenoh configuration: {exc}") from exc
     return conf
 
 
-def open_router(listen: Sequence[str] = (DEFAULT_ENDPOINT,)) -> zenoh.Session:
-    """A Zenoh session in router mode listening on `listen` (the embedded router)."""
+def open_router(
+    listen: Sequence[str] = (DEFAULT_ENDPOINT,), connect: Sequence[str] = ()
+) -> zenoh.Session:
+    """A Zenoh session in router mode listening on `listen` (the embedded router), joined to the
+    routers at `connect` (a mesh; they may start later or restart: the router retries)."""
     try:
-        return zenoh.open(zenoh_config("router", listen=listen))
+        return zenoh.open(zenoh_config("router", connect=connect, listen=listen))
     except Exception as exc:
         raise BusError(f"cannot start a Zenoh router on {list(listen)}: {exc}") from exc
 
@@ -123,6 +142,7 @@ class ZenohBus:
         mode: str = "client",
         config_file: Path | None = None,
     ) -> None:
+        self.mode = mode
         try:
             self.session = zenoh.open(zenoh_config(mode, connect=connect, config_file=config_file))
         except BusError:
@@ -162,6 +182,17 @@ class ZenohBus:
             return _Drain(live.declare_subscriber(keyexpr, history=True, handler=handler), _alive)
         except Exception as exc:
             raise BusError(f"cannot watch liveliness on {keyexpr!r}: {exc}") from exc
+
+    def up(self) -> bool:
+        """Whether the session has a router (a peer-mode session: a router or a peer)."""
+        try:
+            info = self.session.info
+            if any(True for _ in info.routers_zid()):
+                return True
+            return self.mode != "client" and any(True for _ in info.peers_zid())
+        except Exception as exc:  # a closed session
+            log.debug("asking the Zenoh session for its routers: %s", exc)
+            return False
 
     def close(self) -> None:
         try:

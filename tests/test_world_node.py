@@ -177,14 +177,38 @@ def test_agents_leaving_end_the_run_as_agents_lost() -> None:
                 tok.close()
 
     clock.on_sleep(leave)
-    node = WorldNode(s, hub.client(), clock=clock, swarm=SWARM)
+    grace = 0.4
+    node = WorldNode(s, hub.client(), clock=clock, swarm=SWARM, membership_grace_s=grace)
     try:
         result = node.run()
     finally:
         node.close()
     assert result.outcome is Outcome.AGENTS_LOST
-    assert 20 < result.recording.frames < 30
+    # They leave after 0.5 s; the departure counts `grace` later (at 0.02 s a frame).
+    assert 20 + grace / 0.02 < result.recording.frames < 30 + grace / 0.02
     assert not result.recording.alive[-1].any()
+
+
+def test_a_router_loss_does_not_end_the_run() -> None:
+    """Every token vanishes for 2 s (longer than the grace) and comes back: the agents stay
+    alive throughout, the run goes on to its last frame; a real departure then still counts."""
+    s = tiny(duration_s=3.0)
+    hub = MemoryHub()
+    clock = FakeClock(Pacing.REALTIME)
+    StandIns(hub, clock, 3, [0.0, 0.0, 0.0], [10**9] * 3)
+
+    def outage(now_s: float) -> None:
+        hub.outage(0.5 < now_s - 1000.0 < 2.5)
+
+    clock.on_sleep(outage)
+    node = WorldNode(s, hub.client(), clock=clock, swarm=SWARM, membership_grace_s=1.0)
+    try:
+        result = node.run()
+    finally:
+        node.close()
+    assert result.outcome is Outcome.TIMED_OUT
+    assert result.recording.alive.all()
+    assert node.departures.pending() == []
 
 
 def test_close_closes_every_handle_it_opened() -> None:

@@ -13,6 +13,11 @@ answered tick k, or after `lockstep_timeout_s`; it runs faster than real time an
 `realtime` advances at the control rate on `clock`, whatever has arrived. Every reading of time
 and every wait goes through the `Clock`. Membership is the agents' liveliness tokens: a vehicle
 whose agent has left keeps hovering and is recorded as not alive.
+
+A lost router is not the end of a run: a token that vanished counts as a departure only after
+`membership_grace_s` of bus-up time without it coming back (`protocol.bus.Departures`), so the
+agents stay alive while the world's session reconnects; their vehicles meanwhile hover on
+their old commands' timeout (realtime) or wait for their answers (lockstep).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from protocol.bus import Bus
+from protocol.bus import Bus, Departures
 from protocol.clock import Clock, Pacing
 from protocol.errors import PeerMessageError, SkyflockError
 from protocol.keys import Keys
@@ -39,6 +44,7 @@ log = logging.getLogger(__name__)
 
 
 MAX_MISSES = 3
+MEMBERSHIP_GRACE_S = 1.0  # as the agents' (agent.peers): a departure counts after this long
 
 
 class WorldError(SkyflockError):
@@ -59,6 +65,7 @@ class WorldNode:
         mavlink_ports: Sequence[int] | None = None,
         mavlink_reject: dict[int, frozenset[int]] | None = None,
         fleet: Fleet | None = None,
+        membership_grace_s: float = MEMBERSHIP_GRACE_S,
     ) -> None:
         s = scenario
         self.s = s
@@ -102,6 +109,7 @@ class WorldNode:
         self.alive = np.zeros(self.n, dtype=np.bool_)
         self.misses = np.zeros(self.n, dtype=np.int64)  # lockstep ticks an agent did not answer
         self.seen = np.zeros(self.n, dtype=np.bool_)
+        self.departures = Departures(membership_grace_s)
         self.drops: dict[str, int] = {}
         self._cmd_sub = bus.subscribe(self.keys.vehicle_cmd_all(), capacity=65536)
         self._watch = bus.watch(self.keys.alive_all())
@@ -123,11 +131,16 @@ class WorldNode:
             except PeerMessageError as exc:
                 self._drop(exc.reason)
                 continue
-            if 0 <= i < self.n:
-                self.alive[i] = alive
-                self.seen[i] |= alive
-                if not alive:
-                    log.info("world: agent %d left", i)
+            if not 0 <= i < self.n:
+                continue
+            if alive:
+                self.departures.returned(i)
+                self.alive[i] = self.seen[i] = True
+            elif self.alive[i]:
+                self.departures.vanished(i, self.clock.monotonic())
+        for i in self.departures.due(self.clock.monotonic(), self.bus.up()):
+            self.alive[i] = False
+            log.info("world: agent %d left", i)
 
     def _commands(self) -> None:
         for key, data in self._cmd_sub.drain():
