@@ -10,6 +10,14 @@ spatial cell's key and sends its velocity command to its vehicle. This module ow
 (cells, membership, the receive path and its radius rule), `agent.report` what the node tells
 (its broadcast, its status to monitors, its counters).
 
+Bus loss (`lost_timeout_s`): an agent that has heard peers, then hears none for `lost_timeout_s`
+while its bus is down, is lost: its vehicle holds (MAVLink: the autopilot's hold mode, LOITER or
+AUTO.LOITER; the bus vehicle: a zero velocity command, a braked hover), its status and broadcast
+say "lost", and it keeps ticking and broadcasting, so that it resumes as soon as the bus is back.
+An agent that never heard anyone is not lost (the rally point of `agent.liveness` is for it), nor
+is one whose peers are only out of range while the bus is up. The idle timeout does not count
+while the bus is down: a lost router is waited out, like a lost MAVLink link.
+
 Clocks: the node reads time and sleeps through its `Clock` only. Under `Pacing.LOCKSTEP` it
 answers each tick the world announces (its vehicle state carries the tick number) and uses
 simulated time, so runs are reproducible; under `Pacing.REALTIME` it ticks at the control rate
@@ -28,7 +36,7 @@ import numpy as np
 
 from agent.brain import Brains, TickInput
 from agent.chart import Chart
-from agent.peers import PeerLink, peer_state, readings
+from agent.peers import MEMBERSHIP_GRACE_S, PeerLink, peer_state, readings
 from agent.report import NodeStats, StatusReporter, to_broadcast, worse_status
 from agent.vehicle import BusVehicle, Vehicle, VehicleError
 from protocol.bus import Bus
@@ -48,6 +56,7 @@ HOLD_POLL_S = 0.002  # loop period while holding
 LOCKSTEP_POLL_S = 0.0005  # loop period while waiting for the world's next tick
 REALTIME_MAX_SLEEP_S = 0.05  # longest sleep towards the next realtime tick
 FIRST_STATE_POLL_S = 0.01  # loop period in realtime before the first vehicle state
+LOST_TIMEOUT_S = 2.0  # no peer heard for this long, bus down: the vehicle holds
 
 
 class AgentNode:
@@ -66,6 +75,8 @@ class AgentNode:
         obstacle_capacity: int = MAX_OBSTACLE_PARTS,
         clock: Clock | None = None,
         vehicle: Vehicle | None = None,
+        membership_grace_s: float = MEMBERSHIP_GRACE_S,
+        lost_timeout_s: float = LOST_TIMEOUT_S,
     ) -> None:
         s = scenario
         self.id = agent_id
@@ -90,6 +101,9 @@ class AgentNode:
         self.done = False
         self.started = False
         self.holding = False
+        self.lost = False  # no bus, no peer for lost_timeout_s: holding until the bus is back
+        self.lost_timeout_s = lost_timeout_s
+        self._heard_s: float | None = None  # agent time of the last peer broadcast
         self._hold_seq = -1
         self._closed = False
         # Nothing in a flight is farther from the origin than this (a bound for plausibility).
@@ -103,6 +117,7 @@ class AgentNode:
             self.stats,
             extent_m=self._extent_m,
             drop=self._drop,
+            grace_s=membership_grace_s,
         )
         self.inbox = self.link.inbox
         self._mission_sub = bus.subscribe(self.keys.mission(), capacity=16)
@@ -224,6 +239,9 @@ class AgentNode:
             inbox_mask=pmask,
         )
         out = self.brains.tick(inp)
+        self._lost_state(sim_now, len(peers))
+        if self.lost:  # brake to a hover; the autopilot holds on its own
+            out = replace(out, command_m_s=np.zeros((1, 3)))
         if not (np.isfinite(out.command_m_s).all() and np.isfinite(out.broadcast.error_m).all()):
             # Never fly or say a non-finite value: hover, count it, keep going.
             self._drop("internal_non_finite", f"tick {tick}")
@@ -256,9 +274,29 @@ class AgentNode:
         )
         return cmd
 
+    def _lost_state(self, now_s: float, heard: int) -> None:
+        """Enter or leave the lost state (see the module's docstring) at agent time `now_s`,
+        having heard `heard` peer broadcasts this tick."""
+        if heard:
+            self._heard_s = now_s
+        silent = self._heard_s is not None and now_s - self._heard_s > self.lost_timeout_s
+        lost = silent and not self.link.bus_up
+        if lost and not self.lost:
+            self.lost = True
+            log.warning(
+                "agent %d: lost: no bus, no peer for %.1f s; holding", self.id, self.lost_timeout_s
+            )
+            self.vehicle.hold()
+        elif self.lost and self.link.bus_up:
+            self.lost = False
+            log.info("agent %d: the bus is back; resuming", self.id)
+            if not self.holding:
+                self.vehicle.resume()
+
     def _status(self) -> str:
         """The worse of the node's and its vehicle's state: what the peers are told."""
-        return worse_status(self.status, self.vehicle.status)
+        own = worse_status(self.status, "lost") if self.lost else self.status
+        return worse_status(own, self.vehicle.status)
 
     # The loop -------------------------------------------------------------------------------
     def _latest_state(self) -> VehicleState | None:
@@ -294,6 +332,8 @@ class AgentNode:
                 continue
             if self.lockstep:
                 if state is None:
+                    if not self.link.bus.up():  # the world cannot tick us: wait the bus out
+                        last = clock.monotonic()
                     if clock.monotonic() - last > idle_timeout_s:
                         log.warning(
                             "agent %d: no vehicle state for %.0f s", self.id, idle_timeout_s
@@ -308,7 +348,10 @@ class AgentNode:
             if state is not None:
                 self._last_state, last = state, clock.monotonic()
             if self._last_state is None or clock.monotonic() < next_tick:
-                # A lost MAVLink link is waited out: the autopilot's failsafe holds meanwhile.
+                # A lost MAVLink link is waited out: the autopilot's failsafe holds meanwhile;
+                # so is a lost bus (its state is polled in `membership`).
+                if not self.link.bus_up:
+                    last = clock.monotonic()
                 if clock.monotonic() - last > idle_timeout_s and self.vehicle.status != "lost":
                     return
                 # Sleep to the tick (everything that arrives meanwhile waits in its queue):

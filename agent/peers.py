@@ -3,7 +3,10 @@
 `PeerLink` owns, for one agent node:
 - the spatial-cell subscriptions and the broadcast publisher (`follow_cell`): the node subscribes
   to the 27 cells (size R) around its own and publishes on its own cell's key;
-- the members of the formation, from the liveliness watch (`membership`);
+- the members of the formation, from the liveliness watch (`membership`): a member whose token
+  vanished leaves only after `grace_s` seconds of bus-up time without it coming back
+  (`protocol.bus.Departures`), so a router loss, which takes every token at once and gives them
+  back on reconnection, re-slots nobody; a real departure costs the formation `grace_s` more;
 - the receive path (`receive`): drain, decode, the sender and plausibility checks, the link
   impairment model, the radius rule (a broadcast whose sender was farther than R is never used),
   sequence gaps and receive ages. A peer's bad message is dropped through `drop(reason, detail)`
@@ -22,7 +25,7 @@ import numpy as np
 
 from agent.report import NodeStats
 from agent.tables import PeerState
-from protocol.bus import Bus, LivelinessWatch, Publisher, Subscription
+from protocol.bus import Bus, Departures, LivelinessWatch, Publisher, Subscription
 from protocol.cells import cell_of, cell_size_for, neighbour_cells
 from protocol.clock import Clock, Pacing
 from protocol.errors import PeerMessageError
@@ -31,8 +34,11 @@ from protocol.keys import Keys
 from protocol.messages import AgentBroadcast, decode
 from protocol.scenario import Scenario
 
-__all__ = ["KEY_IDS_MAX", "PeerLink", "peer_state", "readings"]
+__all__ = ["KEY_IDS_MAX", "MEMBERSHIP_GRACE_S", "PeerLink", "peer_state", "readings"]
 
+# A departure counts after this long without the token (bus up); a Zenoh client finds a restarted
+# router within protocol.zenoh_bus.RETRY_MAX_MS and its tokens are declared again at once.
+MEMBERSHIP_GRACE_S = 1.0
 KEY_IDS_MAX = 4096  # peer keys remembered (keys of departed or moving peers are forgotten)
 AGES_MAX = 50_000  # receive-age samples kept for the summary
 
@@ -85,6 +91,7 @@ class PeerLink:
         *,
         extent_m: float,
         drop: Callable[[str, str], None],
+        grace_s: float = MEMBERSHIP_GRACE_S,
     ) -> None:
         self.id = agent_id
         self.scenario = scenario
@@ -98,6 +105,8 @@ class PeerLink:
             LinkImpairment.from_config(scenario.comms, scenario.seed), agent_id
         )
         self.members: set[int] = {agent_id}
+        self.departures = Departures(grace_s)
+        self.bus_up = True  # as of the last `membership()`
         self.publisher: Publisher | None = None  # on our own cell's key, once it is known
         self._extent_m = extent_m
         self._drop = drop
@@ -128,8 +137,11 @@ class PeerLink:
 
     # Who the members are -------------------------------------------------------------------
     def membership(self) -> tuple[list[int], bool]:
-        """Apply the liveliness changes: (the members that left, whether the members changed)."""
-        changed, departed = False, []
+        """Apply the liveliness changes: (the members that left, whether the members changed).
+        A vanished member is pending (still a member) until `Departures` says it left."""
+        changed = False
+        now = self.clock.monotonic()
+        self.bus_up = self.bus.up()
         for key, alive in self._watch.drain():
             try:
                 i = self.keys.parse_alive(key)
@@ -139,13 +151,16 @@ class PeerLink:
             if not 0 <= i < self.scenario.agents.count:
                 self._drop("unknown_member", key)
                 continue
-            if alive and i not in self.members:
-                self.members.add(i)
-                changed = True
-            elif not alive and i in self.members and i != self.id:
-                self.members.discard(i)
-                departed.append(i)
-                changed = True
+            if alive:
+                if not self.departures.returned(i) and i not in self.members:
+                    self.members.add(i)
+                    changed = True
+            elif i in self.members and i != self.id:
+                self.departures.vanished(i, now)
+        departed = [i for i in self.departures.due(now, self.bus_up) if i in self.members]
+        for i in departed:
+            self.members.discard(i)
+            changed = True
         return departed, changed
 
     # What they said ------------------------------------------------------------------------
