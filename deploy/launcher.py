@@ -265,6 +265,19 @@ class Launcher:
             os.kill(p.pid, signal.SIGKILL)
         p.wait()
 
+    def restart_router(self) -> None:
+        """Start the router again on the same endpoint (after `kill("router")`: the router-loss
+        drill); the clients find it on their own (`protocol.zenoh_bus`)."""
+        old = self.procs["router"]
+        if old.poll() is None:
+            raise LaunchError("the router is still running; kill it first")
+        logs = self.out_dir / "logs"
+        with suppress(OSError):  # keep the first router's log
+            (logs / "router.log").replace(logs / f"router-{old.pid}.log")
+        router = self._spawn("router", _cli("router", "--listen", self.endpoint))
+        self.killed.discard("router")
+        wait_listening(router, self.port, 20.0, self.out_dir / "logs/router.log")
+
     def wait_world(
         self, timeout_s: float, progress: Callable[[int, int], None] | None = None
     ) -> int:
