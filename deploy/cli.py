@@ -144,6 +144,13 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
         metavar="ENDPOINT",
         help="endpoint to listen on (default tcp/127.0.0.1:7447)",
     )
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="another router to join (a router-to-router mesh; retried while it is away); "
+        "clients then list several routers with --connect",
+    )
     p = sub.add_parser("world", help="the simulated vehicles, obstacles and wind, on the bus")
     p.add_argument("scenario", help="name or path")
     _add_net(p)
@@ -240,7 +247,7 @@ def _run_process(args: argparse.Namespace) -> int:
     from protocol.zenoh_bus import DEFAULT_ENDPOINT
 
     if args.command == "router":
-        return nodes.run_router(args.listen or [DEFAULT_ENDPOINT])
+        return nodes.run_router(args.listen or [DEFAULT_ENDPOINT], args.connect or [])
     if args.command == "autopilots":
         return nodes.run_autopilots(
             args.scenario, base_port=args.mavlink, host=args.host, duration_s=args.duration

@@ -6,7 +6,9 @@ SIGHUP: then every process gets SIGTERM at once, SIGKILL after the grace period,
 `StopSignalError` names the signal. On Linux each child also gets SIGTERM from the kernel if the
 launcher dies without cleaning up (SIGKILL; PR_SET_PDEATHSIG). The router listens on a free
 loopback port outside the kernel's ephemeral range (deploy.ports) and is started again on another
-one if it cannot listen. Every process logs to `OUT/logs/NAME.log`. The run's scenario is the
+one if it cannot listen. With `routers=2` a second router ("router-b", on another free port)
+joins the first one (a router-to-router mesh) and every client lists both: killing either one
+leaves the swarm on the other. Every process logs to `OUT/logs/NAME.log`. The run's scenario is the
 resolved `OUT/scenario.json`, so that the world and every agent fly exactly the same settings.
 """
 
@@ -139,6 +141,8 @@ class Launcher:
     # simulated physics and the transport keep time and the agents share what is left.
     agent_nice: int = 0
     port: int = 0
+    routers: int = 1  # 2: a second router meshed with the first; clients list both
+    port_b: int = 0
     grace_s: float = 5.0
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     killed: set[str] = field(default_factory=set)
@@ -148,6 +152,12 @@ class Launcher:
     @property
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
+
+    @property
+    def endpoints(self) -> list[str]:
+        """Every router's endpoint, the primary first (what the clients connect to)."""
+        second = [f"tcp/127.0.0.1:{self.port_b}"] if self.routers > 1 else []
+        return [self.endpoint, *second]
 
     def _spawn(
         self, name: str, argv: list[str], nice: int = 0, runtime: str = HUB_RUNTIME
@@ -223,10 +233,22 @@ class Launcher:
                     raise
                 log.warning("the router could not listen on port %d; another port", self.port)
 
+    def _start_second_router(self) -> None:
+        if not self.port_b:
+            self.port_b = free_port()
+        argv = ["router", "--listen", self.endpoints[1], "--connect", self.endpoint]
+        router = self._spawn("router-b", _cli(*argv))
+        wait_listening(router, self.port_b, 20.0, self.out_dir / "logs/router-b.log")
+
     def _start(self) -> None:
+        if self.routers not in (1, 2):
+            raise LaunchError(f"routers: expected 1 or 2, got {self.routers}")
         self._start_router()
+        if self.routers == 2:
+            self._start_second_router()
         self._check_signal()
-        common = ["--connect", self.endpoint, "--swarm", self.swarm, "--clock", self.clock]
+        common = [a for e in self.endpoints for a in ("--connect", e)]
+        common += ["--swarm", self.swarm, "--clock", self.clock]
         world = ["--out", str(self.out_dir), "--quiet"]
         if self.vehicles == "mavlink":
             if not self.mavlink_base_port:
@@ -294,7 +316,7 @@ class Launcher:
                 for n, p in self.procs.items()
                 if n != "world"
                 and p.poll() is not None
-                and (n == "router" or p.returncode != 0)
+                and (n.startswith("router") or p.returncode != 0)
                 and n not in self.killed
             ]
             if dead:
@@ -326,19 +348,20 @@ class Launcher:
         """Stop every process this launcher started. After a normal run the agents first get
         the grace period to leave on their own (the world's "done"); `at_once` (or a stop signal)
         skips that. Then SIGTERM, and SIGKILL after the grace period; the router last."""
-        others = [n for n in self.procs if n not in ("router", "world")]
+        routers = [n for n in self.procs if n.startswith("router")]
+        others = [n for n in self.procs if n not in routers and n != "world"]
         if not at_once and self.signalled is None:
             self._wait(others, time.monotonic() + self.grace_s, until_signal=True)
         for name, p in self.procs.items():
-            if p.poll() is None and name != "router":
+            if p.poll() is None and name not in routers:
                 with suppress(ProcessLookupError):
                     p.send_signal(signal.SIGTERM)
-        self._wait([n for n in self.procs if n != "router"], time.monotonic() + self.grace_s)
-        router = self.procs.get("router")
-        if router is not None and router.poll() is None:
-            with suppress(ProcessLookupError):
-                router.send_signal(signal.SIGTERM)
-            self._wait(["router"], time.monotonic() + self.grace_s)
+        self._wait([n for n in self.procs if n not in routers], time.monotonic() + self.grace_s)
+        for name in routers:
+            if self.procs[name].poll() is None:
+                with suppress(ProcessLookupError):
+                    self.procs[name].send_signal(signal.SIGTERM)
+        self._wait(routers, time.monotonic() + self.grace_s)
         for p in self.procs.values():
             if p.poll() is None:
                 with suppress(ProcessLookupError):

@@ -41,11 +41,16 @@ def _mavlink_ports(flag: str, base_port: int, n: int) -> list[int]:
     return [base_port + i for i in range(n)]
 
 
-def run_router(listen: Sequence[str]) -> int:
-    """A Zenoh router (no zenohd binary needed) until SIGTERM or Ctrl-C."""
+def run_router(listen: Sequence[str], connect: Sequence[str] = ()) -> int:
+    """A Zenoh router (no zenohd binary needed) until SIGTERM or Ctrl-C; joined to the routers
+    at `connect`, if any (a mesh)."""
     stop = _stop_event()
-    session = open_router(listen)
-    print(f"skyflock router listening on {', '.join(listen)} (multicast scouting off)", flush=True)
+    session = open_router(listen, connect)
+    joined = f"; joining {', '.join(connect)}" if connect else ""
+    print(
+        f"skyflock router listening on {', '.join(listen)}{joined} (multicast scouting off)",
+        flush=True,
+    )
     try:
         while not stop.wait(0.5):
             pass
