@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shlex
 from pathlib import Path
@@ -18,6 +19,13 @@ def test_client_config_connects_to_a_router_with_scouting_off() -> None:
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert conf.get_json("scouting/gossip/enabled") == "false"
     assert conf.get_json("connect/endpoints").startswith('["tcp/')
+
+
+def test_client_config_lists_two_routers_and_retries_a_lost_one_soon() -> None:
+    conf = zenoh_config("client", config_file=HERE / "zenoh-client.json5")
+    assert len(json.loads(conf.get_json("connect/endpoints"))) == 2
+    assert conf.get_json("connect/exit_on_failure") == "false"
+    assert json.loads(conf.get_json("connect/retry"))["period_max_ms"] <= 1000
 
 
 def test_systemd_unit_runs_an_agent_command_the_cli_accepts() -> None:
