@@ -12,11 +12,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from protocol.errors import ConfigError
-from protocol.scenario import Scenario
 
 __all__ = [
     "SUMMARY_KEYS",
-    "check_inproc_options",
     "impairment_flag",
     "rounded",
     "run_paper",
@@ -38,20 +36,6 @@ def run_scenarios() -> int:
 def impairment_flag(field: str) -> str:
     """The `skyflock run` flag that sets `[comms]` field `field`: `latency_ms` -> `--latency-ms`."""
     return "--" + field.replace("_", "-")
-
-
-def check_inproc_options(scenario: Scenario, *, flags: Mapping[str, float]) -> None:
-    """Refuse an impaired run in-process (it would fly clean), naming the flag that asked for
-    it, or the scenario's field. `scenario` has the `flags` applied already."""
-    from deploy.inproc import refuse_impairment  # scipy and the algorithm: not at CLI import
-
-    try:
-        refuse_impairment(scenario)
-    except ConfigError as exc:
-        field = exc.path.removeprefix("scenario.comms.")
-        if field in flags:
-            raise ConfigError(impairment_flag(field), exc.expected, exc.got) from None
-        raise
 
 
 def rounded(value: object, digits: int = 3) -> object:
@@ -112,7 +96,6 @@ def run_run(
         scenario = validate_scenario(replace(scenario, comms=comms))
     if backend == "inproc":  # fly() refuses these too; here before anything is written
         refuse_for_inproc(clock=clock, vehicles=vehicles)
-        check_inproc_options(scenario, flags=impairment)  # naming the flag, not the field
     out_dir = out if out is not None else Path("out") / scenario.name
     metrics = fly_and_report(
         scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles

@@ -13,13 +13,22 @@ drives, with the same stop rules). Deterministic for a given scenario and seed.
 broadcasts reach nobody, its vehicle hovers and is recorded as not alive (as the world node
 records an agent whose process has died), and the others are not told (no liveliness here: they
 notice by the peer timeout).
+
+Link impairment (`[comms]` latency, jitter, dropout, burst) is applied to each (sender, receiver)
+delivery with the receive path's decisions (`protocol.impairment_batch`: the same function of
+seed, sender, receiver and sequence number). A broadcast sent at tick t reaches the receivers
+within the radius at tick t + 1 (the unimpaired delivery); its delay d there counts from that
+tick, and it is used at the first tick at or after it, i.e. ceil(d / dt) ticks later: any delay
+below one tick costs one tick, as in the agent process's delay heap under the lockstep clock.
+The radius is checked when the message is offered and again, against the receiver's position,
+when it is used (the receive path's rule). An unimpaired run takes the direct path, unchanged.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -29,22 +38,11 @@ from agent.chart import Chart
 from agent.tables import PeerState
 from protocol.errors import ConfigError
 from protocol.impairment import impairing_fields
+from protocol.impairment_batch import BatchImpairment
 from protocol.scenario import Scenario
 from world.world import Progress, RunResult, World
 
-__all__ = ["radius_pairs", "refuse_impairment", "run_inproc"]
-
-
-def refuse_impairment(scenario: Scenario) -> None:
-    """Raise a ConfigError naming the first `[comms]` field that impairs delivery: this runner
-    delivers every in-radius broadcast one tick later, so an impaired run would fly clean."""
-    for name in impairing_fields(scenario.comms):
-        raise ConfigError(
-            f"scenario.comms.{name}",
-            "no impairment with --backend inproc (it does not apply link impairment; "
-            "use --backend processes)",
-            getattr(scenario.comms, name),
-        )
+__all__ = ["Deliveries", "radius_pairs", "run_inproc"]
 
 
 def radius_pairs(
@@ -63,6 +61,89 @@ def radius_pairs(
     return rows[keep], cols[keep]
 
 
+class Deliveries:
+    """The impaired deliveries in flight: which receiver gets which tick's broadcast of which
+    sender, and at which tick (module docstring)."""
+
+    def __init__(self, impairment: BatchImpairment, dt_s: float, radius_m: float) -> None:
+        self.impairment = impairment
+        self.dt_s = dt_s
+        self.radius_m = radius_m
+        # Per sent tick: (its outbox, due tick, receiver rows, sender rows) still in flight.
+        self._flight: list[tuple[TickOutput, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.offered = 0
+        self.dropped = 0
+
+    def __len__(self) -> int:
+        return sum(len(due) for _, due, _, _ in self._flight)
+
+    def offer(self, outbox: TickOutput, rows: np.ndarray, cols: np.ndarray, tick: int) -> None:
+        """Receivers `rows` got the broadcasts of senders `cols` of `outbox` at `tick`."""
+        seq = outbox.broadcast.seq
+        if cols.shape[0] == 0:
+            return
+        if (seq != seq[0]).any():
+            raise ValueError("the in-process agents broadcast with one sequence number per tick")
+        delay = self.impairment.decide(rows, cols, int(seq[0]))
+        kept = ~np.isnan(delay)
+        self.offered += int(cols.shape[0])
+        self.dropped += int((~kept).sum())
+        rows, cols, delay = rows[kept], cols[kept], delay[kept]
+        if rows.shape[0] == 0:
+            return
+        self._flight.append((outbox, due_ticks(tick, delay, self.dt_s), rows, cols))
+
+    def take(
+        self, tick: int, pos_m: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, TickOutput | None]:
+        """(receiver rows, rows of the combined outbox, combined outbox) due at `tick`, within
+        the radius of each receiver at `pos_m`; sorted by receiver, sender, then sequence.
+        None instead of an outbox when nothing is due."""
+        parts, rest, offset = [], [], 0
+        for outbox, due, rows, cols in self._flight:
+            now = due <= tick
+            if now.any():
+                parts.append((outbox, rows[now], cols[now] + offset))
+                offset += outbox.broadcast.sender.shape[0]
+            if not now.all():
+                rest.append((outbox, due[~now], rows[~now], cols[~now]))
+        self._flight = rest
+        if not parts:
+            none = np.zeros(0, dtype=np.int64)
+            return none, none, None
+        combined = _concat_outboxes([p[0] for p in parts])
+        rows = np.concatenate([p[1] for p in parts])
+        idx = np.concatenate([p[2] for p in parts])
+        near = np.linalg.norm(combined.broadcast.pos_m[idx] - pos_m[rows], axis=1)
+        keep = near <= self.radius_m
+        rows, idx = rows[keep], idx[keep]
+        b = combined.broadcast
+        order = np.lexsort((b.seq[idx], b.sender[idx], rows))
+        return rows[order], idx[order], combined
+
+
+def due_ticks(tick: int, delay_s: np.ndarray, dt_s: float) -> np.ndarray:
+    """The first tick j >= `tick` with j dt >= tick dt + delay (the delay heap's `due <= now`)."""
+    due_s = tick * dt_s + delay_s
+    j = tick + np.ceil(delay_s / dt_s).astype(np.int64)
+    j = np.where((j - 1 >= tick) & ((j - 1) * dt_s >= due_s), j - 1, j)
+    return np.where(j * dt_s < due_s, j + 1, j)
+
+
+def _concat_outboxes(outs: list[TickOutput]) -> TickOutput:
+    """The rows of several ticks' outputs one after the other (the broadcast and obstacles)."""
+    if len(outs) == 1:
+        return outs[0]
+    b = [o.broadcast for o in outs]
+    cat = {f.name: np.concatenate([getattr(x, f.name) for x in b]) for f in fields(PeerState)}
+    return replace(
+        outs[0],
+        broadcast=PeerState(**cat),
+        obstacle_points_m=np.concatenate([o.obstacle_points_m for o in outs]),
+        obstacle_mask=np.concatenate([o.obstacle_mask for o in outs]),
+    )
+
+
 def _tick(
     brains: Brains,
     now_s: float,
@@ -71,19 +152,26 @@ def _tick(
     outbox: TickOutput | None,
     chart: Chart,
     heard: np.ndarray,
+    deliveries: Deliveries | None = None,
 ) -> TickOutput:
     """One tick of every agent: its own vehicle, sensor and obstacle map, and the broadcasts its
-    peers sent in the previous tick from within the broadcast radius."""
+    peers sent in the previous tick from within the broadcast radius (through `deliveries`
+    when the links are impaired)."""
     points, mask = chart.merge(world.pos, *sensed)
+    if outbox is not None:
+        radius = world.s.comms.broadcast_radius_m
+        rows, cols = radius_pairs(outbox.broadcast.pos_m, world.pos, radius)
+        if not heard.all():
+            rows, cols = rows[heard[cols]], cols[heard[cols]]
+        if deliveries is not None:
+            deliveries.offer(outbox, rows, cols, world.tick + 1)
+    if deliveries is not None:
+        rows, cols, outbox = deliveries.take(world.tick + 1, world.pos)
     if outbox is None:
         rows = cols = np.zeros(0, dtype=np.int64)
         inbox = PeerState.none()
         in_pts, in_mask = points[:0], mask[:0]
     else:
-        radius = world.s.comms.broadcast_radius_m
-        rows, cols = radius_pairs(outbox.broadcast.pos_m, world.pos, radius)
-        if not heard.all():
-            rows, cols = rows[heard[cols]], cols[heard[cols]]
         inbox = outbox.broadcast
         in_pts, in_mask = outbox.obstacle_points_m[cols], outbox.obstacle_mask[cols]
     return brains.tick(
@@ -107,9 +195,8 @@ def run_inproc(
     progress: Progress | None = None,
     lost: Mapping[int, float] | None = None,
 ) -> RunResult:
-    """Fly `scenario` with every agent in this process (refused if it asks for impairment);
-    the agents in `lost` are cut off from the given times on (module docstring)."""
-    refuse_impairment(scenario)
+    """Fly `scenario` with every agent in this process, its links impaired as its `[comms]`
+    asks; the agents in `lost` are cut off from the given times on (module docstring)."""
     s = scenario
     world = World(s, {"scenario": s.name, "seed": s.seed, "backend": "inproc"}, progress=progress)
     n = s.agents.count
@@ -130,12 +217,16 @@ def run_inproc(
         if not 0 <= int(i) < n:
             raise ConfigError("lost", f"agent ids in [0, {n})", i)
         lost_at[int(i)] = float(t)
+    deliveries = None
+    if impairing_fields(s.comms):
+        impairment = BatchImpairment(s.comms, s.seed, np.arange(n))
+        deliveries = Deliveries(impairment, s.dt_s, s.comms.broadcast_radius_m)
     outbox: TickOutput | None = None
     t0 = time.perf_counter()
     while True:
         now_s = (world.tick + 1) * s.dt_s
         alive = lost_at > now_s
-        out = _tick(brains, now_s, world, world.sense(), outbox, chart, alive)
+        out = _tick(brains, now_s, world, world.sense(), outbox, chart, alive, deliveries)
         if not alive.all():
             out = replace(out, command_m_s=np.where(alive[:, None], out.command_m_s, 0.0))
         st = brains.structure

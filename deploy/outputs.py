@@ -42,7 +42,7 @@ def fly(
     frames = scenario.frames
     label = f"{scenario.name} ({scenario.agents.count} agents, {backend})"
     if backend == "inproc":
-        refuse_for_inproc(clock=clock, vehicles=vehicles)  # and run_inproc refuses impairment
+        refuse_for_inproc(clock=clock, vehicles=vehicles)
         with progress_bar(frames, label, quiet) as bar:
             return run_inproc(scenario, progress=bar)
     if backend != "processes":

@@ -12,7 +12,6 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -323,10 +322,6 @@ def test_world_and_agent_fly_through_the_router_of_their_zenoh_config(
     ("argv", "named", "value"),
     [
         (["--clock", "realtime"], "--clock", "realtime"),
-        (["--latency-ms", "50"], "--latency-ms", "50.0"),
-        (["--jitter-ms", "5"], "--jitter-ms", "5.0"),
-        (["--dropout", "0.2"], "--dropout", "0.2"),
-        (["--dropout", "0.2", "--burst", "3"], "--dropout", "0.2"),
         (["--vehicles", "mavlink"], "--vehicles", "mavlink"),
     ],
 )
@@ -338,35 +333,6 @@ def test_inproc_refuses_what_it_would_ignore(
     assert code == 2
     assert f"skyflock: {named}: expected" in err
     assert value in err and "--backend inproc" in err and "processes" in err
-
-
-@pytest.mark.parametrize("field", ["latency_ms", "jitter_ms", "dropout"])
-def test_inproc_refuses_a_scenario_files_impairment(
-    field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    src = (Path(cli.__file__).parent / "scenarios" / "formation.toml").read_text()
-    value = {"latency_ms": 40.0, "jitter_ms": 5.0, "dropout": 0.1, "burst": 2.0}[field]
-    extra = f"{field} = {value}\n"
-    path = tmp_path / "impaired.toml"
-    assert "[comms]" not in src
-    path.write_text(f"{src}\n[comms]\n{extra}")
-    assert getattr(load_scenario(str(path)).comms, field) == value
-    code = cli.main(["run", str(path), "--backend", "inproc", "--no-plots", "--quiet"])
-    err = capsys.readouterr().err
-    assert code == 2
-    assert f"scenario.comms.{field}: expected no impairment with --backend inproc" in err
-
-
-def test_check_inproc_options_accepts_what_impairs_nothing() -> None:
-    """Zeros, and a burst length without loss, impair nothing: accepted in-process."""
-    s = load_scenario("formation")
-    zeros = {"latency_ms": 0.0, "jitter_ms": 0.0, "dropout": 0.0, "burst": 3.0}
-    commands.check_inproc_options(replace(s, comms=replace(s.comms, **zeros)), flags=zeros)
-    with pytest.raises(ConfigError, match="scenario.comms.dropout"):
-        commands.check_inproc_options(replace(s, comms=replace(s.comms, dropout=0.1)), flags={})
-    with pytest.raises(ConfigError, match="--dropout"):
-        flags = {"dropout": 0.1}
-        commands.check_inproc_options(replace(s, comms=replace(s.comms, **flags)), flags=flags)
 
 
 @pytest.mark.parametrize(

@@ -141,14 +141,3 @@ def test_run_option_on_both_backends(case: str, backend: str, tmp_path: Path) ->
         arrive_radius_m=s.route.arrive_radius_m,
     )
     assert recomputed["arrived"] == m["arrived"]  # the world's verdict, read back
-
-
-def test_the_in_process_runner_refuses_impairment_itself() -> None:
-    """Not only the command line: a library caller of run_inproc is refused too."""
-    from deploy.inproc import run_inproc
-    from protocol.errors import ConfigError
-    from protocol.scenario_file import parse_scenario
-
-    s = parse_scenario("[agents]\ncount = 3\n[comms]\ndropout = 0.1\n")
-    with pytest.raises(ConfigError, match=r"scenario\.comms\.dropout"):
-        run_inproc(s)
