@@ -117,6 +117,42 @@ def _add_paper(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="robustness curves: fly a grid of network and swarm settings in-process",
+        description="Fly SCENARIO in-process (the same link impairment as the agent processes) "
+        "over the product of the axis values given and seeds 0..K-1, on every core, and write "
+        "DIR/sweep.csv, DIR/sweep.json (one row per grid point, over the seeds) and "
+        "DIR/sweep-AXIS.png (success rate, collisions, formation and recovery frames and "
+        "minimum separation against each axis that varies). Each run is kept in "
+        "DIR/runs/*.json as it ends: run the same command again to resume. With no axis "
+        "given the default grid is --latency-ms 0,200,1000 --dropout 0,0.3,0.8 --burst 0,5 "
+        "over 2 seeds: 36 runs of demo, measured at 17-34 s each on a loaded 2-core host, "
+        "about 10-20 minutes with two workers (under 30). An axis not given keeps the "
+        "scenario's value.",
+    )
+    p.add_argument("scenario", nargs="?", default="demo", help="name or path (default: demo)")
+    for flag, what in (
+        ("--latency-ms", "one-way latencies, ms"),
+        ("--jitter-ms", "jitters (uniform extra delay in [0, J] ms)"),
+        ("--dropout", "long-run loss fractions in [0, 1)"),
+        ("--burst", "mean loss burst lengths, messages (0: independent)"),
+        ("--radius-m", "broadcast radii, m"),
+        ("--agents", "agent counts"),
+    ):
+        p.add_argument(flag, metavar="V,V,...", help=f"{what}, comma-separated")
+    p.add_argument(
+        "--formation", metavar="S,S,...", help="shapes, comma-separated (line, circle, ...)"
+    )
+    p.add_argument("--seeds", type=int, default=2, help="seeds per grid point (default 2)")
+    p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
+    p.add_argument("--max-duration-s", type=float, help="cap every run's simulated time")
+    p.add_argument("--out", type=Path, help="output folder (default out/sweep/SCENARIO)")
+    p.add_argument("--no-plots", action="store_true", help="only the table")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
 def _add_net(p: argparse.ArgumentParser) -> None:
     from protocol.zenoh_bus import DEFAULT_ENDPOINT
 
@@ -231,6 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     sub.add_parser("scenarios", help="list the shipped scenarios")
     _add_paper(sub)
+    _add_sweep(sub)
     _add_processes(sub)
     return parser
 
@@ -335,6 +372,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                 jobs=args.jobs,
                 max_duration_s=args.max_duration_s,
                 agents=args.agents,
+            )
+        if args.command == "sweep":
+            axes = {
+                name: getattr(args, name)
+                for name in ("latency_ms", "jitter_ms", "dropout", "burst", "radius_m", "agents")
+            }
+            axes["shape"] = args.formation
+            return commands.run_sweep_command(
+                args.scenario,
+                axes={k: v for k, v in axes.items() if v is not None},
+                seeds=args.seeds,
+                jobs=args.jobs,
+                max_duration_s=args.max_duration_s,
+                out=args.out,
+                plots=not args.no_plots,
+                quiet=args.quiet,
             )
     except ConfigError as exc:
         print(f"skyflock: {exc}", file=sys.stderr)

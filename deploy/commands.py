@@ -1,4 +1,4 @@
-"""The typed functions behind `skyflock scenarios`, `skyflock run` and `skyflock paper`.
+"""The typed functions behind `skyflock scenarios`, `run`, `paper` and `sweep`.
 
 deploy.cli parses the command line and calls these; they import the runners (and numpy, scipy,
 matplotlib with them) only when called, so that parsing stays light for every agent process.
@@ -19,6 +19,7 @@ __all__ = [
     "rounded",
     "run_paper",
     "run_run",
+    "run_sweep_command",
     "run_scenarios",
 ]
 
@@ -133,5 +134,39 @@ def run_paper(
         jobs=jobs,
         max_duration_s=max_duration_s,
         agents=agents,
+    )
+    return 0
+
+
+def run_sweep_command(
+    scenario_ref: str,
+    *,
+    axes: Mapping[str, str],
+    seeds: int,
+    jobs: int | None,
+    max_duration_s: float | None,
+    out: Path | None,
+    plots: bool,
+    quiet: bool,
+) -> int:
+    """`skyflock sweep`: `axes` maps an axis name (deploy.sweep.AXES) to its flag's text."""
+    from deploy.sweep import parse_axis, run_sweep
+
+    parsed = {name: parse_axis(name, text) for name, text in axes.items()}
+    out_dir = out if out is not None else Path("out") / "sweep" / Path(scenario_ref).stem
+    table = run_sweep(
+        scenario_ref,
+        out_dir,
+        axes=parsed or None,
+        seeds=seeds,
+        jobs=jobs,
+        max_duration_s=max_duration_s,
+        plots=plots,
+        quiet=quiet,
+    )
+    for row in table:
+        print(json.dumps(rounded(row)))
+    print(
+        f"wrote {out_dir}/sweep.csv, sweep.json" + (" and plots" if plots else ""), file=sys.stderr
     )
     return 0
