@@ -19,7 +19,9 @@ delivery with the receive path's decisions (`protocol.impairment_batch`: the sam
 seed, sender, receiver and sequence number). A broadcast sent at tick t reaches the receivers
 within the radius at tick t + 1 (the unimpaired delivery); its delay d there counts from that
 tick, and it is used at the first tick at or after it, i.e. ceil(d / dt) ticks later: any delay
-below one tick costs one tick, as in the agent process's delay heap under the lockstep clock.
+below one tick costs one tick, as in the agent process's delay heap under the lockstep clock
+(`due_ticks` compares the same float sums, so a delay of exactly k ticks costs k + 1 at the ticks
+where tick dt + d rounds up, there and here alike).
 The radius is checked when the message is offered and again, against the receiver's position,
 when it is used (the receive path's rule). An unimpaired run takes the direct path, unchanged.
 """
