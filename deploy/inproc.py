@@ -22,12 +22,15 @@ tick, and it is used at the first tick at or after it, i.e. ceil(d / dt) ticks l
 below one tick costs one tick, as in the agent process's delay heap under the lockstep clock
 (`due_ticks` compares the same float sums, so a delay of exactly k ticks costs k + 1 at the ticks
 where tick dt + d rounds up, there and here alike).
-The radius is checked when the message is offered and again, against the receiver's position,
-when it is used (the receive path's rule). An unimpaired run takes the direct path, unchanged.
+A message is offered to every receiver whose 27 neighbour cells (`protocol.cells`, size about R)
+hold the sender's cell, as the processes' cell subscriptions deliver it, and used only if, when
+it is due, its sender's broadcast position is within R of the receiver (the receive path's rule).
+An unimpaired run takes the direct path, unchanged.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping
 from dataclasses import fields, replace
@@ -38,13 +41,14 @@ from scipy.spatial import cKDTree
 from agent.brain import Brains, TickInput, TickOutput
 from agent.chart import Chart
 from agent.tables import PeerState
+from protocol.cells import cell_of, cell_size_for
 from protocol.errors import ConfigError
 from protocol.impairment import impairing_fields
 from protocol.impairment_batch import BatchImpairment
 from protocol.scenario import Scenario
 from world.world import Progress, RunResult, World
 
-__all__ = ["Deliveries", "radius_pairs", "run_inproc"]
+__all__ = ["Deliveries", "cell_pairs", "due_ticks", "radius_pairs", "run_inproc"]
 
 
 def radius_pairs(
@@ -60,6 +64,21 @@ def radius_pairs(
     rows = np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr))
     cols = csr.indices.astype(np.int64)
     keep = rows != cols
+    return rows[keep], cols[keep]
+
+
+def cell_pairs(
+    sender_pos_m: np.ndarray, receiver_pos_m: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(receiver rows, sender rows) of every pair whose cells are neighbours (the cells of
+    `protocol.cells` for radius `radius_m`), self-pairs excluded: every pair within the radius
+    and some beyond it, those the processes' cell subscriptions deliver."""
+    size = cell_size_for(radius_m)
+    rows, cols = radius_pairs(sender_pos_m, receiver_pos_m, 2.0 * math.sqrt(3.0) * size)
+    recv_cell = np.asarray(cell_of(receiver_pos_m, size))
+    send_cell = np.asarray(cell_of(sender_pos_m, size))
+    near = np.abs(recv_cell[rows] - send_cell[cols]) <= 1
+    keep = near.all(axis=1)
     return rows[keep], cols[keep]
 
 
@@ -162,7 +181,10 @@ def _tick(
     points, mask = chart.merge(world.pos, *sensed)
     if outbox is not None:
         radius = world.s.comms.broadcast_radius_m
-        rows, cols = radius_pairs(outbox.broadcast.pos_m, world.pos, radius)
+        if deliveries is None:
+            rows, cols = radius_pairs(outbox.broadcast.pos_m, world.pos, radius)
+        else:
+            rows, cols = cell_pairs(outbox.broadcast.pos_m, world.pos, radius)
         if not heard.all():
             rows, cols = rows[heard[cols]], cols[heard[cols]]
         if deliveries is not None:

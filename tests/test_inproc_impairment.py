@@ -9,7 +9,8 @@ import pytest
 
 from agent.records import TickOutput
 from agent.tables import PeerState
-from deploy.inproc import Deliveries, due_ticks, run_inproc
+from deploy.inproc import Deliveries, cell_pairs, due_ticks, radius_pairs, run_inproc
+from protocol.cells import cell_size_for
 from protocol.impairment import ANCHOR_EVERY, DelayLine, LinkImpairment
 from protocol.impairment_batch import BatchImpairment
 from protocol.scenario import AgentsConfig, CommsConfig, RunConfig, Scenario
@@ -121,6 +122,21 @@ def test_a_delayed_message_from_beyond_the_radius_is_not_used() -> None:
     line.offer(_outbox(2, seq=1), np.array([0, 1]), np.array([1, 0]), tick=1)
     pos = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]])  # receiver 1 moved away in flight
     assert line.take(2, pos)[0].tolist() == [0]  # both were sent from the origin
+
+
+def test_messages_are_offered_through_neighbour_cells() -> None:
+    """Every pair within R, a pair 1.5 R apart in neighbouring cells too (it may come within R
+    while in flight), not a pair two cells apart."""
+    r = 10.0
+    size = cell_size_for(r)
+    send = np.array([[0.05, 0.5, 0.5], [0.9, 0.5, 0.5], [1.95, 0.5, 0.5]]) * size
+    recv = np.array([[0.9, 0.5, 0.5], [0.05, 0.5, 0.5], [2.5, 0.5, 0.5]]) * size
+    pairs = set(zip(*(a.tolist() for a in cell_pairs(send, recv, r)), strict=True))
+    assert {(0, 1), (1, 0)} <= pairs  # within R
+    assert (1, 2) in pairs and np.linalg.norm(send[2] - recv[1]) > r  # neighbours beyond R
+    assert (2, 0) not in pairs  # two cells apart
+    near = set(zip(*(a.tolist() for a in radius_pairs(send, recv, r)), strict=True))
+    assert near <= pairs
 
 
 def _small(**comms: float) -> Scenario:
