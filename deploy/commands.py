@@ -1,4 +1,4 @@
-"""The typed functions behind `skyflock scenarios`, `skyflock run` and `skyflock paper`.
+"""The typed functions behind `skyflock scenarios`, `run`, `paper` and `sweep`.
 
 deploy.cli parses the command line and calls these; they import the runners (and numpy, scipy,
 matplotlib with them) only when called, so that parsing stays light for every agent process.
@@ -12,15 +12,14 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from protocol.errors import ConfigError
-from protocol.scenario import Scenario
 
 __all__ = [
     "SUMMARY_KEYS",
-    "check_inproc_options",
     "impairment_flag",
     "rounded",
     "run_paper",
     "run_run",
+    "run_sweep_command",
     "run_scenarios",
 ]
 
@@ -38,20 +37,6 @@ def run_scenarios() -> int:
 def impairment_flag(field: str) -> str:
     """The `skyflock run` flag that sets `[comms]` field `field`: `latency_ms` -> `--latency-ms`."""
     return "--" + field.replace("_", "-")
-
-
-def check_inproc_options(scenario: Scenario, *, flags: Mapping[str, float]) -> None:
-    """Refuse an impaired run in-process (it would fly clean), naming the flag that asked for
-    it, or the scenario's field. `scenario` has the `flags` applied already."""
-    from deploy.inproc import refuse_impairment  # scipy and the algorithm: not at CLI import
-
-    try:
-        refuse_impairment(scenario)
-    except ConfigError as exc:
-        field = exc.path.removeprefix("scenario.comms.")
-        if field in flags:
-            raise ConfigError(impairment_flag(field), exc.expected, exc.got) from None
-        raise
 
 
 def rounded(value: object, digits: int = 3) -> object:
@@ -113,7 +98,6 @@ def run_run(
         scenario = validate_scenario(replace(scenario, comms=comms))
     if backend == "inproc":  # fly() refuses these too; here before anything is written
         refuse_for_inproc(clock=clock, vehicles=vehicles)
-        check_inproc_options(scenario, flags=impairment)  # naming the flag, not the field
     out_dir = out if out is not None else Path("out") / scenario.name
     metrics = fly_and_report(
         scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles
@@ -152,5 +136,39 @@ def run_paper(
         jobs=jobs,
         max_duration_s=max_duration_s,
         agents=agents,
+    )
+    return 0
+
+
+def run_sweep_command(
+    scenario_ref: str,
+    *,
+    axes: Mapping[str, str],
+    seeds: int,
+    jobs: int | None,
+    max_duration_s: float | None,
+    out: Path | None,
+    plots: bool,
+    quiet: bool,
+) -> int:
+    """`skyflock sweep`: `axes` maps an axis name (deploy.sweep.AXES) to its flag's text."""
+    from deploy.sweep import parse_axis, run_sweep
+
+    parsed = {name: parse_axis(name, text) for name, text in axes.items()}
+    out_dir = out if out is not None else Path("out") / "sweep" / Path(scenario_ref).stem
+    table = run_sweep(
+        scenario_ref,
+        out_dir,
+        axes=parsed or None,
+        seeds=seeds,
+        jobs=jobs,
+        max_duration_s=max_duration_s,
+        plots=plots,
+        quiet=quiet,
+    )
+    for row in table:
+        print(json.dumps(rounded(row)))
+    print(
+        f"wrote {out_dir}/sweep.csv, sweep.json" + (" and plots" if plots else ""), file=sys.stderr
     )
     return 0
