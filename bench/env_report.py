@@ -37,7 +37,8 @@ def _median(xs: list[float]) -> float | None:
 
 
 def _min(rs: list[dict[str, Any]], key: str) -> float | None:
-    xs = [r[key] for r in rs if r[key] is not None]
+    """The smallest `key` over `rs`; records written before a key existed count as unknown."""
+    xs = [r[key] for r in rs if r.get(key) is not None]
     return min(xs) if xs else None
 
 
@@ -55,6 +56,7 @@ def _row(name: str, rs: list[dict[str, Any]]) -> str:
         f"{_fmt(float(np.percentile(ratios, 90)) if ratios else None)} | "
         f"{sum(r['stuck_agent_s'] for r in rs):.0f} | {sum(r['stuck_agents'] > 0 for r in rs)} | "
         f"{_fmt(_min(rs, 'min_clearance_m'))} | {_fmt(_min(rs, 'min_separation_m'))} | "
+        f"{_fmt(_min(rs, 'min_height_m'))} | "
         f"{np.median([r['wall_s'] + r['free_wall_s'] for r in rs]):.0f} |"
     )
 
@@ -64,8 +66,8 @@ def table(records: list[dict[str, Any]], families: tuple[str, ...]) -> str:
     lines = [
         "| family | envs | success | arrived | runs with collisions | median T/T_free | "
         "p90 T/T_free | stuck agent-s | runs with stuck agents | min clearance m | "
-        "min separation m | median wall s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "min separation m | min height m | median wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for fam in families:
         rs = [r for r in records if r["family"] == fam]

@@ -13,7 +13,8 @@ today's flights) and, once, without its obstacles (same route, start, wind and s
 obstacle-free time. Success is arriving (world.rules.arrived) with zero collisions. Prints per
 mode, family and overall: success rate, the median and 90th percentile of arrival time over
 obstacle-free time (arrived runs), stuck agent-seconds (world.stuck), the minimum obstacle
-clearance and agent separation, and wall time; with both modes, their headline figures side by
+clearance, agent separation and height above ground (ground impacts count as collisions), and
+wall time; with both modes, their headline figures side by
 side (bench/env_report.py).
 
 Writes OUT/results.json (one record per environment, preset and mode, saved after each
@@ -164,6 +165,8 @@ def _record(
         "min_clearance_m": m["min_obstacle_clearance_m"],
         "min_separation_m": m["min_separation_m"],
         "final_formation_error_m": m["final_formation_error_m"],
+        "ground_impacts": m["collisions"].get("ground_impacts", 0),
+        "min_height_m": m.get("min_height_above_ground_m"),
         "wall_s": round(wall, 2),
         "free_wall_s": round(free_wall, 2),
     }

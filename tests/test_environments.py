@@ -176,3 +176,16 @@ def test_the_progress_line_counts_and_names_each_mode() -> None:
     line = progress_line(12, 300, 120.0, recs)
     assert line.startswith("[12/300] wall-0-3: map ok 1.20, sensor timed_out, 0 collisions;")
     assert line.endswith("2 min, about 48 min left")
+
+
+def test_the_table_gives_the_lowest_height_and_old_records_count_as_unknown() -> None:
+    from bench.env_report import table
+
+    low = {**_record("wall-0-0", "wall", "map", True), "min_height_m": 4.25}
+    high = {**_record("wall-0-1", "wall", "map", True), "min_height_m": 11.0}
+    old = _record("trap-0-0", "trap", "map", True)  # written before the ground existed
+    rows = table([low, high, old], ("wall", "trap")).splitlines()
+    head = [c.strip() for c in rows[0].strip("|").split("|")]
+    col = head.index("min height m")
+    cells = {r.split("|")[1].strip(): r.strip("|").split("|")[col].strip() for r in rows[2:]}
+    assert cells == {"wall": "4.25", "trap": "-", "**all**": "4.25"}
