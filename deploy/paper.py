@@ -25,7 +25,6 @@ import json
 import os
 import sys
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from deploy.outputs import fly, scenario_metrics
-from deploy.progress import progress_bar
+from deploy.progress import map_with_progress
 from protocol.errors import ConfigError
 from protocol.scenario import Scenario, Shape, WindConfig
 from protocol.scenario_file import load_scenario, with_overrides
@@ -103,19 +102,8 @@ def _run_job(job: Job) -> dict[str, Any]:
 def _run_all(
     jobs: list[Job], label: str, quiet: bool, workers: int | None = None
 ) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
     workers = max(1, min(len(jobs), workers or os.cpu_count() or 1))
-    with progress_bar(len(jobs), label, quiet) as bar:
-        if workers == 1:
-            for i, job in enumerate(jobs):
-                rows.append(_run_job(job))
-                bar(i, len(jobs))
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for i, row in enumerate(pool.map(_run_job, jobs)):
-                    rows.append(row)
-                    bar(i, len(jobs))
-    return rows
+    return map_with_progress(_run_job, jobs, label, quiet, workers)
 
 
 def _stop(s: Scenario, **flags: bool) -> Scenario:

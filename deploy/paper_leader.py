@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Mapping
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -31,7 +30,7 @@ import numpy as np
 
 from deploy.inproc import run_inproc
 from deploy.outputs import scenario_metrics
-from deploy.progress import progress_bar
+from deploy.progress import map_with_progress
 from protocol.scenario import Controller, Scenario
 from protocol.scenario_file import load_scenario, shipped_scenarios, with_overrides
 from world.metrics import separation_series
@@ -128,18 +127,7 @@ def _run(job: Job) -> dict[str, Any]:
 
 
 def run_jobs(jobs: list[Job], label: str, quiet: bool, workers: int = 1) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
-    with progress_bar(len(jobs), label, quiet) as bar:
-        if workers <= 1:
-            for i, job in enumerate(jobs):
-                rows.append(_run(job))
-                bar(i, len(jobs))
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for i, row in enumerate(pool.map(_run, jobs)):
-                    rows.append(row)
-                    bar(i, len(jobs))
-    return rows
+    return map_with_progress(_run, jobs, label, quiet, workers)
 
 
 def fig8_jobs(seeds: int) -> list[Job]:

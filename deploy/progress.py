@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
+from typing import TypeVar
 
-__all__ = ["progress_bar"]
+__all__ = ["map_with_progress", "progress_bar"]
+
+_T = TypeVar("_T")
+_R = TypeVar("_R")
 
 
 @contextmanager
@@ -23,3 +28,22 @@ def progress_bar(total: int, label: str, quiet: bool) -> Iterator[Callable[[int,
             bar.update(done + 1 - bar.n)
 
         yield update
+
+
+def map_with_progress(
+    fn: Callable[[_T], _R], items: Sequence[_T], label: str, quiet: bool, workers: int = 1
+) -> list[_R]:
+    """`[fn(x) for x in items]` in order, in this process (`workers` <= 1) or in a pool of
+    `workers` processes (`fn` and the items must pickle), with a bar of items done."""
+    out: list[_R] = []
+    with progress_bar(len(items), label, quiet) as bar:
+        if workers <= 1:
+            for i, x in enumerate(items):
+                out.append(fn(x))
+                bar(i, len(items))
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for i, r in enumerate(pool.map(fn, items)):
+                    out.append(r)
+                    bar(i, len(items))
+    return out
