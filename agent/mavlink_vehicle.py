@@ -36,6 +36,11 @@ is an `AutopilotChannel` (`agent.autopilot_channel`). Time and every wait go thr
 it is given, so its timing (the link timeout, the stream before OFFBOARD, the retries) is tested
 on a fake clock.
 
+Signing: with a `key` (`--mavlink-key FILE`) the link is MAVLink 2 signed both ways
+(`protocol.mavlink_signing`): every frame the agent sends is signed, and it takes only frames
+signed with the key, so neither a stranger's commands reach the autopilot (which verifies them)
+nor a stranger's telemetry reaches the agent. Refused frames are counted (`signing_refused`).
+
 Lockstep pacing: the world stamps each tick's telemetry with `time_boot_ms = start + tick * dt`,
 and this vehicle answers with the same `time_boot_ms` in its setpoint, so simulated flights over
 MAVLink are as reproducible as over the bus. On real aircraft the pacing is `realtime`.
@@ -85,7 +90,9 @@ from protocol.mavlink import (
     M,
     MavlinkLink,
     result_name,
+    sign,
 )
+from protocol.mavlink_signing import MavlinkKey
 from protocol.messages import VehicleState, VelocityCommand, encode
 from protocol.scenario import Scenario
 
@@ -108,7 +115,8 @@ HEARTBEAT_PERIOD_S: Final = 1.0
 class MavlinkVehicle:
     """The autopilot of agent `agent_id` on `url` (a link URL, or a link already open); its
     system id is `system` (default id + 1). It climbs to world altitude `takeoff_z_m` (default:
-    the scenario's start centre). Time, and every wait, is `clock`'s."""
+    the scenario's start centre). With `key` the link is signed both ways. Time, and every
+    wait, is `clock`'s."""
 
     def __init__(
         self,
@@ -122,6 +130,7 @@ class MavlinkVehicle:
         takeoff_z_m: float | None = None,
         heartbeat_timeout_s: float = 30.0,
         climb_timeout_s: float = 60.0,
+        key: MavlinkKey | None = None,
     ) -> None:
         if scenario.run.control_rate_hz < MIN_RATE_HZ:
             raise ConfigError(
@@ -138,6 +147,13 @@ class MavlinkVehicle:
         )
         self.clock = clock
         self.now = clock.monotonic
+        if key is not None:
+            sign(self.link, key, clock)
+            log.info(
+                "agent %d: MAVLink signing on (key %s), unsigned frames refused",
+                agent_id,
+                key.fingerprint(),
+            )
         self.report = report
         self.dt_s = scenario.dt_s
         m = scenario.mavlink
@@ -173,6 +189,11 @@ class MavlinkVehicle:
     @property
     def other_systems(self) -> int:
         return self.ap.other_systems
+
+    @property
+    def signing_refused(self) -> dict[str, int]:
+        """Frames refused by signing, by reason (empty without a key)."""
+        return {} if self.link.signing is None else dict(self.link.signing.refused)
 
     def _flight_phase(self) -> Phase:
         return self._beneath if self.phase is Phase.LOST else self.phase
@@ -415,4 +436,7 @@ class MavlinkVehicle:
         self._on(Event.DEGRADE, self.now())
 
     def close(self) -> None:
+        refused = self.signing_refused
+        if refused:
+            log.warning("agent %d: MAVLink signing refused %s", self.id, refused)
         self.link.close()

@@ -68,6 +68,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "(the world poses as ArduPilot/PX4 autopilots on UDP and each agent flies its own "
         "over MAVLink, as on a companion computer)",
     )
+    p.add_argument(
+        "--mavlink-key",
+        type=Path,
+        metavar="FILE",
+        help="with --vehicles mavlink: the autopilots require MAVLink 2 signing with the key "
+        "in FILE and every agent signs with it",
+    )
     p.add_argument("--latency-ms", type=float, help="added one-way latency per message")
     p.add_argument("--jitter-ms", type=float, help="uniform extra delay in [0, J] ms")
     p.add_argument("--dropout", type=float, help="long-run message loss fraction in [0, 1)")
@@ -200,6 +207,10 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
         help="also answer as MAVLink autopilots: vehicle i (system id i + 1) sends to a "
         "companion listening on 127.0.0.1:BASE_PORT+i (PX4 SITL's convention)",
     )
+    _add_mavlink_key(
+        p,
+        "the autopilots require signing: unsigned or wrongly signed frames are refused and counted",
+    )
     p = sub.add_parser(
         "autopilots",
         help="the scenario's vehicles as MAVLink autopilots only, for any MAVLink client",
@@ -213,6 +224,7 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
         "--host", default="127.0.0.1", help="where the clients listen (default loopback)"
     )
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    _add_mavlink_key(p, "the autopilots require signing")
     p = sub.add_parser("agent", help="one UAV: its own tables, kernel and vehicle")
     p.add_argument("--id", type=int, required=True, help="agent id (0-based, unique)")
     p.add_argument("scenario", help="name or path")
@@ -234,6 +246,19 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
         help="MAVLink: world altitude (z, m) to climb to before the flight (default: the "
         "scenario's start centre; stagger it across a swarm)",
     )
+    _add_mavlink_key(p, "sign every frame to the autopilot, take only signed frames from it")
+    p = sub.add_parser(
+        "mavlink-key",
+        help="write a new MAVLink 2 signing key file (mode 0600)",
+        description="Write a MAVLink 2 signing key to FILE: 32 random bytes as 64 hex "
+        "characters, readable by its owner only. With --passphrase, the key Mission Planner "
+        "and MAVProxy derive from a passphrase (SHA-256), read from standard input.",
+    )
+    p.add_argument("file", type=Path, help="the key file to write (not overwritten)")
+    p.add_argument(
+        "--passphrase", action="store_true", help="derive the key from a passphrase on stdin"
+    )
+    p.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
     p = sub.add_parser("monitor", help="a live table of every agent of a flying swarm")
     _add_net(p)
     p.add_argument("--interval", type=float, default=1.0, help="seconds between redraws")
@@ -250,6 +275,31 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
     state.add_argument("--hold", action="store_true", help="stop; the autopilots hold position")
     state.add_argument("--resume", action="store_true", help="fly on after --hold")
     state.add_argument("--land", action="store_true", help="land every vehicle and end")
+
+
+def _add_mavlink_key(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--mavlink-key",
+        type=Path,
+        metavar="FILE",
+        help=f"MAVLink 2 signing with the key in FILE (64 hex characters, mode 0600): {what}",
+    )
+
+
+def _run_mavlink_key(args: argparse.Namespace) -> int:
+    from protocol.mavlink_signing import key_from_passphrase, write_key
+
+    key = None
+    if args.passphrase:
+        if sys.stdin.isatty():
+            import getpass
+
+            key = key_from_passphrase(getpass.getpass("passphrase: "))
+        else:
+            key = key_from_passphrase(sys.stdin.readline().rstrip("\r\n"))
+    written = write_key(args.file, key, force=args.force)
+    print(f"wrote MAVLink signing key {written.fingerprint()} to {args.file} (mode 0600)")
+    return 0
 
 
 def _destination(text: str | None) -> tuple[float, float, float] | None:
@@ -287,7 +337,11 @@ def _run_process(args: argparse.Namespace) -> int:
         return nodes.run_router(args.listen or [DEFAULT_ENDPOINT], args.connect or [])
     if args.command == "autopilots":
         return nodes.run_autopilots(
-            args.scenario, base_port=args.mavlink, host=args.host, duration_s=args.duration
+            args.scenario,
+            base_port=args.mavlink,
+            host=args.host,
+            duration_s=args.duration,
+            mavlink_key=args.mavlink_key,
         )
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
@@ -302,6 +356,7 @@ def _run_process(args: argparse.Namespace) -> int:
             quiet=args.quiet,
             mavlink_base_port=args.mavlink,
             zenoh_config=args.zenoh_config,
+            mavlink_key=args.mavlink_key,
         )
     if args.command == "agent":
         return nodes.run_agent(
@@ -314,6 +369,7 @@ def _run_process(args: argparse.Namespace) -> int:
             system=args.system,
             zenoh_config=args.zenoh_config,
             takeoff_alt_m=args.takeoff_alt,
+            mavlink_key=args.mavlink_key,
         )
     if args.command == "monitor":
         from deploy.monitor import run_monitor
@@ -351,6 +407,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         if args.command == "scenarios":
             return commands.run_scenarios()
+        if args.command == "mavlink-key":
+            return _run_mavlink_key(args)
         if args.command == "run":
             imp = {k: getattr(args, k) for k in IMPAIRMENT_FIELDS if getattr(args, k) is not None}
             return commands.run_run(
@@ -366,6 +424,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 clock=args.clock,
                 impairment=imp,
                 vehicles=args.vehicles,
+                mavlink_key=args.mavlink_key,
             )
         if args.command in ("router", "world", "agent", "mission", "monitor", "autopilots"):
             return _run_process(args)

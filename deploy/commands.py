@@ -79,6 +79,7 @@ def run_run(
     impairment: Mapping[str, float] | None = None,
     vehicles: str = "bus",
     algorithm_preset: str | None = None,
+    mavlink_key: Path | None = None,
 ) -> int:
     from dataclasses import replace
 
@@ -98,9 +99,23 @@ def run_run(
         scenario = validate_scenario(replace(scenario, comms=comms))
     if backend == "inproc":  # fly() refuses these too; here before anything is written
         refuse_for_inproc(clock=clock, vehicles=vehicles)
+    if mavlink_key is not None:
+        from protocol.errors import ConfigError
+        from protocol.mavlink_signing import load_key
+
+        if vehicles != "mavlink":
+            raise ConfigError("--mavlink-key", "a key for --vehicles mavlink", vehicles)
+        load_key(mavlink_key)  # a bad key file: an error before anything flies
     out_dir = out if out is not None else Path("out") / scenario.name
     metrics = fly_and_report(
-        scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles
+        scenario,
+        out_dir,
+        backend=backend,
+        plots=plots,
+        quiet=quiet,
+        clock=clock,
+        vehicles=vehicles,
+        mavlink_key=mavlink_key,
     )
     summary = {k: metrics[k] for k in SUMMARY_KEYS}
     summary["collisions"] = metrics["collisions"]["total"]

@@ -137,6 +137,7 @@ class Launcher:
     clock: str = "lockstep"
     vehicles: str = "bus"  # or "mavlink": the world poses as autopilots, agents fly MAVLink
     mavlink_base_port: int = 0
+    mavlink_key: Path | None = None  # "mavlink": the autopilots require signing with this key
     # Agents run this much nicer than the router and the world, so that on a loaded host the
     # simulated physics and the transport keep time and the agents share what is left.
     agent_nice: int = 0
@@ -254,6 +255,8 @@ class Launcher:
             if not self.mavlink_base_port:
                 self.mavlink_base_port = free_udp_ports(self.agents)
             world += ["--mavlink", str(self.mavlink_base_port)]
+        key = [] if self.mavlink_key is None else ["--mavlink-key", str(self.mavlink_key)]
+        world += key
         self._spawn("world", _cli("world", str(self.scenario_path), *common, *world))
         takeoff = None
         if self.vehicles == "mavlink":
@@ -270,6 +273,7 @@ class Launcher:
                     f"mavlink:udpin:127.0.0.1:{self.mavlink_base_port + i}",
                     "--takeoff-alt",
                     f"{takeoff[i]:.6f}",
+                    *key,
                 ]
             self._spawn(
                 f"agent-{i}",

@@ -18,6 +18,7 @@ import numpy as np
 from protocol.clock import Pacing, system_clock
 from protocol.errors import ConfigError
 from protocol.keys import Keys
+from protocol.mavlink_signing import load_key
 from protocol.messages import Mission, RunControl, encode
 from protocol.scenario_file import load_scenario
 from protocol.zenoh_bus import ZenohBus, open_router
@@ -69,15 +70,20 @@ def run_world(
     quiet: bool,
     mavlink_base_port: int | None = None,
     zenoh_config: Path | None = None,
+    mavlink_key: Path | None = None,
 ) -> int:
     """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
-    `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i)."""
+    `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i);
+    with `mavlink_key` too they require signing with that key."""
     from world.node import WorldNode
 
     scenario = load_scenario(scenario_ref)
     ports = None
     if mavlink_base_port is not None:
         ports = _mavlink_ports("--mavlink", mavlink_base_port, scenario.agents.count)
+    if mavlink_key is not None and ports is None:
+        raise ConfigError("--mavlink-key", "a key for autopilots on --mavlink BASE_PORT", None)
+    key = load_key(mavlink_key) if mavlink_key is not None else None
     out.mkdir(parents=True, exist_ok=True)
     bus = ZenohBus(connect, config_file=zenoh_config)
     progress_file = out / "progress.json"
@@ -102,6 +108,7 @@ def run_world(
             swarm=swarm,
             progress=progress,
             mavlink_ports=ports,
+            mavlink_key=key,
         )
         result = node.run()
         result.recording.save(out / "trajectories.npz")
@@ -125,9 +132,11 @@ def run_agent(
     system: int | None = None,
     takeoff_alt_m: float | None = None,
     zenoh_config: Path | None = None,
+    mavlink_key: Path | None = None,
 ) -> int:
     """One UAV: its own tables, fed only by what it receives; until the world says done.
-    `vehicle` is "bus" (the world's simulated vehicle) or "mavlink:URL" (an autopilot)."""
+    `vehicle` is "bus" (the world's simulated vehicle) or "mavlink:URL" (an autopilot);
+    `mavlink_key` a key file: the MAVLink link is signed."""
     from agent.node import AgentNode
 
     scenario = load_scenario(scenario_ref)
@@ -139,6 +148,11 @@ def run_agent(
         raise ConfigError("--takeoff-alt", "a world altitude in metres > 0", takeoff_alt_m)
     if system is not None and not 1 <= system <= 255:
         raise ConfigError("--system", "a MAVLink system id in 1..255", system)
+    key = None
+    if mavlink_key is not None:
+        if not vehicle.startswith("mavlink:"):
+            raise ConfigError("--mavlink-key", "a key for a --vehicle mavlink:URL", vehicle)
+        key = load_key(mavlink_key)
     bus = ZenohBus(connect, config_file=zenoh_config)
     mav = None
     node_clock = system_clock(clock)  # one clock for the node and its vehicle
@@ -154,6 +168,7 @@ def run_agent(
                 report=bus.publisher(Keys(swarm).vehicle_cmd(agent_id)),
                 system=system,
                 takeoff_z_m=takeoff_alt_m,
+                key=key,
             )
         node = AgentNode(
             agent_id,
@@ -187,6 +202,8 @@ def run_agent(
         if mav is not None:
             summary["vehicle_status"] = mav.status
             summary["other_systems"] = mav.other_systems
+            if key is not None:
+                summary["signing_refused"] = mav.signing_refused
         print("agent summary " + json.dumps(summary), flush=True)
         node.close()
     finally:
@@ -245,10 +262,16 @@ def run_mission(
 
 
 def run_autopilots(
-    scenario_ref: str, *, base_port: int, host: str, duration_s: float | None
+    scenario_ref: str,
+    *,
+    base_port: int,
+    host: str,
+    duration_s: float | None,
+    mavlink_key: Path | None = None,
 ) -> int:
     """The scenario's vehicles as MAVLink autopilots only (no bus, no agents), in real time
-    until Ctrl-C: for any MAVLink client (MAVSDK, QGroundControl, a companion under test)."""
+    until Ctrl-C: for any MAVLink client (MAVSDK, QGroundControl, a companion under test).
+    With `mavlink_key` they require signing."""
     from world.autopilot import fleet_for, serve
     from world.kinematics import VehicleLimits
     from world.obstacles import ObstacleField
@@ -262,8 +285,12 @@ def run_autopilots(
     scenario = load_scenario(scenario_ref)
     n = scenario.agents.count
     ports = _mavlink_ports("--mavlink", base_port, n)
+    key = load_key(mavlink_key) if mavlink_key is not None else None
     stop = _stop_event()
-    fleet = fleet_for(scenario, ports, host=host)
+    clock = system_clock(Pacing.REALTIME)
+    fleet = fleet_for(scenario, ports, host=host, key=key, clock=clock)
+    if key is not None:
+        print(f"MAVLink signing required (key {key.fingerprint()})", flush=True)
     for i, ap in enumerate(fleet.autopilots):
         print(
             f"vehicle {i}: {ap.flavour}, system id {ap.system}, sending to "
@@ -281,7 +308,7 @@ def run_autopilots(
             VehicleLimits.from_config(scenario.vehicle),
             scenario.dt_s,
             stop,
-            clock=system_clock(Pacing.REALTIME),
+            clock=clock,
             field=ObstacleField.from_configs(scenario.obstacles),
             sensor_range_m=scenario.sensor.range_m,
         )

@@ -44,6 +44,7 @@ def fly(
     out_dir: Path | None = None,
     clock: str = "lockstep",
     vehicles: str = "bus",
+    mavlink_key: Path | None = None,
 ) -> RunResult:
     """Fly `scenario` on `backend` and return the run (recording, obstacles, outcome).
 
@@ -63,7 +64,7 @@ def fly(
     elif out_dir is None:
         raise ConfigError("--out", "an output folder for the processes backend", None)
     else:
-        run = _fly_processes(scenario, out_dir, label, frames, quiet, clock, vehicles)
+        run = _fly_processes(scenario, out_dir, label, frames, quiet, clock, vehicles, mavlink_key)
     run.fence_fit = fit.summary()
     return run
 
@@ -94,6 +95,7 @@ def _fly_processes(
     quiet: bool,
     clock: str,
     vehicles: str = "bus",
+    mavlink_key: Path | None = None,
 ) -> RunResult:
     from deploy.launcher import Launcher
     from world.recording import Recording
@@ -106,7 +108,14 @@ def _fly_processes(
     timeout = max(300.0, 20.0 * scenario.run.max_duration_s)
     with (
         progress_bar(frames, label, quiet) as bar,
-        Launcher(path, scenario.agents.count, out_dir, clock=clock, vehicles=vehicles) as launcher,
+        Launcher(
+            path,
+            scenario.agents.count,
+            out_dir,
+            clock=clock,
+            vehicles=vehicles,
+            mavlink_key=mavlink_key,
+        ) as launcher,
     ):
         launcher.wait_world(timeout, progress=bar)
     rec = Recording.load(out_dir / "trajectories.npz")
@@ -202,11 +211,18 @@ def fly_and_report(
     quiet: bool,
     clock: str = "lockstep",
     vehicles: str = "bus",
+    mavlink_key: Path | None = None,
 ) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(scenario), indent=2))
     run = fly(
-        scenario, backend=backend, quiet=quiet, out_dir=out_dir, clock=clock, vehicles=vehicles
+        scenario,
+        backend=backend,
+        quiet=quiet,
+        out_dir=out_dir,
+        clock=clock,
+        vehicles=vehicles,
+        mavlink_key=mavlink_key,
     )
     # The scenario flown: the mission fitted to the fence (the same when it fits).
     (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(run.scenario), indent=2))

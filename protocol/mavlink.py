@@ -10,7 +10,8 @@ and its autopilot.
 
 MAVLink 2 framing is used throughout (PX4 and ArduPilot speak it; OBSTACLE_DISTANCE_3D needs
 it). Frames and units stay MAVLink's here (NED, centimetres, 1e-7 degrees); converting to the
-world frame is `protocol.frames`' job.
+world frame is `protocol.frames`' job. `sign` turns MAVLink 2 message signing on for a link
+(`protocol.mavlink_signing`).
 """
 
 from __future__ import annotations
@@ -20,14 +21,16 @@ import os
 os.environ.setdefault("MAVLINK20", "1")
 
 from collections import deque  # noqa: E402
-from collections.abc import Iterator  # noqa: E402
+from collections.abc import Iterable, Iterator  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from typing import Any, Final, Protocol  # noqa: E402
 
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402, N812
 
+from protocol.clock import Clock  # noqa: E402
 from protocol.errors import ConfigError, SkyflockError  # noqa: E402
+from protocol.mavlink_signing import LinkSigning, MavlinkKey  # noqa: E402
 
 __all__ = [
     "ARDUPILOT",
@@ -58,6 +61,7 @@ __all__ = [
     "px4_mode",
     "result_name",
     "set_mode_params",
+    "sign",
 ]
 
 ARDUPILOT: Final = "ardupilot"
@@ -112,6 +116,9 @@ VELOCITY_TYPE_MASK: Final = (
     | M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
     | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 )
+
+
+_REFUSED_BY_SIGNING: Final = "Invalid signature"  # pymavlink's BAD_DATA reason
 
 
 class MavlinkError(SkyflockError):
@@ -196,14 +203,18 @@ def parse_url(url: str, field: str = "--vehicle") -> LinkUrl:
 
 class MavlinkLink(Protocol):
     """What both sides need of a link: `mav` (pymavlink's MAVLink object: `send(msg)` and the
-    `*_send` methods), `drain`, `latest` (see `Link`), `bad_data` and `close`."""
+    `*_send` methods), `drain`, `latest` (see `Link`), `bad_data`, `signing` (None, or the
+    link's `LinkSigning`: see `sign`), `mavs` and `close`."""
 
     url: str
     mav: Any
     latest: dict[tuple[int, int, str], Any]
     bad_data: int
+    signing: LinkSigning | None
 
     def drain(self, limit: int = 10_000) -> Iterator[Any]: ...
+
+    def mavs(self) -> list[Any]: ...
 
     def close(self) -> None: ...
 
@@ -223,18 +234,38 @@ def _parse_datagram(mav: Any, data: bytes) -> tuple[list[Any], int]:
     return msgs, bad
 
 
+def sign(
+    link: MavlinkLink,
+    key: MavlinkKey,
+    clock: Clock,
+    *,
+    link_id: int = 0,
+    accept_unsigned: Iterable[int] = (),
+) -> LinkSigning:
+    """Turn MAVLink 2 signing on for `link`: what it sends is signed, what it receives must be
+    signed with `key` (but the message ids `accept_unsigned`); refusals are counted in
+    `link.signing.refused` (`protocol.mavlink_signing`)."""
+    link.signing = LinkSigning.attach(
+        link.mavs(), key, clock, link_id=link_id, accept_unsigned=accept_unsigned
+    )
+    return link.signing
+
+
 class _Latest:
-    """Drops BAD_DATA (counted) and keeps the newest message per (system, component, type)."""
+    """Drops BAD_DATA (counted; frames refused by signing are counted there instead) and keeps
+    the newest message per (system, component, type)."""
 
     def __init__(self) -> None:
         self.latest: dict[tuple[int, int, str], Any] = {}
         self.bad_data = 0
+        self.signing: LinkSigning | None = None
 
     def _keep(self, msgs: Iterator[Any]) -> Iterator[Any]:
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA":
-                self.bad_data += 1
+                if msg.reason != _REFUSED_BY_SIGNING or self.signing is None:
+                    self.bad_data += 1
                 continue
             self.latest[(msg.get_srcSystem(), msg.get_srcComponent(), kind)] = msg
             yield msg
@@ -298,6 +329,9 @@ class Link(_Latest):
                     self.conn.post_message(msg)
                 yield msg
 
+    def mavs(self) -> list[Any]:
+        return [self.mav]
+
     def close(self) -> None:
         self.conn.close()
 
@@ -326,6 +360,7 @@ class MemoryLink(_Latest):
         self._inbox = inbox
         self.mav: Any = M.MAVLink(self._out, srcSystem=system, srcComponent=component)
         self._parser: Any = M.MAVLink(None)
+        self._parser.robust_parsing = True  # as pymavlink's connections: BAD_DATA, not raise
 
     @property
     def lost(self) -> bool:
@@ -345,6 +380,9 @@ class MemoryLink(_Latest):
                 yield from msgs
 
         yield from self._keep(datagrams())
+
+    def mavs(self) -> list[Any]:
+        return [self.mav, self._parser]
 
     def close(self) -> None:
         self._inbox.clear()

@@ -46,6 +46,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "out": (["--out", "o/x"], "out", Path("o/x")),
         "no_plots": (["--no-plots"], "plots", False),
         "quiet": (["--quiet"], "quiet", True),
+        "mavlink_key": (["--mavlink-key", "k.key"], "mavlink_key", Path("k.key")),
     },
     "paper": {
         "experiment": (["wind"], 0, "wind"),
@@ -70,12 +71,14 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "out": (["--out", "o/w"], "out", Path("o/w")),
         "quiet": (["--quiet"], "quiet", True),
         "mavlink": (["--mavlink", "20000"], "mavlink_base_port", 20000),
+        "mavlink_key": (["--mavlink-key", "k.key"], "mavlink_key", Path("k.key")),
     },
     "autopilots": {
         "scenario": (["formation"], 0, "formation"),
         "mavlink": (["--mavlink", "20000"], "base_port", 20000),
         "host": (["--host", "127.0.0.2"], "host", "127.0.0.2"),
         "duration": (["--duration", "4"], "duration_s", 4.0),
+        "mavlink_key": (["--mavlink-key", "k.key"], "mavlink_key", Path("k.key")),
     },
     "agent": {
         "id": (["--id", "3"], 0, 3),
@@ -91,6 +94,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         ),
         "system": (["--system", "9"], "system", 9),
         "takeoff_alt": (["--takeoff-alt", "12"], "takeoff_alt_m", 12.0),
+        "mavlink_key": (["--mavlink-key", "k.key"], "mavlink_key", Path("k.key")),
     },
     "monitor": {
         "connect": (["--connect", "tcp/127.0.0.1:9"], "connect", ["tcp/127.0.0.1:9"]),

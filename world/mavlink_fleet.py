@@ -11,6 +11,16 @@ what arrived to each autopilot and sends its replies, `telemetry` sends what is 
 kinematics' step. The physics stays with the caller (the world node, or `serve`, which flies the
 fleet alone in real time for any MAVLink client). Time is the caller's: every method takes the
 vehicle's time since boot; `serve` reads and sleeps through a `Clock`.
+
+Signing: a fleet given a `key` requires MAVLink 2 signing, as ArduPilot and PX4 do once a key
+is set: every frame it sends (heartbeats, telemetry, acknowledgements) is signed, and a frame
+that is unsigned, signed with another key, or replayed (a timestamp not newer than its
+stream's last, or a new stream over a minute old) is dropped before any autopilot sees it, so
+an unsigned COMMAND_LONG, SET_MODE, SET_POSITION_TARGET_LOCAL_NED, PARAM_SET or mission upload
+changes nothing and gets no answer. Each refusal is counted in the autopilot's `counts`
+(`refused_unsigned`, `refused_bad_signature`, `refused_replay`, `refused_stale`) and logged at
+1, 10, 100, ... of each. What each flavour takes unsigned (radio status) is
+`protocol.mavlink_signing.UNSIGNED_ACCEPTED`. The signing timestamps follow `clock`'s wall time.
 """
 
 from __future__ import annotations
@@ -21,10 +31,11 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
-from protocol.clock import Clock
+from protocol.clock import Clock, SystemClock
 from protocol.frames import GeodeticOrigin
-from protocol.mavlink import Link, M, MavlinkLink
+from protocol.mavlink import Link, M, MavlinkLink, sign
 from protocol.mavlink_fence import FenceZone, items_of
+from protocol.mavlink_signing import UNSIGNED_ACCEPTED, MavlinkKey
 from protocol.scenario import Scenario
 from world.kinematics import VehicleLimits, step_vehicles
 from world.mavlink_fence import AutopilotFence, scenario_fence, scenario_zones, shifted
@@ -79,7 +90,8 @@ def set_zones(ap: Autopilot, zones: Sequence[FenceZone], origin: GeodeticOrigin)
 
 class Fleet:
     """N autopilots on N links: autopilot i (system i + 1) on `links[i]`; `fence` the fence
-    parameters of some (by index), `zones` the fence items of all (world x, y)."""
+    parameters of some (by index), `zones` the fence items of all (world x, y). With `key`
+    every link requires signing (timestamps from `clock`'s wall time)."""
 
     def __init__(
         self,
@@ -92,6 +104,8 @@ class Fleet:
         reject: dict[int, frozenset[int]] | None = None,
         fence: Mapping[int, Mapping[str, float]] | None = None,
         zones: Sequence[FenceZone] = (),
+        key: MavlinkKey | None = None,
+        clock: Clock | None = None,
     ) -> None:
         self.links = list(links)
         self.autopilots = [
@@ -110,6 +124,11 @@ class Fleet:
             set_zones(ap, zones, origin)
         if len(self.links) != len(self.autopilots):
             raise ValueError(f"{len(self.autopilots)} autopilots on {len(self.links)} links")
+        self.key = key
+        if key is not None:
+            wall = clock if clock is not None else SystemClock()
+            for ap, link in zip(self.autopilots, self.links, strict=True):
+                sign(link, key, wall, accept_unsigned=UNSIGNED_ACCEPTED[ap.flavour])
 
     @classmethod
     def udp(
@@ -124,6 +143,8 @@ class Fleet:
         reject: dict[int, frozenset[int]] | None = None,
         fence: Mapping[int, Mapping[str, float]] | None = None,
         zones: Sequence[FenceZone] = (),
+        key: MavlinkKey | None = None,
+        clock: Clock | None = None,
     ) -> Fleet:
         """Autopilot i sends to a companion at `host:ports[i]`."""
         return cls(
@@ -135,6 +156,8 @@ class Fleet:
             reject=reject,
             fence=fence,
             zones=zones,
+            key=key,
+            clock=clock,
         )
 
     def __len__(self) -> int:
@@ -154,6 +177,8 @@ class Fleet:
                     continue
                 for reply in replies:
                     link.mav.send(reply)
+            if link.signing is not None:
+                _note_refusals(i, ap, link.signing.refused)
 
     def control(self, now_s: float, pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(velocity setpoints (N, 3) ENU m/s, on the ground (N,) bool)."""
@@ -221,6 +246,23 @@ class Fleet:
             link.close()
 
 
+def _note_refusals(i: int, ap: Autopilot, refused: Mapping[str, int]) -> None:
+    """Copy the link's signing refusals into the autopilot's counts; log at 1, 10, 100, ..."""
+    for reason, n in refused.items():
+        what = f"refused_{reason}"
+        before = ap.counts.get(what, 0)
+        if n == before:
+            continue
+        ap.counts[what] = n
+        if len(str(n)) > len(str(before)) or before == 0:
+            log.warning(
+                "vehicle %d: %d MAVLink frame(s) refused by signing (%s)",
+                i,
+                n,
+                reason.replace("_", " "),
+            )
+
+
 def takeoff_altitudes(scenario: Scenario) -> np.ndarray:
     """(N,) world z, m, each MAVLink vehicle climbs to: its bus-flight start altitude
     (staggered altitudes, as swarm takeoffs use). The launcher gives them to the agents."""
@@ -234,10 +276,12 @@ def fleet_for(
     *,
     host: str = "127.0.0.1",
     reject: dict[int, frozenset[int]] | None = None,
+    key: MavlinkKey | None = None,
+    clock: Clock | None = None,
 ) -> Fleet:
     """The scenario's vehicles as autopilots (`fleet_on`), autopilot i sending to a companion at
-    `host:ports[i]`."""
-    return fleet_on(scenario, udp_links(ports, host), reject=reject)
+    `host:ports[i]`; with `key` they require signing."""
+    return fleet_on(scenario, udp_links(ports, host), reject=reject, key=key, clock=clock)
 
 
 def fleet_on(
@@ -245,6 +289,8 @@ def fleet_on(
     links: Sequence[MavlinkLink],
     *,
     reject: dict[int, frozenset[int]] | None = None,
+    key: MavlinkKey | None = None,
+    clock: Clock | None = None,
 ) -> Fleet:
     """The scenario's vehicles as autopilots on `links` (open already: UDP, or memory links in
     tests), each on the ground below its bus-flight start position (home), flavour i from
@@ -266,6 +312,8 @@ def fleet_on(
         reject=reject,
         fence={i: f for i, f in fences.items() if f is not None},
         zones=scenario_zones(scenario.fence),
+        key=key,
+        clock=clock,
     )
 
 

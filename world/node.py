@@ -31,6 +31,7 @@ from protocol.bus import Bus, Departures
 from protocol.clock import Clock, Pacing
 from protocol.errors import PeerMessageError, SkyflockError
 from protocol.keys import Keys
+from protocol.mavlink_signing import MavlinkKey
 from protocol.messages import RunControl, VehicleState, VelocityCommand, decode, encode
 from protocol.scenario import Scenario
 from world.autopilot import Fleet, fleet_for
@@ -64,6 +65,7 @@ class WorldNode:
         progress: Callable[[int, int], None] | None = None,
         mavlink_ports: Sequence[int] | None = None,
         mavlink_reject: dict[int, frozenset[int]] | None = None,
+        mavlink_key: MavlinkKey | None = None,
         fleet: Fleet | None = None,
         membership_grace_s: float = MEMBERSHIP_GRACE_S,
     ) -> None:
@@ -82,7 +84,9 @@ class WorldNode:
         if fleet is None and mavlink_ports is not None:
             if len(mavlink_ports) != self.n:
                 raise WorldError(f"{self.n} vehicles need {self.n} MAVLink ports")
-            self.fleet = fleet_for(s, mavlink_ports, reject=mavlink_reject)
+            self.fleet = fleet_for(
+                s, mavlink_ports, reject=mavlink_reject, key=mavlink_key, clock=clock
+            )
             self._owns_fleet = True
         if self.fleet is not None:
             if len(self.fleet) != self.n:
