@@ -45,8 +45,8 @@ Lockstep pacing: the world stamps each tick's telemetry with `time_boot_ms = sta
 and this vehicle answers with the same `time_boot_ms` in its setpoint, so simulated flights over
 MAVLink are as reproducible as over the bus. On real aircraft the pacing is `realtime`.
 
-A little over 400 lines: the seam's methods and the link's service read best in one class; the
-sequences, the state machine, the channel and the fence live in their own modules already.
+About 450 lines: the seam's methods and the link's service read best in one class; the
+sequences, the state machine, the channel, the fence and signing live in their own modules.
 """
 
 from __future__ import annotations
@@ -311,12 +311,21 @@ class MavlinkVehicle:
     # The seam ------------------------------------------------------------------------------
     def prepare(self, service: Callable[[], None], started: Callable[[], bool]) -> None:
         """Connect, set up telemetry, arm and take off; hold until `started()`."""
-        self.wait(
-            "no heartbeat from the autopilot",
-            lambda: self.ap.heartbeat is not None,
-            self.heartbeat_timeout_s,
-            service,
-        )
+        try:
+            self.wait(
+                "no heartbeat from the autopilot",
+                lambda: self.ap.heartbeat is not None,
+                self.heartbeat_timeout_s,
+                service,
+            )
+        except VehicleError as exc:
+            refused = self.signing_refused
+            if not refused:
+                raise
+            raise VehicleError(
+                f"{exc}; MAVLink frames refused by signing: {refused} (does the autopilot "
+                "sign with this key?)"
+            ) from exc
         self.ap.flown()  # ArduPilot or PX4, else a VehicleError
         log.info(
             "agent %d: %s autopilot, system %d, in %s",

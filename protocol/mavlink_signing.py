@@ -59,15 +59,17 @@ TICKS_PER_S: Final = 100_000  # timestamps count 10 us
 NEW_STREAM_WINDOW: Final = 60 * TICKS_PER_S  # a new stream may be this far behind us
 MAX_TIMESTAMP: Final = (1 << 48) - 1
 SIGNATURE_BYTES: Final = 13  # link id (1) + timestamp (6) + signature (6)
-# What ArduPilot (GCS_Signing.cpp) and PX4 (mavlink_sign_control.cpp) take unsigned: radio
-# status from a telemetry radio, which cannot sign. PX4 adds ADSB_VEHICLE and COLLISION.
+# What ArduPilot (GCS_Signing.cpp: RADIO_STATUS and RADIO, from telemetry radios, which cannot
+# sign) and PX4 (v1.18's allowlist: HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION) take
+# unsigned on a link that requires signing.
+HEARTBEAT: Final = 0
 RADIO_STATUS: Final = 109
 RADIO: Final = 166
 ADSB_VEHICLE: Final = 246
 COLLISION: Final = 247
 UNSIGNED_ACCEPTED: Final = {
     "ardupilot": frozenset({RADIO_STATUS, RADIO}),
-    "px4": frozenset({RADIO_STATUS, ADSB_VEHICLE, COLLISION}),
+    "px4": frozenset({HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION}),
 }
 _HEX: Final = frozenset("0123456789abcdefABCDEF")
 _STAMP: Final = struct.Struct("<Q")

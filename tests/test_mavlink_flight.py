@@ -104,3 +104,44 @@ def test_a_fenced_swarm_over_mavlink_keeps_inside_both_fences(tmp_path: Path) ->
         text = (logs / f"agent-{i}.log").read_text()
         assert "the autopilot's fence: ceiling z" in text and "1 inclusion" in text
         assert "fence breach" not in text and "not under the agent" not in text
+
+
+def test_a_signed_swarm_flies_and_its_autopilots_refuse_nothing(tmp_path: Path) -> None:
+    """`--mavlink-key`: the world's autopilots require signing, every agent signs; the smallest
+    swarm (one ArduPilot, one PX4) takes off, flies a short route and lands, and no frame is
+    refused on either side."""
+    from protocol.mavlink_signing import write_key
+
+    s = pole_scenario()
+    s = replace(
+        s,
+        name="signed",
+        agents=replace(s.agents, count=2, start_extent_m=(12.0, 12.0, 4.0)),
+        route=RouteConfig(destination_m=(30.0, 0.0, 8.0)),
+        obstacles=(),
+        run=RunConfig(max_duration_s=30.0, stop_on_arrival=True),
+    )
+    key = write_key(tmp_path / "mavlink.key")
+    run = fly(
+        s,
+        backend="processes",
+        out_dir=tmp_path / "mav",
+        vehicles="mavlink",
+        mavlink_key=Path(key.source),
+    )
+    m = scenario_metrics(run)
+    assert m["arrived"] and m["collisions"]["total"] == 0
+    logs = tmp_path / "mav" / "logs"
+    world = (logs / "world.log").read_text()
+    assert "2 of 2 vehicles flying" in world and "2 of 2 vehicles landed and disarmed" in world
+    assert "refused by signing" not in world
+    for i in range(2):
+        text = (logs / f"agent-{i}.log").read_text()
+        assert f"MAVLink signing on (key {key.fingerprint()})" in text
+        summary = next(
+            json.loads(line.removeprefix("agent summary "))
+            for line in text.splitlines()
+            if line.startswith("agent summary ")
+        )
+        assert summary["vehicle_status"] == "ok" and summary["signing_refused"] == {}
+        assert key.secret.hex() not in text

@@ -32,7 +32,7 @@ from deploy.launcher import free_udp_ports  # noqa: E402
 from protocol.clock import FakeClock, Pacing, SystemClock  # noqa: E402
 from protocol.errors import ConfigError  # noqa: E402
 from protocol.frames import GeodeticOrigin  # noqa: E402
-from protocol.mavlink import COPTER_MODES, PX4_AUTO_LOITER, M, memory_pair, sign  # noqa: E402
+from protocol.mavlink import COPTER_MODES, M, memory_pair, sign  # noqa: E402
 from protocol.mavlink_signing import (  # noqa: E402
     EPOCH_2015_S,
     NEW_STREAM_WINDOW,
@@ -392,13 +392,21 @@ def test_a_forged_frame_stamped_far_ahead_does_not_lock_the_stream_out(rig: Rig)
     assert rig.ap.armed
 
 
-def test_radio_status_is_taken_unsigned_as_autopilots_do(rig: Rig) -> None:
-    st = rig.station(None)
-    rig.step()
-    st.conn.mav.radio_status_send(200, 190, 100, 10, 10, 0, 0)
-    st.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-    rig.step()
-    assert rig.ap.counts["refused_unsigned"] == 1  # the heartbeat; the radio status passed
+@pytest.mark.parametrize(("flavour", "refused"), [("ardupilot", 2), ("px4", 1)])
+def test_what_each_autopilot_takes_unsigned(flavour: str, refused: int) -> None:
+    """Radio status, from radios that cannot sign, both take; PX4 (v1.18) takes heartbeats
+    too; neither takes an unsigned command."""
+    rig = Rig(flavour)
+    try:
+        st = rig.station(None)
+        rig.step()
+        st.conn.mav.radio_status_send(200, 190, 100, 10, 10, 0, 0)
+        st.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        st.conn.mav.command_long_send(1, AP, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        rig.step()
+        assert rig.ap.counts["refused_unsigned"] == refused and not rig.ap.armed
+    finally:
+        rig.close()
 
 
 # Flights ---------------------------------------------------------------------------------------
@@ -465,10 +473,11 @@ def test_a_signed_agent_flies_autopilots_that_require_signing() -> None:
 
 
 def test_an_agent_with_another_key_never_hears_its_autopilot() -> None:
-    """The autopilot's signed telemetry fails the agent's check, and the agent's commands fail
-    the autopilot's: no heartbeat is ever taken, the vehicle never arms."""
+    """The autopilot's signed telemetry fails the agent's check, and the agent's frames (its
+    heartbeats: it sends nothing else before it hears its autopilot) fail the autopilot's: no
+    heartbeat is ever taken, the error says why, the vehicle never arms."""
     clock = SystemClock(Pacing.REALTIME)
-    with served(["px4"]) as (fleet, ports):
+    with served(["ardupilot"]) as (fleet, ports):
         v = MavlinkVehicle(
             f"udpin:127.0.0.1:{ports[0]}",
             0,
@@ -478,12 +487,12 @@ def test_an_agent_with_another_key_never_hears_its_autopilot() -> None:
             heartbeat_timeout_s=1.5,
         )
         try:
-            with pytest.raises(VehicleError, match="no heartbeat"):
+            with pytest.raises(VehicleError, match="no heartbeat.*refused by signing.*bad_sig"):
                 v.prepare(lambda: None, lambda: True)
             assert v.signing_refused.get("bad_signature", 0) > 0
             time.sleep(0.1)
             assert fleet.autopilots[0].counts.get("refused_bad_signature", 0) > 0
-            assert fleet.autopilots[0].custom_mode == PX4_AUTO_LOITER
+            assert fleet.autopilots[0].custom_mode == COPTER_MODES["STABILIZE"]
             assert not fleet.autopilots[0].armed
         finally:
             v.close()
