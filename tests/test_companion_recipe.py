@@ -45,3 +45,4 @@ def test_systemd_unit_runs_an_agent_command_the_cli_accepts() -> None:
     assert args.command == "agent" and args.id == 3
     assert args.vehicle.startswith("mavlink:/dev/") and args.clock == "realtime"
     assert args.zenoh_config == Path("/etc/skyflock/zenoh-client.json5")
+    assert args.mavlink_key == Path("/etc/skyflock/mavlink.key")  # the autopilot link signed
