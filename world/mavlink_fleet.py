@@ -19,8 +19,8 @@ stream's last, or a new stream over a minute old) is dropped before any autopilo
 an unsigned COMMAND_LONG, SET_MODE, SET_POSITION_TARGET_LOCAL_NED, PARAM_SET or mission upload
 changes nothing and gets no answer. Each refusal is counted in the autopilot's `counts`
 (`refused_unsigned`, `refused_bad_signature`, `refused_replay`, `refused_stale`) and logged at
-1, 10, 100, ... of each. What each flavour takes unsigned (radio status) is
-`protocol.mavlink_signing.UNSIGNED_ACCEPTED`. The signing timestamps follow `clock`'s wall time.
+1, 10, 100, ... of each. What each flavour takes unsigned (radio status; PX4 heartbeats too)
+is `protocol.mavlink_signing.UNSIGNED_ACCEPTED`. The signing timestamps follow `clock`'s wall time.
 """
 
 from __future__ import annotations
