@@ -25,7 +25,8 @@ point of agents that never heard a peer (`_alone`, `_rallying`). The leader-foll
 (agent.leader, `[algorithm] controller = "leader-follower"`) replaces the structure update by
 `_follow`: a leader advances its structure alone, a follower tracks its slot's offset from its
 leader. The fence (agent.fence, when given): its limit is the last step of a command, and it
-turns the escape's preferred detour up near the floor. This module is over 400 lines for the
+turns the escape's preferred detour up near the floor. Braking first (agent.braking) follows
+the escape, before the fence. This module is over 400 lines for the
 state glue of these; their rules live in those modules.
 
 This module imports numpy, the standard library and protocol's pure type modules only.
@@ -37,9 +38,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from agent.fence import Fence, limit_command, prefer_open
+from agent.braking import brake_first
+from agent.fence import Fence, floor_stopped, limit_command, prefer_open
 from agent.formation import slot_offsets, to_world
-from agent.kernel import ControlInput, control
+from agent.kernel import ControlInput, clamp_speed, control
 from agent.leader import choose_leader, follow_reference, follower_structure
 from agent.liveness import (
     EscapeState,
@@ -135,6 +137,7 @@ class Brains:
         self.rally_m = None if rally_m is None else np.asarray(rally_m, dtype=np.float64)
         self.heard = np.zeros(b, dtype=np.bool_)  # any peer since the start: sticky
         self.rallied = np.zeros(b, dtype=np.bool_)  # reached the rally point hearing nobody
+        self.floor_up = np.zeros(b, dtype=np.bool_)  # the floor stopped it in this avoidance
         self.set_members(self.ids)
 
     # Membership ---------------------------------------------------------------------------
@@ -275,11 +278,17 @@ class Brains:
         cmd, mode = control(kernel_in, self.kernel_cfg)
         if cfg.stuck_escape:
             cmd, mode = self._escape(kernel_in, cmd, mode)
+        if cfg.brake_accel_m_s2 > 0.0:  # braking first (agent.braking), with the braking limit
+            cmd = self._brake_first(kernel_in, cmd, vel_m_s)
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
         idle = ~st.initialised & ~rally & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)
         if self.fence is not None:
+            wanted = cmd
             cmd, _ = limit_command(self.fence, pos_m, cmd, vel_m_s - self.vel_state_m_s)
+            # Stopped by the floor while avoiding: its detour goes up from now on (agent.fence).
+            avoiding = mode == Mode.AVOIDANCE
+            self.floor_up = (self.floor_up | floor_stopped(wanted, cmd)) & avoiding
         self.vel_state_m_s = cmd
         self.seq = self.seq + 1
         self._update_formed(error)
@@ -473,6 +482,21 @@ class Brains:
         )
         return cmd, mode
 
+    def _brake_first(self, k: ControlInput, cmd: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
+        """A vehicle closing on a known obstacle faster than its braking limit is asked for no
+        change along the surface (agent.braking), whatever its mode."""
+        cfg = self.cfg
+        out = brake_first(
+            cmd,
+            np.asarray(vel_m_s, dtype=np.float64),
+            k.pos_m,
+            k.obstacle_points_m,
+            k.sensed_obstacles,
+            cfg.brake_accel_m_s2,
+            cfg.brake_margin_m,
+        )
+        return out if out is cmd else clamp_speed(out, 0.0, cfg.v_max_m_s)
+
     def _turn(
         self, st: Structure, v_dest: np.ndarray, known: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -513,7 +537,8 @@ class Brains:
     def _escape_preference(self, offsets: np.ndarray, ideal_m: np.ndarray) -> np.ndarray:
         """Per-agent detour direction: toward its own side of the formation, and up for even
         slots, down for odd ones (so that a swarm parts above and below a flat obstacle); up,
-        not down, where the fence's floor is near the slot `ideal_m` (agent.fence.prefer_open)."""
+        not down, where the fence's floor is near the slot `ideal_m` or has stopped the agent
+        in its current avoidance (`floor_up`; agent.fence.prefer_open)."""
         lateral = np.sign(offsets[:, 1])
         lateral = np.where(lateral == 0, np.where(self.slot % 2 == 0, 1.0, -1.0), lateral)
         vertical = np.where(self.slot % 2 == 0, 1.0, -1.0)
@@ -523,4 +548,4 @@ class Brains:
         pref = pref / np.linalg.norm(pref, axis=-1, keepdims=True)
         if self.fence is None:
             return pref
-        return prefer_open(self.fence, ideal_m, pref, self.cfg.obstacle_radius_m)
+        return prefer_open(self.fence, ideal_m, pref, self.cfg.obstacle_radius_m, self.floor_up)

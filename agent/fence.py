@@ -30,7 +30,10 @@ API (batch-first: B agent rows; metres, seconds, ENU):
   agent's slot (its ideal position; its own position before the structure exists) and
   `obstacle_radius_m`, the depth a detour round an obstacle's edge takes: a slot's preference
   does not flicker as its agent moves (from the agent's own height it did, and agents held
-  between a 15 m floor and the cross's 18 m bottom turned up and down at 19 m, stuck).
+  between a 15 m floor and the cross's 18 m bottom turned up and down at 19 m, stuck). And
+  keyed to the agent, once the floor has stopped it: `up` marks the agents whose way down the
+  limit cut (`floor_stopped`) since they last were out of avoidance; `agent.brain` keeps that
+  mark, so the preference turns up once and stays up for the rest of the detour, no flicker.
 - `fit_mission(scenario) -> MissionFit`: the formation and route every agent flies: route points
   moved inside the fence (floor, ceiling and keep-in, with the formation's reach), point and
   waypoint routes led around keep-out volumes (inflated by the reach), and a formation wider
@@ -53,7 +56,15 @@ from agent.formation import slot_offsets
 from protocol.geofence import Geofence, Prism, inside_polygon
 from protocol.scenario import FormationConfig, RouteConfig, RouteKind, Scenario
 
-__all__ = ["Fence", "FitStatus", "MissionFit", "fit_mission", "limit_command", "prefer_open"]
+__all__ = [
+    "Fence",
+    "FitStatus",
+    "MissionFit",
+    "fit_mission",
+    "floor_stopped",
+    "limit_command",
+    "prefer_open",
+]
 
 Array = npt.NDArray[np.float64]
 
@@ -132,19 +143,37 @@ def limit_command(
 
 
 def prefer_open(
-    fence: Fence, pos_m: npt.ArrayLike, preference: npt.ArrayLike, depth_m: float
+    fence: Fence,
+    pos_m: npt.ArrayLike,
+    preference: npt.ArrayLike,
+    depth_m: float,
+    up: npt.ArrayLike | None = None,
 ) -> Array:
-    """(B, 3) detour preferences whose vertical part points away from a near floor or ceiling."""
+    """(B, 3) detour preferences whose vertical part points away from a near floor or ceiling;
+    `up` (B,), optional: rows whose downward preference turns up whatever the height (the
+    agents the floor has stopped, `floor_stopped`)."""
     pos = np.asarray(pos_m, dtype=np.float64).reshape(-1, 3)
     pref = np.array(preference, dtype=np.float64).reshape(-1, 3)
     agl = fence.geo.height_above_ground_m(pos)
     near = depth_m + fence.margin_m
-    low = (agl - fence.geo.min_altitude_m < near) & (pref[:, 2] < 0.0)
+    low = agl - fence.geo.min_altitude_m < near
+    if up is not None:
+        low = low | np.asarray(up, dtype=np.bool_)
+    low = low & (pref[:, 2] < 0.0)
     high = (fence.geo.max_altitude_m - agl < near) & (pref[:, 2] > 0.0)
     if not (low.any() or high.any()):
         return pref
     pref[:, 2] = np.where(low | high, -pref[:, 2], pref[:, 2])
     return pref
+
+
+def floor_stopped(cmd_m_s: npt.ArrayLike, limited_m_s: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    """(B,) rows whose downward command the limit cut (`limit_command`'s output `limited_m_s`
+    climbs faster, or sinks slower, than the command `cmd_m_s` asked): the floor, or a
+    boundary below, forbids the way down."""
+    cmd = np.asarray(cmd_m_s, dtype=np.float64).reshape(-1, 3)
+    out = np.asarray(limited_m_s, dtype=np.float64).reshape(-1, 3)
+    return np.asarray((cmd[:, 2] < 0.0) & (out[:, 2] > cmd[:, 2] + 1e-9), dtype=np.bool_)
 
 
 # --- a mission that fits ------------------------------------------------------------------------

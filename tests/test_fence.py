@@ -9,7 +9,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.fence import Fence, FitStatus, fit_mission, limit_command, prefer_open
+from agent.fence import (
+    Fence,
+    FitStatus,
+    fit_mission,
+    floor_stopped,
+    limit_command,
+    prefer_open,
+)
 from protocol.errors import ConfigError
 from protocol.geofence import Geofence
 from protocol.ground import Ground
@@ -257,6 +264,21 @@ def test_prefer_open_turns_a_downward_detour_up_near_the_floor() -> None:
     pref = np.array([[0.0, 0.6, -0.8], [0.0, 0.6, -0.8]])
     out = prefer_open(f, np.array([[0.0, 0.0, 5.0], [0.0, 0.0, 30.0]]), pref, 6.0)
     assert out[0] == pytest.approx([0.0, 0.6, 0.8]) and out[1] == pytest.approx(pref[1])
+
+
+def test_an_agent_the_floor_stopped_turns_its_detour_up_at_any_height() -> None:
+    """Keyed to the agent: a downward command the limit cut marks the agent, and its downward
+    preference turns up even with the slot far above the floor."""
+    f = fenced()
+    pos = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 20.0], [0.0, 0.0, 2.0]])
+    cmd = np.array([[2.0, 0.0, -5.0], [2.0, 0.0, -5.0], [2.0, 0.0, 3.0]])
+    out, _ = limit_command(f, pos, cmd)
+    assert floor_stopped(cmd, out).tolist() == [True, False, False]
+    pref = np.array([[0.0, 0.6, -0.8]] * 3)
+    slots = np.array([[0.0, 0.0, 30.0]] * 3)
+    turned = prefer_open(f, slots, pref, 6.0, up=np.array([True, False, False]))
+    assert turned[0] == pytest.approx([0.0, 0.6, 0.8])
+    assert np.array_equal(turned[1:], pref[1:])
 
 
 # --- the fit ------------------------------------------------------------------------------------

@@ -108,8 +108,10 @@ def test_an_obstacle_on_the_ground_is_passed_above_or_around_never_below() -> No
     run, m = flown(parse_scenario(GROUND_WALL.format(count=6, duration=80.0)))
     assert m["outcome"] == "arrived" and m["collisions"]["total"] == 0
     assert m["collisions"]["ground_impacts"] == 0
-    assert m["min_height_above_ground_m"] > 0.5
-    assert m["min_obstacle_clearance_m"] > 0.5
+    # The agents the floor stops turn their detour up (agent.fence.floor_stopped): none is held
+    # at the floor's 1 m margin (before that rule the lowest was 1.00 m, clearance 3.75 m).
+    assert m["min_height_above_ground_m"] > 2.0
+    assert m["min_obstacle_clearance_m"] > 1.0
     # Every agent got past the wall: above its top or beside it, since below is the ground.
     pos = run.recording.positions_m
     at_wall = np.abs(pos[..., 0] - 60.0) < 3.0

@@ -1,0 +1,59 @@
+"""Braking first (a documented addition, docs/algorithm.md "Braking first"): batch-first and pure.
+
+The braking-distance limit (agent.kernel.brake) bounds the *command's* closing speed towards
+each known obstacle point by sqrt(2 a (d - margin)). A vehicle follows its command through a lag
+and with a bounded acceleration whose norm is shared by every axis: a command that also asks for
+a large change along the surface (the tangential escape's dive, a turn towards the slot) takes
+most of that acceleration, and the vehicle brakes towards the surface far more slowly than the
+limit assumes. Measured on the benchmark's `trap-0-0` (37 agents, a U): an agent closing on the
+back wall at 3.2 m/s was commanded 0 m/s towards it and a 9.6 m/s dive along it; the vehicle
+spent its acceleration on the dive, braked at 2-5 m/s^2 and stopped 0.45 m off the wall.
+
+The rule: where the vehicle itself (its measured velocity) closes on a known obstacle point
+faster than the braking limit allows there, the command asks for no change along that surface
+until it no longer does: its part perpendicular to the direction of the point is replaced by
+the measured velocity's, so that the whole change the command asks for, and the vehicle's whole
+acceleration, goes to braking. Its part along the direction (already braked) is kept. Of several
+such points, the one closed on fastest beyond its limit counts. Rows where the vehicle keeps to
+the limit are returned bit for bit.
+
+Shapes: (B, 3) rows, obstacle points (B, O, 3) with a (B, O) mask. Numpy only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["brake_first"]
+
+_EPS = 1e-9
+
+
+def brake_first(
+    cmd_m_s: np.ndarray,
+    vel_m_s: np.ndarray,
+    pos_m: np.ndarray,
+    points_m: np.ndarray,
+    mask: np.ndarray,
+    accel_m_s2: float,
+    margin_m: float,
+) -> np.ndarray:
+    """(B, 3) commands: `cmd_m_s` where the measured velocity `vel_m_s` keeps within the braking
+    limit of every masked point; elsewhere its sideways part replaced by the measured one's."""
+    if points_m.shape[1] == 0 or not mask.any():
+        return cmd_m_s
+    diff = points_m - pos_m[:, None, :]
+    d = np.linalg.norm(diff, axis=-1)
+    n_hat = diff / np.maximum(d, _EPS)[..., None]
+    allowed = np.sqrt(2.0 * accel_m_s2 * np.clip(d - margin_m, 0.0, None))
+    closing = np.einsum("bki,bi->bk", n_hat, vel_m_s)
+    excess = np.where(mask & (d > _EPS), closing - allowed, 0.0)
+    worst = np.argmax(excess, axis=1)
+    rows = np.arange(cmd_m_s.shape[0])
+    over = excess[rows, worst] > 0.0
+    if not over.any():
+        return cmd_m_s
+    n = n_hat[rows, worst]
+    along = np.einsum("bi,bi->b", cmd_m_s, n)[:, None] * n
+    sideways = vel_m_s - np.einsum("bi,bi->b", vel_m_s, n)[:, None] * n
+    return np.where(over[:, None], along + sideways, cmd_m_s)

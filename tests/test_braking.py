@@ -1,0 +1,63 @@
+"""Braking first (agent.braking): a vehicle that closes on an obstacle faster than its braking
+limit is asked for no change along the surface, so that its acceleration goes to braking."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.braking import brake_first
+from agent.kernel import brake
+from world.kinematics import VehicleLimits, step_vehicles
+
+WALL_X = 10.0
+A, MARGIN = 4.0, 1.5  # the braking limit's defaults
+
+
+def _wall_point(pos: np.ndarray) -> np.ndarray:
+    """The wall x = WALL_X's nearest point to each row, as an obstacle table (B, 1, 3)."""
+    p = pos.copy()
+    p[:, 0] = WALL_X
+    return p[:, None, :]
+
+
+def _closest_approach(first: bool) -> float:
+    """A vehicle flying at the wall at 4 m/s, commanded on towards it (braked) and, once within
+    3 m, 9.6 m/s down along it (the dive the tangential escape asks for head on): its least
+    distance to the wall."""
+    limits = VehicleLimits(max_speed_m_s=10.0, max_accel_m_s2=10.0, response_time_s=0.15)
+    pos, vel = np.array([[4.0, 0.0, 20.0]]), np.array([[4.0, 0.0, 0.0]])
+    mask = np.ones((1, 1), dtype=np.bool_)
+    least = np.inf
+    for _ in range(150):  # 3 s at 50 Hz
+        points = _wall_point(pos)
+        dive = -9.6 if WALL_X - pos[0, 0] < 3.0 else 0.0
+        cmd = brake(np.array([[6.0, 0.0, dive]]), pos, points, mask, None, A, MARGIN)
+        if first:
+            cmd = brake_first(cmd, vel, pos, points, mask, A, MARGIN)
+        pos, vel = step_vehicles(pos, vel, cmd, np.zeros((1, 3)), limits, 0.02)
+        least = min(least, WALL_X - float(pos[0, 0]))
+    return least
+
+
+def test_braking_first_keeps_the_margin_a_sideways_dive_would_eat() -> None:
+    without, with_rule = _closest_approach(False), _closest_approach(True)
+    assert without < 1.0  # the dive takes the acceleration: the vehicle ends up close
+    assert with_rule > 1.0 and with_rule > without + 0.3
+
+
+def test_a_vehicle_within_its_limit_keeps_its_command_bit_for_bit() -> None:
+    pos = np.array([[0.0, 0.0, 20.0], [5.0, 0.0, 20.0]])
+    vel = np.array([[2.0, 0.0, 0.0], [-1.0, 3.0, 0.0]])  # slow, and moving away
+    cmd = np.array([[3.0, 1.0, -9.0], [2.0, 0.0, 5.0]])
+    out = brake_first(cmd, vel, pos, _wall_point(pos), np.ones((2, 1), bool), A, MARGIN)
+    assert out is cmd
+
+
+def test_over_the_limit_the_sideways_part_is_the_measured_one() -> None:
+    pos, vel = np.array([[8.0, 0.0, 20.0]]), np.array([[3.0, 1.0, 0.5]])
+    cmd = np.array([[0.0, 4.0, -9.0]])
+    out = brake_first(cmd, vel, pos, _wall_point(pos), np.ones((1, 1), bool), A, MARGIN)
+    np.testing.assert_allclose(out, [[0.0, 1.0, 0.5]])
+    # A point the mask leaves out does not count.
+    same = brake_first(cmd, vel, pos, _wall_point(pos), np.zeros((1, 1), bool), A, MARGIN)
+    assert same is cmd
