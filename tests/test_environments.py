@@ -189,3 +189,16 @@ def test_the_table_gives_the_lowest_height_and_old_records_count_as_unknown() ->
     col = head.index("min height m")
     cells = {r.split("|")[1].strip(): r.strip("|").split("|")[col].strip() for r in rows[2:]}
     assert cells == {"wall": "4.25", "trap": "-", "**all**": "4.25"}
+
+
+def test_the_backend_comparison_takes_small_environments_and_compares_outcomes() -> None:
+    """bench/env_processes.py: the first environments with at most N agents, families in turn;
+    two backends agree when the outcome and the collision count do."""
+    from bench.env_processes import same, small_environments
+
+    envs = small_environments(4, 8)
+    assert len(envs) == 4 and all(e.scenario.agents.count <= 8 for e in envs)
+    assert len({e.id for e in envs}) == 4
+    a = {"outcome": "arrived", "collisions": 0, "time_s": 60.0}
+    assert same({"inproc": a, "processes": {**a, "time_s": 60.4}})
+    assert not same({"inproc": a, "processes": {**a, "outcome": "timed_out"}})
