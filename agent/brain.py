@@ -172,9 +172,11 @@ class Brains:
         shape: Shape | None = None,
         spacing_m: float | None = None,
         destination_m: tuple[float, float, float] | None = None,
+        route: RouteConfig | None = None,
     ) -> None:
         """An operator's live change; None leaves that part as it is. A new shape or spacing
-        re-slots the members; a destination replaces the route with a point route to it, which
+        re-slots the members; a destination replaces the route with a point route to it, and
+        `route` (a change fitted to the fence, agent.fence.fit_change) with that route, which
         every row follows from its start."""
         form = self.formation
         if shape is not None:
@@ -182,10 +184,11 @@ class Brains:
         if spacing_m is not None:
             form = replace(form, spacing_m=float(spacing_m))
         self.formation = form
-        if destination_m is not None:
-            x, y, z = map(float, destination_m)
-            cfg = RouteConfig(kind=RouteKind.POINT, destination_m=(x, y, z))
-            self.route = Route.from_config(cfg, self.route.lookahead_m)
+        if destination_m is not None or route is not None:
+            if route is None:
+                x, y, z = map(float, destination_m)  # type: ignore[arg-type]
+                route = RouteConfig(kind=RouteKind.POINT, destination_m=(x, y, z))
+            self.route = Route.from_config(route, self.route.lookahead_m)
             self.structure = replace(self.structure, route_s_m=np.zeros(self.ids.shape[0]))
         self.set_members(self.members)
 

@@ -40,6 +40,9 @@ API (batch-first: B agent rows; metres, seconds, ENU):
   than the keep-in shrunk (its spacing, down to `algorithm.exclusion_radius_m`); `status` says
   which: `fits`, `shifted`, `reshaped` or `cannot_fit` (the mission is flown anyway, the
   agents' limits still hold). The same rule on every agent and in the run's report.
+- `fit_change(scenario, centre_m, shape=, spacing_m=, destination_m=) -> MissionFit`: a mission
+  changed in flight, fitted by the same rule from where the structure is now; the agent flies
+  the fitted formation and route and logs the status (`agent.node`).
 
 Numpy, the standard library and protocol only; no I/O.
 """
@@ -54,12 +57,13 @@ import numpy.typing as npt
 
 from agent.formation import slot_offsets
 from protocol.geofence import Geofence, Prism, inside_polygon
-from protocol.scenario import FormationConfig, RouteConfig, RouteKind, Scenario
+from protocol.scenario import FormationConfig, RouteConfig, RouteKind, Scenario, Shape
 
 __all__ = [
     "Fence",
     "FitStatus",
     "MissionFit",
+    "fit_change",
     "fit_mission",
     "floor_stopped",
     "limit_command",
@@ -366,6 +370,31 @@ def fit_mission(s: Scenario) -> MissionFit:
     if moved:
         reasons.append(moved)
     return MissionFit(formation, route, fence, status, "; ".join(reasons))
+
+
+def fit_change(
+    s: Scenario,
+    centre_m: npt.ArrayLike,
+    *,
+    shape: Shape | None = None,
+    spacing_m: float | None = None,
+    destination_m: tuple[float, float, float] | None = None,
+) -> MissionFit:
+    """A mission changed in flight (an operator's new shape, spacing or destination), fitted to
+    the fence like the start: the same rule as `fit_mission`, from where the structure is now
+    (`centre_m`) to the new destination (or the route as it was). None keeps that part."""
+    formation = s.formation
+    if shape is not None:
+        formation = replace(formation, shape=Shape(shape))
+    if spacing_m is not None:
+        formation = replace(formation, spacing_m=float(spacing_m))
+    route = s.route
+    if destination_m is not None:
+        x, y, z = map(float, destination_m)
+        route = RouteConfig(kind=RouteKind.POINT, destination_m=(x, y, z))
+    c = np.asarray(centre_m, dtype=np.float64).reshape(3)
+    agents = replace(s.agents, start_centre_m=(float(c[0]), float(c[1]), float(c[2])))
+    return fit_mission(replace(s, formation=formation, route=route, agents=agents))
 
 
 def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, str]:

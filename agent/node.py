@@ -36,7 +36,7 @@ import numpy as np
 
 from agent.brain import Brains, TickInput
 from agent.chart import Chart
-from agent.fence import Fence
+from agent.fence import Fence, fit_change
 from agent.peers import MEMBERSHIP_GRACE_S, PeerLink, peer_state, readings
 from agent.report import NodeStats, StatusReporter, to_broadcast, worse_status
 from agent.vehicle import BusVehicle, Vehicle, VehicleError
@@ -82,6 +82,7 @@ class AgentNode:
         s = scenario
         self.id = agent_id
         self.scenario = s
+        self._mission = s  # the formation and route flown, as the operator's changes leave them
         self.keys = Keys(swarm)
         self.clock: Clock = system_clock() if clock is None else clock
         self.dt_s = s.dt_s
@@ -203,13 +204,22 @@ class AgentNode:
             self.done = True
 
     def apply_mission(self, m: Mission) -> None:
-        """Switch shape, spacing or destination live (the operator's `skyflock mission`)."""
-        self.brains.apply_mission(
+        """Switch shape, spacing or destination live (the operator's `skyflock mission`), fitted
+        to the fence like the start (agent.fence.fit_change); the log says how it fits."""
+        fit = fit_change(
+            self._mission,
+            self.brains.structure.centre_m[0],
             shape=None if m.formation is None else Shape(m.formation),
             spacing_m=m.spacing_m,
             destination_m=m.destination_m,
         )
-        log.info("agent %d: mission %s", self.id, m)
+        self.brains.apply_mission(
+            shape=fit.formation.shape,
+            spacing_m=fit.formation.spacing_m,
+            route=fit.route if m.destination_m is not None else None,
+        )
+        self._mission = fit.apply(self._mission)  # what the next change starts from
+        log.info("agent %d: mission %s (fence: %s %s)", self.id, m, fit.status.value, fit.reason)
 
     # One tick -----------------------------------------------------------------------------
     def step(self, state: VehicleState) -> VelocityCommand:

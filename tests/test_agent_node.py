@@ -4,6 +4,7 @@ open. No test here sleeps in wall time."""
 
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 
 import msgspec
@@ -24,6 +25,7 @@ from protocol.messages import (
     encode,
 )
 from protocol.scenario import AgentsConfig, Scenario, Shape
+from protocol.scenario_file import scenario_from_dict
 
 SWARM = "t"
 KEYS = Keys(SWARM)
@@ -191,6 +193,27 @@ def test_a_mission_goes_to_brains_apply_mission() -> None:
     assert (b.formation.shape, b.formation.spacing_m) == (Shape.LINE, 7.5)
     assert b.route.end_m == pytest.approx((0.0, 90.0, 30.0))
     np.testing.assert_array_equal(b.structure.route_s_m, [0.0])
+    node.close()
+
+
+def test_a_mission_behind_a_keep_out_is_fitted_to_the_fence_and_says_so(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    keep_out = {"kind": "box", "centre_m": [POS[0], POS[1] + 45.0, 20.0], "size_m": [20, 20, 60]}
+    s = scenario_from_dict(
+        {"agents": {"count": 3}, "fence": {"enabled": True, "keep_out": [keep_out]}}
+    )
+    node = AgentNode(0, s, MemoryHub().client(), swarm=SWARM, clock=FakeClock(Pacing.LOCKSTEP))
+    node.brains.structure = replace(
+        node.brains.structure, centre_m=np.array([POS]), initialised=np.array([True])
+    )
+    goal = (POS[0], POS[1] + 90.0, 20.0)
+    with caplog.at_level(logging.INFO):
+        node.apply_mission(Mission(seq=1, formation=None, spacing_m=None, destination_m=goal))
+    assert node.brains.route.end_m == pytest.approx(goal)
+    # Led round the keep-out (10 m either side of the straight line), not through it.
+    assert np.abs(node.brains.route.points_m[:, 0] - POS[0]).max() > 10.0
+    assert "fence: shifted route led around keep-out volumes" in caplog.text
     node.close()
 
 

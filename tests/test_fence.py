@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from agent.fence import (
     Fence,
     FitStatus,
+    fit_change,
     fit_mission,
     floor_stopped,
     limit_command,
@@ -438,3 +439,32 @@ def test_a_heightmap_file_is_read_beside_its_scenario(tmp_path: pytest.TempPathF
     assert Ground.from_config(s.ground).height_m(np.array([25.0, 0.0])) == pytest.approx(5.0)
     geo = Geofence.from_config(s.fence, s.ground)
     assert geo.outside(np.array([[40.0, 0.0, 7.0], [10.0, 0.0, 7.0]])).tolist() == [True, False]
+
+
+def test_a_mission_changed_in_flight_is_fitted_like_the_start() -> None:
+    """fit_change: from where the structure is, a new destination behind a keep-out is led
+    round it, one below the floor is lifted, a spacing too wide for the keep-in is shrunk, and a
+    change that fits is flown as asked."""
+    s = scenario_from_dict(
+        {
+            "agents": {"count": 6},
+            "route": {"destination_m": [0.0, 0.0, 20.0]},
+            "fence": {
+                "enabled": True,
+                "min_altitude_m": 5.0,
+                "keep_out": [BOX_OUT],
+                "keep_in": [{"kind": "box", "centre_m": [75, 0, 20], "size_m": [300, 60, 80]}],
+            },
+        }
+    )
+    here = (0.0, 0.0, 20.0)
+    behind = fit_change(s, here, destination_m=(150.0, 0.0, 20.0))
+    assert behind.status is FitStatus.SHIFTED and "keep-out" in behind.reason
+    assert behind.route.waypoints_m[-1] == (150.0, 0.0, 20.0)
+    low = fit_change(s, here, destination_m=(-40.0, 0.0, 1.0))
+    assert low.status is FitStatus.SHIFTED and low.route.destination_m[2] > 5.0
+    wide = fit_change(s, here, spacing_m=40.0)
+    assert wide.status is FitStatus.RESHAPED and wide.formation.spacing_m < 40.0
+    same = fit_change(s, here, destination_m=(-40.0, 0.0, 20.0), shape="line")
+    assert same.status is FitStatus.FITS and same.formation.shape.value == "line"
+    assert same.route.destination_m == (-40.0, 0.0, 20.0)
