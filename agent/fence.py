@@ -30,13 +30,19 @@ API (batch-first: B agent rows; metres, seconds, ENU):
   agent's slot (its ideal position; its own position before the structure exists) and
   `obstacle_radius_m`, the depth a detour round an obstacle's edge takes: a slot's preference
   does not flicker as its agent moves (from the agent's own height it did, and agents held
-  between a 15 m floor and the cross's 18 m bottom turned up and down at 19 m, stuck).
+  between a 15 m floor and the cross's 18 m bottom turned up and down at 19 m, stuck). And
+  keyed to the agent, once the floor has stopped it: `up` marks the agents whose way down the
+  limit cut (`floor_stopped`) since they last were out of avoidance; `agent.brain` keeps that
+  mark, so the preference turns up once and stays up for the rest of the detour, no flicker.
 - `fit_mission(scenario) -> MissionFit`: the formation and route every agent flies: route points
   moved inside the fence (floor, ceiling and keep-in, with the formation's reach), point and
   waypoint routes led around keep-out volumes (inflated by the reach), and a formation wider
   than the keep-in shrunk (its spacing, down to `algorithm.exclusion_radius_m`); `status` says
   which: `fits`, `shifted`, `reshaped` or `cannot_fit` (the mission is flown anyway, the
   agents' limits still hold). The same rule on every agent and in the run's report.
+- `fit_change(scenario, centre_m, shape=, spacing_m=, destination_m=) -> MissionFit`: a mission
+  changed in flight, fitted by the same rule from where the structure is now; the agent flies
+  the fitted formation and route and logs the status (`agent.node`).
 
 Numpy, the standard library and protocol only; no I/O.
 """
@@ -51,9 +57,18 @@ import numpy.typing as npt
 
 from agent.formation import slot_offsets
 from protocol.geofence import Geofence, Prism, inside_polygon
-from protocol.scenario import FormationConfig, RouteConfig, RouteKind, Scenario
+from protocol.scenario import FormationConfig, RouteConfig, RouteKind, Scenario, Shape
 
-__all__ = ["Fence", "FitStatus", "MissionFit", "fit_mission", "limit_command", "prefer_open"]
+__all__ = [
+    "Fence",
+    "FitStatus",
+    "MissionFit",
+    "fit_change",
+    "fit_mission",
+    "floor_stopped",
+    "limit_command",
+    "prefer_open",
+]
 
 Array = npt.NDArray[np.float64]
 
@@ -132,19 +147,37 @@ def limit_command(
 
 
 def prefer_open(
-    fence: Fence, pos_m: npt.ArrayLike, preference: npt.ArrayLike, depth_m: float
+    fence: Fence,
+    pos_m: npt.ArrayLike,
+    preference: npt.ArrayLike,
+    depth_m: float,
+    up: npt.ArrayLike | None = None,
 ) -> Array:
-    """(B, 3) detour preferences whose vertical part points away from a near floor or ceiling."""
+    """(B, 3) detour preferences whose vertical part points away from a near floor or ceiling;
+    `up` (B,), optional: rows whose downward preference turns up whatever the height (the
+    agents the floor has stopped, `floor_stopped`)."""
     pos = np.asarray(pos_m, dtype=np.float64).reshape(-1, 3)
     pref = np.array(preference, dtype=np.float64).reshape(-1, 3)
     agl = fence.geo.height_above_ground_m(pos)
     near = depth_m + fence.margin_m
-    low = (agl - fence.geo.min_altitude_m < near) & (pref[:, 2] < 0.0)
+    low = agl - fence.geo.min_altitude_m < near
+    if up is not None:
+        low = low | np.asarray(up, dtype=np.bool_)
+    low = low & (pref[:, 2] < 0.0)
     high = (fence.geo.max_altitude_m - agl < near) & (pref[:, 2] > 0.0)
     if not (low.any() or high.any()):
         return pref
     pref[:, 2] = np.where(low | high, -pref[:, 2], pref[:, 2])
     return pref
+
+
+def floor_stopped(cmd_m_s: npt.ArrayLike, limited_m_s: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    """(B,) rows whose downward command the limit cut (`limit_command`'s output `limited_m_s`
+    climbs faster, or sinks slower, than the command `cmd_m_s` asked): the floor, or a
+    boundary below, forbids the way down."""
+    cmd = np.asarray(cmd_m_s, dtype=np.float64).reshape(-1, 3)
+    out = np.asarray(limited_m_s, dtype=np.float64).reshape(-1, 3)
+    return np.asarray((cmd[:, 2] < 0.0) & (out[:, 2] > cmd[:, 2] + 1e-9), dtype=np.bool_)
 
 
 # --- a mission that fits ------------------------------------------------------------------------
@@ -337,6 +370,31 @@ def fit_mission(s: Scenario) -> MissionFit:
     if moved:
         reasons.append(moved)
     return MissionFit(formation, route, fence, status, "; ".join(reasons))
+
+
+def fit_change(
+    s: Scenario,
+    centre_m: npt.ArrayLike,
+    *,
+    shape: Shape | None = None,
+    spacing_m: float | None = None,
+    destination_m: tuple[float, float, float] | None = None,
+) -> MissionFit:
+    """A mission changed in flight (an operator's new shape, spacing or destination), fitted to
+    the fence like the start: the same rule as `fit_mission`, from where the structure is now
+    (`centre_m`) to the new destination (or the route as it was). None keeps that part."""
+    formation = s.formation
+    if shape is not None:
+        formation = replace(formation, shape=Shape(shape))
+    if spacing_m is not None:
+        formation = replace(formation, spacing_m=float(spacing_m))
+    route = s.route
+    if destination_m is not None:
+        x, y, z = map(float, destination_m)
+        route = RouteConfig(kind=RouteKind.POINT, destination_m=(x, y, z))
+    c = np.asarray(centre_m, dtype=np.float64).reshape(3)
+    agents = replace(s.agents, start_centre_m=(float(c[0]), float(c[1]), float(c[2])))
+    return fit_mission(replace(s, formation=formation, route=route, agents=agents))
 
 
 def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, str]:
