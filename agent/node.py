@@ -171,7 +171,9 @@ class AgentNode:
         if departed:
             self.brains.drop_peers(np.array(departed))
         if changed:
-            self.brains.set_members(np.array(sorted(self.link.members)))
+            members = sorted(self.link.members)
+            self.brains.set_members(np.array(members))
+            log.info("agent %d: members %s", self.id, members)
 
     def _missions(self) -> None:
         for key, data in self._mission_sub.drain():

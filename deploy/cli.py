@@ -153,6 +153,24 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
+def _add_drill(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "drill",
+        help="a network fault drill: a swarm on a field of network namespaces (root)",
+        description="Build a field of Linux network namespaces (a radio bridge, ground stations "
+        "and one companion per agent, 10.77.0.0/24 inside them only), fly the agents, the "
+        "world and the routers there in real time, cut a link, partition the radio or kill "
+        "the primary router 6 s into the flight, then check the expected outcome. Writes "
+        "DIR/drill.json and every process's log; deletes every namespace it made. Exit 0 if "
+        "the outcome is the expected one, 1 if not, 2 where namespaces are not available.",
+    )
+    p.add_argument("kind", choices=["netns"], help="netns: network namespaces on this host")
+    p.add_argument("--layout", choices=["ground", "mesh"], default="ground")
+    p.add_argument("--fault", choices=["link-cut", "partition", "router-kill"], default="link-cut")
+    p.add_argument("--agents", type=int, default=4, help="agents, 3..20 (default 4)")
+    p.add_argument("--out", type=Path, help="output folder (default out/drill/LAYOUT-FAULT)")
+
+
 def _add_net(p: argparse.ArgumentParser) -> None:
     from protocol.zenoh_bus import DEFAULT_ENDPOINT
 
@@ -186,6 +204,13 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
         metavar="ENDPOINT",
         help="another router to join (a router-to-router mesh; retried while it is away); "
         "clients then list several routers with --connect",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="a Zenoh JSON5 config for the rest (e.g. deploy/companion/zenoh-router.json5: "
+        "the lease that tells a lost radio link); multicast and gossip scouting stay off",
     )
     p = sub.add_parser("world", help="the simulated vehicles, obstacles and wind, on the bus")
     p.add_argument("scenario", help="name or path")
@@ -275,6 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("scenarios", help="list the shipped scenarios")
     _add_paper(sub)
     _add_sweep(sub)
+    _add_drill(sub)
     _add_processes(sub)
     return parser
 
@@ -284,7 +310,10 @@ def _run_process(args: argparse.Namespace) -> int:
     from protocol.zenoh_bus import DEFAULT_ENDPOINT
 
     if args.command == "router":
-        return nodes.run_router(args.listen or [DEFAULT_ENDPOINT], args.connect or [])
+        if args.zenoh_config is not None and not args.zenoh_config.is_file():
+            raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
+        listen = args.listen or [DEFAULT_ENDPOINT]
+        return nodes.run_router(listen, args.connect or [], args.zenoh_config)
     if args.command == "autopilots":
         return nodes.run_autopilots(
             args.scenario, base_port=args.mavlink, host=args.host, duration_s=args.duration
@@ -380,6 +409,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 max_duration_s=args.max_duration_s,
                 agents=args.agents,
             )
+        if args.command == "drill":
+            from deploy.drill import drill_command
+
+            out = args.out or Path("out/drill") / f"{args.layout}-{args.fault}"
+            return drill_command(args.layout, args.fault, out, args.agents)
         if args.command == "sweep":
             axes = {
                 name: getattr(args, name)

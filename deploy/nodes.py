@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.bus import Bus
 from protocol.clock import Pacing, system_clock
 from protocol.errors import ConfigError
 from protocol.keys import Keys
@@ -41,11 +42,13 @@ def _mavlink_ports(flag: str, base_port: int, n: int) -> list[int]:
     return [base_port + i for i in range(n)]
 
 
-def run_router(listen: Sequence[str], connect: Sequence[str] = ()) -> int:
+def run_router(
+    listen: Sequence[str], connect: Sequence[str] = (), zenoh_config: Path | None = None
+) -> int:
     """A Zenoh router (no zenohd binary needed) until SIGTERM or Ctrl-C; joined to the routers
-    at `connect`, if any (a mesh)."""
+    at `connect`, if any (a mesh); its other settings from the file `zenoh_config`, if given."""
     stop = _stop_event()
-    session = open_router(listen, connect)
+    session = open_router(listen, connect, zenoh_config)
     joined = f"; joining {', '.join(connect)}" if connect else ""
     print(
         f"skyflock router listening on {', '.join(listen)}{joined} (multicast scouting off)",
@@ -69,9 +72,11 @@ def run_world(
     quiet: bool,
     mavlink_base_port: int | None = None,
     zenoh_config: Path | None = None,
+    bus: Bus | None = None,
 ) -> int:
     """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
-    `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i)."""
+    `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i); on
+    `bus` instead of a Zenoh session of its own, if given (it is closed at the end)."""
     from world.node import WorldNode
 
     scenario = load_scenario(scenario_ref)
@@ -79,7 +84,8 @@ def run_world(
     if mavlink_base_port is not None:
         ports = _mavlink_ports("--mavlink", mavlink_base_port, scenario.agents.count)
     out.mkdir(parents=True, exist_ok=True)
-    bus = ZenohBus(connect, config_file=zenoh_config)
+    if bus is None:
+        bus = ZenohBus(connect, config_file=zenoh_config)
     progress_file = out / "progress.json"
     last = [0.0]
 

@@ -77,12 +77,16 @@ def zenoh_config(
 
 
 def open_router(
-    listen: Sequence[str] = (DEFAULT_ENDPOINT,), connect: Sequence[str] = ()
+    listen: Sequence[str] = (DEFAULT_ENDPOINT,),
+    connect: Sequence[str] = (),
+    config_file: Path | None = None,
 ) -> zenoh.Session:
     """A Zenoh session in router mode listening on `listen` (the embedded router), joined to the
-    routers at `connect` (a mesh; they may start later or restart: the router retries)."""
+    routers at `connect` (a mesh; they may start later or restart: the router retries); the
+    rest of its settings (e.g. the transport's lease) from `config_file`, if given."""
     try:
-        return zenoh.open(zenoh_config("router", connect=connect, listen=listen))
+        conf = zenoh_config("router", connect=connect, listen=listen, config_file=config_file)
+        return zenoh.open(conf)
     except Exception as exc:
         raise BusError(f"cannot start a Zenoh router on {list(listen)}: {exc}") from exc
 

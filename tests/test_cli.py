@@ -60,6 +60,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
     "router": {
         "listen": (["--listen", "tcp/127.0.0.1:9"], 0, ["tcp/127.0.0.1:9"]),
         "connect": (["--connect", "tcp/127.0.0.1:8"], 1, ["tcp/127.0.0.1:8"]),
+        "zenoh_config": (["--zenoh-config", CFG], 2, CFG),
     },
     "world": {
         "scenario": (["formation"], 0, "formation"),
