@@ -145,6 +145,7 @@ class Launcher:
     port_b: int = 0
     grace_s: float = 5.0
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    started: dict[str, tuple[list[str], int, str]] = field(default_factory=dict)  # for restart
     killed: set[str] = field(default_factory=set)
     signalled: int | None = None  # the first stop signal received, if any
     _signals: ExitStack = field(default_factory=ExitStack, repr=False)
@@ -179,6 +180,7 @@ class Launcher:
                 preexec_fn=_child_setup(nice, os.getpid()),
             )
         self.procs[name] = p
+        self.started[name] = (argv, nice, runtime)
         log.debug("started %s pid %d", name, p.pid)
         return p
 
@@ -286,6 +288,19 @@ class Launcher:
         with suppress(ProcessLookupError):
             os.kill(p.pid, signal.SIGKILL)
         p.wait()
+
+    def restart(self, name: str) -> subprocess.Popen[bytes]:
+        """Start the process `name` again, exactly as it was started (after `kill(name)`: an
+        agent restarted with the same id); its first log is kept as NAME-PID.log."""
+        old = self.procs[name]
+        if old.poll() is None:
+            raise LaunchError(f"{name} is still running; kill it first")
+        logs = self.out_dir / "logs"
+        with suppress(OSError):
+            (logs / f"{name}.log").replace(logs / f"{name}-{old.pid}.log")
+        argv, nice, runtime = self.started[name]
+        self.killed.discard(name)
+        return self._spawn(name, argv, nice, runtime)
 
     def restart_router(self) -> None:
         """Start the router again on the same endpoint (after `kill("router")`: the router-loss
