@@ -312,7 +312,8 @@ def _run_process(args: argparse.Namespace) -> int:
     if args.command == "router":
         if args.zenoh_config is not None and not args.zenoh_config.is_file():
             raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
-        listen = args.listen or [DEFAULT_ENDPOINT]
+        # A config file names its own endpoints unless --listen is given.
+        listen = args.listen or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
         return nodes.run_router(listen, args.connect or [], args.zenoh_config)
     if args.command == "autopilots":
         return nodes.run_autopilots(

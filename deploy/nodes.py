@@ -51,7 +51,8 @@ def run_router(
     session = open_router(listen, connect, zenoh_config)
     joined = f"; joining {', '.join(connect)}" if connect else ""
     print(
-        f"skyflock router listening on {', '.join(listen)}{joined} (multicast scouting off)",
+        f"skyflock router listening on {', '.join(listen) or zenoh_config}{joined} "
+        "(multicast scouting off)",
         flush=True,
     )
     try:

@@ -60,8 +60,9 @@ def zenoh_config(
             conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        elif mode != "client":
-            # Zenoh's default would listen on every interface: loopback unless asked otherwise.
+        elif mode != "client" and config_file is None:
+            # Zenoh's default would listen on every interface: loopback unless asked otherwise
+            # (a config file says where itself).
             conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         if config_file is None and (mode == "client" or connect):
             # Keep trying the router instead of failing when it starts a moment later, and
