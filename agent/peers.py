@@ -165,17 +165,22 @@ class PeerLink:
 
     # What they said ------------------------------------------------------------------------
     def receive(self, now_s: float, pos_m: np.ndarray, tick: int) -> list[AgentBroadcast]:
-        """The broadcasts to use at tick `tick` (agent time `now_s`, own position `pos_m`)."""
+        """The broadcasts to use at tick `tick` (agent time `now_s`, own position `pos_m`).
+        Under lockstep a message's delay counts from the tick after the one it was sent at,
+        whether it came in before this agent's own tick (from a faster peer) or after: a delay
+        then costs the same ticks in every run, as in the in-process runner."""
+        lockstep = self.clock.pacing is Pacing.LOCKSTEP
+        dt = self.scenario.dt_s
         for sub in self._subs.values():
             for key, data in sub.drain():
                 msg = self._accept(key, data)
                 if msg is not None:
                     self.stats.received += 1
-                    self.inbox.offer(msg.sender, msg.seq, msg, now_s)
+                    at = max(now_s, (msg.tick + 1) * dt) if lockstep else now_s
+                    self.inbox.offer(msg.sender, msg.seq, msg, at)
         out = []
         st = self.stats
         own = (float(pos_m[0]), float(pos_m[1]), float(pos_m[2]))
-        lockstep = self.clock.pacing is Pacing.LOCKSTEP
         realtime = self.clock.pacing is Pacing.REALTIME
         ready = self._held + self.inbox.drain(now_s)
         self._held = []

@@ -169,3 +169,66 @@ def test_impairment_changes_the_flight_and_nothing_is_unchanged() -> None:
     assert not _same_flight(_small(), _small(latency_ms=200.0))
     assert not _same_flight(_small(), _small(dropout=0.5, burst=3.0))
     assert _same_flight(_small(dropout=0.5, burst=3.0), _small(dropout=0.5, burst=3.0))
+
+
+def test_a_lockstep_delay_counts_from_the_tick_after_sending_however_early_it_came() -> None:
+    """A peer's tick-k broadcast drained at the receiver's tick k (a faster peer) or k + 1 is
+    due at the same tick: due_ticks(k + 1, delay), the in-process runner's."""
+    from agent.peers import PeerLink
+    from agent.report import NodeStats
+    from protocol.bus import MemoryHub
+    from protocol.cells import cell_of, cell_size_for
+    from protocol.clock import FakeClock, Pacing
+    from protocol.keys import Keys
+    from protocol.messages import AgentBroadcast, encode
+    from protocol.scenario import AgentsConfig, CommsConfig, Scenario
+
+    s = Scenario(agents=AgentsConfig(count=3), comms=CommsConfig(latency_ms=100.0))
+    hub, keys = MemoryHub(), Keys("t")
+    pos = np.array([0.0, 0.0, 20.0])
+    cell = cell_of(pos, cell_size_for(s.comms.broadcast_radius_m))
+    peer = hub.client()
+    tokens = [peer.token(keys.alive(i)) for i in (1, 2)]
+    link = PeerLink(
+        0,
+        s,
+        hub.client(),
+        keys,
+        FakeClock(Pacing.LOCKSTEP),
+        NodeStats(),
+        extent_m=1e6,
+        drop=lambda reason, detail: None,
+    )
+    link.membership()
+    link.follow_cell(pos)
+    dt, k = s.dt_s, 20
+
+    def send(sender: int, tick: int) -> None:
+        msg = AgentBroadcast(
+            sender=sender,
+            seq=tick,
+            tick=tick,
+            stamp_s=tick * dt,
+            pos_m=(1.0, 0.0, 20.0),
+            vel_m_s=(0.0, 0.0, 0.0),
+            error_m=(0.0, 0.0, 0.0),
+            centre_m=(1.0, 0.0, 20.0),
+            heading_rad=0.0,
+            mode=0,
+            structure_ok=False,
+            formed=False,
+            status="ok",
+        )
+        peer.put(keys.peer(cell, sender), encode(msg))
+
+    used: dict[int, int] = {}
+    send(1, k)  # in before the receiver's own tick k
+    for t in range(k, k + 12):
+        if t == k + 1:
+            send(2, k)  # in after it
+        for m in link.receive(t * dt, pos, t):
+            used.setdefault(m.sender, t)
+    want = int(due_ticks(k + 1, np.array([0.1]), dt)[0])
+    assert used == {1: want, 2: want}
+    for tok in tokens:
+        tok.close()
