@@ -43,7 +43,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "run",
         help="fly a scenario and write metrics, trajectories and plots",
         description="Fly SCENARIO (a shipped name, see `skyflock scenarios`, or a .toml path) "
-        "and write DIR/metrics.json, DIR/trajectories.npz, DIR/scenario.json and PNG plots.",
+        "and write DIR/metrics.json, DIR/trajectories.npz, DIR/scenario.json, DIR/flight.mcap "
+        "and PNG plots.",
     )
     p.add_argument("scenario", nargs="?", default="demo", help="name or path (default: demo)")
     p.add_argument(
@@ -80,6 +81,11 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     _add_preset(p)
     p.add_argument("--out", type=Path, help="output folder (default: out/SCENARIO)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--no-mcap",
+        action="store_true",
+        help="skip DIR/flight.mcap (the run for Foxglove/Lichtblick and `skyflock replay`)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -173,6 +179,9 @@ def _add_net(p: argparse.ArgumentParser) -> None:
 
 
 def _add_processes(sub: argparse._SubParsersAction) -> None:
+    from deploy.record_cli import add_foxglove_args, add_parsers
+
+    add_parsers(sub, _add_net)
     p = sub.add_parser("router", help="a Zenoh router (Python, router mode, no multicast)")
     p.add_argument(
         "--listen",
@@ -238,6 +247,7 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
     _add_net(p)
     p.add_argument("--interval", type=float, default=1.0, help="seconds between redraws")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    add_foxglove_args(p)
     p = sub.add_parser("mission", help="change shape, spacing or destination of a flying swarm")
     _add_net(p)
     p.add_argument("--formation", choices=[x.value for x in Shape])
@@ -315,6 +325,10 @@ def _run_process(args: argparse.Namespace) -> int:
             zenoh_config=args.zenoh_config,
             takeoff_alt_m=args.takeoff_alt,
         )
+    if args.command == "monitor" and args.foxglove:
+        from deploy.record_cli import run_live
+
+        return run_live(args, connect)
     if args.command == "monitor":
         from deploy.monitor import run_monitor
 
@@ -366,9 +380,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 clock=args.clock,
                 impairment=imp,
                 vehicles=args.vehicles,
+                mcap=not args.no_mcap,
             )
         if args.command in ("router", "world", "agent", "mission", "monitor", "autopilots"):
             return _run_process(args)
+        if args.command in ("record", "replay"):
+            from deploy.record_cli import dispatch
+
+            return dispatch(args)
         if args.command == "paper":
             return commands.run_paper(
                 args.experiment,

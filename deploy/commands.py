@@ -79,6 +79,7 @@ def run_run(
     impairment: Mapping[str, float] | None = None,
     vehicles: str = "bus",
     algorithm_preset: str | None = None,
+    mcap: bool = True,
 ) -> int:
     from dataclasses import replace
 
@@ -100,14 +101,22 @@ def run_run(
         refuse_for_inproc(clock=clock, vehicles=vehicles)
     out_dir = out if out is not None else Path("out") / scenario.name
     metrics = fly_and_report(
-        scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles
+        scenario,
+        out_dir,
+        backend=backend,
+        plots=plots,
+        quiet=quiet,
+        clock=clock,
+        vehicles=vehicles,
+        mcap=mcap,
     )
     summary = {k: metrics[k] for k in SUMMARY_KEYS}
     summary["collisions"] = metrics["collisions"]["total"]
     print(json.dumps(rounded(summary), indent=2))
     print(outcome_text(metrics), file=sys.stderr)
     print(fence_text(metrics), file=sys.stderr)
-    written = "metrics.json, trajectories.npz" + (" and plots" if plots else "")
+    written = "metrics.json, trajectories.npz" + (", flight.mcap" if mcap else "")
+    written += " and plots" if plots else ""
     print(f"wrote {out_dir}/{written}", file=sys.stderr)
     return 0
 

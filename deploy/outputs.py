@@ -3,7 +3,8 @@
 Writes, in the output folder: `scenario.json` (the resolved scenario, every value used),
 `metrics.json` (world.metrics plus run facts, among them the world's `arrived` and `outcome`, and
 `stuck`: world.stuck's agents, each {agent, stuck_s, longest_s, at_m}),
-`trajectories.npz` (world.recording's format) and the PNG plots of deploy.plots.
+`trajectories.npz` (world.recording's format), `flight.mcap` (deploy.record_mcap: the same run
+for Foxglove and `skyflock replay`; `mcap=False` skips it) and the PNG plots of deploy.plots.
 """
 
 from __future__ import annotations
@@ -202,6 +203,7 @@ def fly_and_report(
     quiet: bool,
     clock: str = "lockstep",
     vehicles: str = "bus",
+    mcap: bool = True,
 ) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(scenario), indent=2))
@@ -213,6 +215,12 @@ def fly_and_report(
     metrics = scenario_metrics(run)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     run.recording.save(out_dir / "trajectories.npz")
+    if mcap:
+        from deploy.record_mcap import write_run_mcap
+
+        write_run_mcap(out_dir / "flight.mcap", run, metrics)
+    else:
+        (out_dir / "flight.mcap").unlink(missing_ok=True)  # not a stale file of an earlier run
     if plots:
         from deploy.plots import write_run_plots
 

@@ -127,6 +127,10 @@ class Keys:
 
     # --- swarm-wide ---
 
+    def swarm_all(self) -> str:
+        """Every key of the swarm (recorders only: `skyflock record` taps the whole bus)."""
+        return f"{self.prefix}/**"
+
     def mission(self) -> str:
         return f"{self.prefix}/mission"
 

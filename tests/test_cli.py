@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from deploy import cli, commands, monitor, nodes
+from deploy import cli, commands, monitor, nodes, record_bus, replay
 from deploy.launcher import free_port
 from protocol.errors import ConfigError
 from protocol.keys import Keys
@@ -45,7 +45,23 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "algorithm_preset": (["--algorithm-preset", "printed"], "algorithm_preset", "printed"),
         "out": (["--out", "o/x"], "out", Path("o/x")),
         "no_plots": (["--no-plots"], "plots", False),
+        "no_mcap": (["--no-mcap"], "mcap", False),
         "quiet": (["--quiet"], "quiet", True),
+    },
+    "record": {
+        "connect": (["--connect", "tcp/127.0.0.1:9"], "connect", ["tcp/127.0.0.1:9"]),
+        "swarm": (["--swarm", "s1"], "swarm", "s1"),
+        "zenoh_config": (["--zenoh-config", CFG], "zenoh_config", CFG),
+        "out": (["--out", "o/f.mcap"], "out", Path("o/f.mcap")),
+        "duration": (["--duration", "3"], "duration_s", 3.0),
+        "until_done": (["--until-done"], "until_done", True),
+        "scenario": (["--scenario", "formation"], "scenario_ref", "formation"),
+    },
+    "replay": {
+        "file": (["f.mcap"], 0, Path("f.mcap")),
+        "out": (["--out", "o/r"], "out", Path("o/r")),
+        "scenario": (["--scenario", "formation"], "scenario_ref", "formation"),
+        "no_plots": (["--no-plots"], "plots", False),
     },
     "paper": {
         "experiment": (["wind"], 0, "wind"),
@@ -122,12 +138,18 @@ TARGETS = {
     "agent": (nodes, "run_agent"),
     "monitor": (monitor, "run_monitor"),
     "mission": (nodes, "run_mission"),
+    "record": (record_bus, "run_record"),
+    "replay": (replay, "run_replay"),
 }
+# `monitor --foxglove` and its options reach deploy.foxglove_live (tests/test_foxglove_live.py).
+FOXGLOVE_OPTIONS = {"foxglove", "port", "host", "rate", "scenario"}
 # Arguments a command cannot do without, added unless they are the option under test.
 REQUIRED = {
     "world": {"scenario": ["formation"]},
     "agent": {"id": ["--id", "0"], "scenario": ["formation"]},
     "paper": {"experiment": ["wind"]},
+    "record": {"out": ["--out", "o/f.mcap"]},
+    "replay": {"file": ["f.mcap"]},
 }
 
 
@@ -140,6 +162,8 @@ def test_every_option_is_listed() -> None:
     subs = _subparsers(cli.build_parser())
     for command in TARGETS:
         dests = {a.dest for a in subs[command]._actions if a.dest != "help"}
+        if command == "monitor":
+            dests -= FOXGLOVE_OPTIONS
         assert dests == set(OPTIONS[command]), command
 
 

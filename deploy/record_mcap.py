@@ -1,0 +1,215 @@
+"""`flight.mcap`: a finished run as an MCAP file that Foxglove or Lichtblick open with no set-up.
+
+`write_run_mcap` writes, for every recorded frame k at log time k * dt (simulated time, from 0):
+the scene of `deploy.foxglove_scene` (`/scene/agents`, `/scene/slots`, `/scene/structure`, the
+poses `/agents/poses`) and, on JSON channels with JSON schemas, one `/agents/state` message per
+agent (`AGENT_STATE_SCHEMA`: the npz's row of that agent, exactly: JSON floats round-trip) and
+one `/world/wind` message (the wind on each vehicle). Once: `/scene/obstacles` and
+`/run/scenario` (the resolved scenario, `protocol.scenario_file.scenario_to_dict`) at time 0, and
+`/run/metrics` (metrics.json) and `/run/result` (the world's verdict: arrived, outcome, fence
+fit) after the last frame. `deploy.replay` reads them back.
+
+Every file gets its own `foxglove.Context`, so a writer never catches another sink's channels
+(the live server's, a second recording's).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Final
+
+import foxglove
+import numpy as np
+from foxglove.channels import PosesInFrameChannel, SceneUpdateChannel
+
+from deploy import foxglove_scene as scene
+from protocol.scenario_file import scenario_to_dict
+from world.world import RunResult
+
+__all__ = [
+    "AGENT_STATE_SCHEMA",
+    "FORMAT",
+    "OBJECT_SCHEMA",
+    "RUN_TOPICS",
+    "WIND_SCHEMA",
+    "json_channel",
+    "ns",
+    "open_writer",
+    "write_run_mcap",
+]
+
+FORMAT: Final = "skyflock.flight/1"
+"""The `profile` of the file's MCAP header and the `format` of `/run/meta`."""
+
+RUN_TOPICS: Final = {
+    "meta": "/run/meta",
+    "state": "/agents/state",
+    "wind": "/world/wind",
+    "scenario": "/run/scenario",
+    "metrics": "/run/metrics",
+    "result": "/run/result",
+}
+
+_VEC3: Final = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+AGENT_STATE_SCHEMA: Final = {
+    "title": "skyflock.AgentState",
+    "description": "One agent in one frame: the row of trajectories.npz (ENU, m, m/s, rad).",
+    "type": "object",
+    "properties": {
+        "agent": {"type": "integer"},
+        "frame": {"type": "integer"},
+        "t_s": {"type": "number"},
+        "pos_m": _VEC3,
+        "vel_m_s": _VEC3,
+        "command_m_s": _VEC3,
+        "mode": {"type": "integer", "description": "0 formation, 1 avoidance"},
+        "ideal_m": _VEC3,
+        "centre_m": _VEC3,
+        "heading_rad": {"type": "number"},
+        "wind_m_s": _VEC3,
+        "alive": {"type": "boolean"},
+        "route_done": {"type": "boolean"},
+    },
+    "required": ["agent", "frame", "t_s", "pos_m", "vel_m_s", "alive"],
+}
+WIND_SCHEMA: Final = {
+    "title": "skyflock.Wind",
+    "description": "The wind on every vehicle in one frame, ENU m/s, in agent order.",
+    "type": "object",
+    "properties": {
+        "frame": {"type": "integer"},
+        "t_s": {"type": "number"},
+        "mean_m_s": _VEC3,
+        "wind_m_s": {"type": "array", "items": _VEC3},
+    },
+}
+OBJECT_SCHEMA: Final = {"type": "object"}
+
+
+def ns(t_s: float) -> int:
+    """Seconds as the integer nanoseconds of an MCAP log time (negative clamped to 0)."""
+    return max(0, round(t_s * 1e9))
+
+
+def json_channel(
+    ctx: foxglove.Context, topic: str, title: str, schema: dict[str, Any] | None = None
+) -> foxglove.Channel:
+    """A JSON channel with a JSON schema named `title` (default: any object)."""
+    return foxglove.Channel(
+        topic, schema={**(schema or OBJECT_SCHEMA), "title": title}, context=ctx
+    )
+
+
+def open_writer(path: Path, ctx: foxglove.Context) -> foxglove.mcap.MCAPWriter:
+    """An MCAP writer on `path` (replaced if it exists) for the channels of `ctx` only."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    options = foxglove.mcap.MCAPWriteOptions(profile=FORMAT, compression_threads=0)
+    return foxglove.open_mcap(path, allow_overwrite=True, context=ctx, writer_options=options)
+
+
+def write_run_mcap(path: Path, run: RunResult, metrics: dict[str, Any]) -> Path:
+    """Write `run` (its recording, scenario, obstacles) and its `metrics` to `path`."""
+    rec, s = run.recording, run.scenario
+    ctx = foxglove.Context()
+    writer = open_writer(path, ctx)
+    try:
+        meta = json_channel(ctx, RUN_TOPICS["meta"], "skyflock.RunMeta")
+        scenario_ch = json_channel(ctx, RUN_TOPICS["scenario"], "skyflock.Scenario")
+        state = json_channel(ctx, RUN_TOPICS["state"], "skyflock.AgentState", AGENT_STATE_SCHEMA)
+        wind = json_channel(ctx, RUN_TOPICS["wind"], "skyflock.Wind", WIND_SCHEMA)
+        agents = SceneUpdateChannel(scene.TOPICS["agents"], context=ctx)
+        slots = SceneUpdateChannel(scene.TOPICS["slots"], context=ctx)
+        structure = SceneUpdateChannel(scene.TOPICS["structure"], context=ctx)
+        obstacles = SceneUpdateChannel(scene.TOPICS["obstacles"], context=ctx)
+        poses = PosesInFrameChannel(scene.TOPICS["poses"], context=ctx)
+
+        meta.log(
+            {
+                "format": FORMAT,
+                "source": "run",
+                "dt_s": rec.dt_s,
+                "agents": rec.agents,
+                "frames": rec.frames,
+                "recording_meta": rec.meta,
+            },
+            log_time=0,
+        )
+        scenario_ch.log(scenario_to_dict(s), log_time=0)
+        obstacles.log(scene.obstacles_update(0.0, run.field), log_time=0)
+        for k in range(rec.frames + 1):
+            _write_frame(k, rec, state, wind, agents, slots, structure, poses)
+        end = ns(rec.frames * rec.dt_s)
+        json_channel(ctx, RUN_TOPICS["metrics"], "skyflock.Metrics").log(
+            json.loads(json.dumps(metrics)), log_time=end
+        )
+        json_channel(ctx, RUN_TOPICS["result"], "skyflock.RunResult").log(
+            {**run.summary(), "fence_fit": run.fence_fit}, log_time=end
+        )
+    finally:
+        writer.close()
+    return path
+
+
+def _write_frame(
+    k: int,
+    rec: Any,
+    state: foxglove.Channel,
+    wind: foxglove.Channel,
+    agents: SceneUpdateChannel,
+    slots: SceneUpdateChannel,
+    structure: SceneUpdateChannel,
+    poses: PosesInFrameChannel,
+) -> None:
+    t_s = k * rec.dt_s
+    t = ns(t_s)
+    pos, vel = rec.positions_m[k], rec.velocities_m_s[k]
+    modes, alive = rec.modes[k], rec.alive[k]
+    rows = zip(
+        pos.tolist(),
+        vel.tolist(),
+        rec.commands_m_s[k].tolist(),
+        modes.tolist(),
+        rec.ideal_m[k].tolist(),
+        rec.centre_m[k].tolist(),
+        rec.heading_rad[k].tolist(),
+        rec.wind_m_s[k].tolist(),
+        alive.tolist(),
+        rec.route_done[k].tolist(),
+        strict=True,
+    )
+    for i, (p, v, c, m, ideal, centre, h, w, a, done) in enumerate(rows):
+        state.log(
+            {
+                "agent": i,
+                "frame": k,
+                "t_s": t_s,
+                "pos_m": p,
+                "vel_m_s": v,
+                "command_m_s": c,
+                "mode": m,
+                "ideal_m": ideal,
+                "centre_m": centre,
+                "heading_rad": h,
+                "wind_m_s": w,
+                "alive": a,
+                "route_done": done,
+            },
+            log_time=t,
+        )
+    w_k = rec.wind_m_s[k]
+    wind.log(
+        {
+            "frame": k,
+            "t_s": t_s,
+            "mean_m_s": np.mean(w_k, axis=0).tolist(),
+            "wind_m_s": w_k.tolist(),
+        },
+        log_time=t,
+    )
+    agents.log(scene.agents_update(t_s, pos, vel, modes, alive), log_time=t)
+    slots.log(scene.slots_update(t_s, rec.ideal_m[k], alive), log_time=t)
+    structure.log(
+        scene.structure_update(t_s, rec.centre_m[k], rec.heading_rad[k], alive), log_time=t
+    )
+    poses.log(scene.poses(t_s, pos, vel), log_time=t)

@@ -1,0 +1,65 @@
+"""A minimal protobuf wire-format reader for the tests: enough to decode Foxglove's well-known
+messages (SceneUpdate, PosesInFrame) read back from an MCAP file without a protobuf library."""
+
+from __future__ import annotations
+
+import struct
+from typing import Any
+
+
+def _varint(data: bytes, at: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        b = data[at]
+        at += 1
+        value |= (b & 0x7F) << shift
+        shift += 7
+        if not b & 0x80:
+            return value, at
+
+
+def fields(data: bytes) -> dict[int, list[Any]]:
+    """Field number -> its values (ints for varints, bytes for length-delimited, floats for
+    fixed64 doubles and fixed32 floats), in order."""
+    out: dict[int, list[Any]] = {}
+    at = 0
+    while at < len(data):
+        key, at = _varint(data, at)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            value, at = _varint(data, at)
+        elif wire == 1:
+            (value,) = struct.unpack_from("<d", data, at)
+            at += 8
+        elif wire == 2:
+            n, at = _varint(data, at)
+            value = data[at : at + n]
+            at += n
+        elif wire == 5:
+            (value,) = struct.unpack_from("<f", data, at)
+            at += 4
+        else:
+            raise ValueError(f"wire type {wire}")
+        out.setdefault(number, []).append(value)
+    return out
+
+
+def vector3(data: bytes) -> tuple[float, float, float]:
+    f = fields(data)
+    return (f.get(1, [0.0])[0], f.get(2, [0.0])[0], f.get(3, [0.0])[0])
+
+
+def pose_position(pose: bytes) -> tuple[float, float, float]:
+    """The position of a foxglove.Pose (field 1, a Vector3)."""
+    return vector3(fields(pose).get(1, [b""])[0])
+
+
+def poses_in_frame(data: bytes) -> tuple[str, list[tuple[float, float, float]]]:
+    """frame_id and the positions of a foxglove.PosesInFrame."""
+    f = fields(data)
+    return f.get(2, [b""])[0].decode(), [pose_position(p) for p in f.get(3, [])]
+
+
+def scene_entities(data: bytes) -> list[dict[int, list[Any]]]:
+    """The entities (field 2) of a foxglove.SceneUpdate, each as its fields."""
+    return [fields(e) for e in fields(data).get(2, [])]
