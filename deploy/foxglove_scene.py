@@ -97,7 +97,7 @@ def _colour(rgba: Sequence[float]) -> Color:
 
 
 def _vec(v: Sequence[float]) -> Vector3:
-    return Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+    return Vector3(x=v[0], y=v[1], z=v[2])
 
 
 def yaw_quaternion(yaw_rad: float) -> Quaternion:
@@ -105,41 +105,52 @@ def yaw_quaternion(yaw_rad: float) -> Quaternion:
     return Quaternion(z=math.sin(yaw_rad / 2.0), w=math.cos(yaw_rad / 2.0))
 
 
-def _direction(v: Sequence[float]) -> Quaternion:
-    """The rotation taking +x to the direction of `v` (identity for a zero vector)."""
-    x, y, z = (float(c) for c in v)
-    n = math.sqrt(x * x + y * y + z * z)
-    if n < 1e-9:
-        return _IDENTITY
-    # half-way quaternion between +x and v / |v|
-    ux, uy, uz = x / n, y / n, z / n
-    w = 1.0 + ux
-    if w < 1e-9:  # v points along -x
-        return Quaternion(z=1.0, w=0.0)
-    q = (0.0, -uz, uy, w)  # cross(+x, u) = (0, -uz, uy)
-    qn = math.sqrt(sum(c * c for c in q))
-    return Quaternion(x=q[0] / qn, y=q[1] / qn, z=q[2] / qn, w=q[3] / qn)
+def _directions(v_m_s: np.ndarray) -> list[Quaternion]:
+    """For each row of `v_m_s` (M, 3), the rotation taking +x to its direction (the identity
+    for a zero vector, a half turn about z for -x)."""
+    v = np.asarray(v_m_s, dtype=np.float64).reshape(-1, 3)
+    n = np.linalg.norm(v, axis=1)
+    u = v / np.where(n > 1e-9, n, 1.0)[:, None]
+    # the half-way quaternion between +x and u: (0, -uz, uy, 1 + ux), normalised
+    q = np.stack([np.zeros(len(u)), -u[:, 2], u[:, 1], 1.0 + u[:, 0]], axis=1)
+    qn = np.linalg.norm(q, axis=1)
+    back = qn < 1e-9  # u = -x
+    q = q / np.where(back, 1.0, qn)[:, None]
+    q[back] = (0.0, 0.0, 1.0, 0.0)
+    q[n <= 1e-9] = (0.0, 0.0, 0.0, 1.0)
+    return [Quaternion(x=a, y=b, z=c, w=d) for a, b, c, d in q.tolist()]
 
 
-def _arrow(origin: Sequence[float], v: Sequence[float], rgba: Sequence[float]) -> ArrowPrimitive:
-    length = float(np.linalg.norm(v))
-    head = min(0.4, 0.5 * length)
-    return ArrowPrimitive(
-        pose=Pose(position=_vec(origin), orientation=_direction(v)),
-        shaft_length=max(length - head, 0.0),
-        shaft_diameter=0.12,
-        head_length=head,
-        head_diameter=0.3,
-        color=_colour(rgba),
-    )
+def _arrows(
+    origin_m: list[list[float]], v_m_s: np.ndarray, colours: Sequence[Color]
+) -> list[ArrowPrimitive]:
+    """One arrow per row: from `origin_m` along `v_m_s`, as long as it."""
+    length = np.linalg.norm(v_m_s, axis=1)
+    head = np.minimum(0.4, 0.5 * length)
+    shaft = np.maximum(length - head, 0.0).tolist()
+    return [
+        ArrowPrimitive(
+            pose=Pose(position=_vec(o), orientation=q),
+            shaft_length=sh,
+            shaft_diameter=0.12,
+            head_length=hd,
+            head_diameter=0.3,
+            color=c,
+        )
+        for o, q, sh, hd, c in zip(
+            origin_m, _directions(v_m_s), shaft, head.tolist(), colours, strict=True
+        )
+    ]
 
 
-def _sphere(centre: Sequence[float], diameter_m: float, rgba: Sequence[float]) -> SpherePrimitive:
+def _sphere(centre: Sequence[float], size: Vector3, colour: Color) -> SpherePrimitive:
     return SpherePrimitive(
-        pose=Pose(position=_vec(centre), orientation=_IDENTITY),
-        size=Vector3(x=diameter_m, y=diameter_m, z=diameter_m),
-        color=_colour(rgba),
+        pose=Pose(position=_vec(centre), orientation=_IDENTITY), size=size, color=colour
     )
+
+
+def _size(d: float) -> Vector3:
+    return Vector3(x=d, y=d, z=d)
 
 
 def agents_update(
@@ -154,20 +165,26 @@ def agents_update(
     """Every agent as a sphere coloured by mode (grey when not flying) with its velocity arrow;
     `ids` names the rows (default 0..N-1), `gone` the agents to take out of the scene."""
     ts = timestamp(t_s)
-    pos, vel = pos_m.tolist(), vel_m_s.tolist()
+    pos = pos_m.tolist()
     names = range(len(pos)) if ids is None else ids
-    entities = []
-    for row, i in enumerate(names):
-        rgba = MODE_COLOURS.get(int(modes[row]), DOWN_COLOUR) if alive[row] else DOWN_COLOUR
-        entities.append(
-            SceneEntity(
-                timestamp=ts,
-                frame_id=FRAME_ID,
-                id=f"agent/{i}",
-                spheres=[_sphere(pos[row], AGENT_DIAMETER_M, rgba)],
-                arrows=[_arrow(pos[row], vel[row], rgba)] if alive[row] else [],
-            )
+    palette = {m: _colour(rgba) for m, rgba in MODE_COLOURS.items()}
+    down = _colour(DOWN_COLOUR)
+    colours = [
+        palette.get(m, down) if a else down
+        for m, a in zip(modes.tolist(), alive.tolist(), strict=True)
+    ]
+    arrows = _arrows(pos, vel_m_s, colours)
+    size = _size(AGENT_DIAMETER_M)
+    entities = [
+        SceneEntity(
+            timestamp=ts,
+            frame_id=FRAME_ID,
+            id=f"agent/{i}",
+            spheres=[_sphere(p, size, c)],
+            arrows=[arrow] if a else [],
         )
+        for i, p, c, arrow, a in zip(names, pos, colours, arrows, alive.tolist(), strict=True)
+    ]
     deletions = [SceneEntityDeletion(timestamp=ts, id=f"agent/{i}") for i in gone]
     return SceneUpdate(entities=entities, deletions=deletions)
 
@@ -179,7 +196,7 @@ def slots_update(
     ts = timestamp(t_s)
     ideal = ideal_m.tolist()
     names = range(len(ideal)) if ids is None else ids
-    size = Vector3(x=0.8, y=0.8, z=0.8)
+    size, colour = _size(0.8), _colour(SLOT_COLOUR)
     entities = [
         SceneEntity(
             timestamp=ts,
@@ -187,15 +204,13 @@ def slots_update(
             id=f"slot/{i}",
             cubes=[
                 CubePrimitive(
-                    pose=Pose(position=_vec(ideal[row]), orientation=_IDENTITY),
-                    size=size,
-                    color=_colour(SLOT_COLOUR),
+                    pose=Pose(position=_vec(p), orientation=_IDENTITY), size=size, color=colour
                 )
             ]
-            if alive[row]
+            if a
             else [],
         )
-        for row, i in enumerate(names)
+        for i, p, a in zip(names, ideal, alive.tolist(), strict=True)
     ]
     return SceneUpdate(entities=entities)
 
@@ -209,27 +224,22 @@ def structure_update(
 ) -> SceneUpdate:
     """Each flying agent's estimate of the structure's centre (a small sphere) and heading."""
     ts = timestamp(t_s)
-    centre, heading = centre_m.tolist(), heading_rad.tolist()
+    centre = centre_m.tolist()
     names = range(len(centre)) if ids is None else ids
-    entities = []
-    for row, i in enumerate(names):
-        if not alive[row]:
-            entities.append(SceneEntity(timestamp=ts, frame_id=FRAME_ID, id=f"structure/{i}"))
-            continue
-        h = heading[row]
-        entities.append(
-            SceneEntity(
-                timestamp=ts,
-                frame_id=FRAME_ID,
-                id=f"structure/{i}",
-                spheres=[_sphere(centre[row], 0.5, STRUCTURE_COLOUR)],
-                arrows=[
-                    _arrow(
-                        centre[row], (2.0 * math.cos(h), 2.0 * math.sin(h), 0.0), STRUCTURE_COLOUR
-                    )
-                ],
-            )
+    colour, size = _colour(STRUCTURE_COLOUR), _size(0.5)
+    h = np.asarray(heading_rad, dtype=np.float64)
+    ahead = np.stack([2.0 * np.cos(h), 2.0 * np.sin(h), np.zeros_like(h)], axis=1)
+    arrows = _arrows(centre, ahead, [colour] * len(centre))
+    entities = [
+        SceneEntity(
+            timestamp=ts,
+            frame_id=FRAME_ID,
+            id=f"structure/{i}",
+            spheres=[_sphere(c, size, colour)] if a else [],
+            arrows=[arrow] if a else [],
         )
+        for i, c, arrow, a in zip(names, centre, arrows, alive.tolist(), strict=True)
+    ]
     return SceneUpdate(entities=entities)
 
 
@@ -258,7 +268,7 @@ def _obstacle_primitives(ob: Obstacle, entity: dict[str, list[object]]) -> None:
             )
         )
     elif isinstance(ob, Sphere):
-        entity["spheres"].append(_sphere(ob.centre_m, 2.0 * ob.radius_m, OBSTACLE_COLOUR))
+        entity["spheres"].append(_sphere(ob.centre_m, _size(2.0 * ob.radius_m), rgba))
     elif isinstance(ob, Union):
         for part in ob.parts:
             _obstacle_primitives(part, entity)
@@ -297,11 +307,11 @@ def links_update(t_s: float, pos_m: np.ndarray, radius_m: float) -> SceneUpdate:
 
 def poses(t_s: float, pos_m: np.ndarray, vel_m_s: np.ndarray) -> PosesInFrame:
     """Every agent's position (in row order), turned to face along its velocity."""
-    pos, vel = pos_m.tolist(), vel_m_s.tolist()
     return PosesInFrame(
         timestamp=timestamp(t_s),
         frame_id=FRAME_ID,
         poses=[
-            Pose(position=_vec(p), orientation=_direction(v)) for p, v in zip(pos, vel, strict=True)
+            Pose(position=_vec(p), orientation=q)
+            for p, q in zip(pos_m.tolist(), _directions(vel_m_s), strict=True)
         ],
     )

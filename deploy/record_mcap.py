@@ -1,13 +1,15 @@
 """`flight.mcap`: a finished run as an MCAP file that Foxglove or Lichtblick open with no set-up.
 
-`write_run_mcap` writes, for every recorded frame k at log time k * dt (simulated time, from 0):
-the scene of `deploy.foxglove_scene` (`/scene/agents`, `/scene/slots`, `/scene/structure`, the
-poses `/agents/poses`) and, on JSON channels with JSON schemas, one `/agents/state` message per
-agent (`AGENT_STATE_SCHEMA`: the npz's row of that agent, exactly: JSON floats round-trip) and
-one `/world/wind` message (the wind on each vehicle). Once: `/scene/obstacles` and
-`/run/scenario` (the resolved scenario, `protocol.scenario_file.scenario_to_dict`) at time 0, and
-`/run/metrics` (metrics.json) and `/run/result` (the world's verdict: arrived, outcome, fence
-fit) after the last frame. `deploy.replay` reads them back.
+`write_run_mcap` writes, for every recorded frame k at log time k * dt (simulated time, from 0),
+the poses `/agents/poses` (`foxglove.PosesInFrame`) and, on JSON channels with JSON schemas, one
+`/agents/state` message per agent (`AGENT_STATE_SCHEMA`: the npz's row of that agent, exactly:
+JSON floats round-trip) and one `/world/wind` message (the wind on each vehicle); at
+`SCENE_RATE_HZ` (every `scene_every(dt)` frames, and the last) the scene of
+deploy.foxglove_scene (`/scene/agents`, `/scene/slots`, `/scene/structure`). Once:
+`/scene/obstacles` and `/run/scenario` (the resolved scenario,
+`protocol.scenario_file.scenario_to_dict`) at time 0, and `/run/metrics` (metrics.json) and
+`/run/result` (the world's verdict: arrived, outcome, fence fit) after the last frame.
+`deploy.replay` reads them back.
 
 Every file gets its own `foxglove.Context`, so a writer never catches another sink's channels
 (the live server's, a second recording's).
@@ -20,11 +22,13 @@ from pathlib import Path
 from typing import Any, Final
 
 import foxglove
+import msgspec
 import numpy as np
 from foxglove.channels import PosesInFrameChannel, SceneUpdateChannel
 
 from deploy import foxglove_scene as scene
 from protocol.scenario_file import scenario_to_dict
+from world.recording import Recording
 from world.world import RunResult
 
 __all__ = [
@@ -32,10 +36,12 @@ __all__ = [
     "FORMAT",
     "OBJECT_SCHEMA",
     "RUN_TOPICS",
+    "SCENE_RATE_HZ",
     "WIND_SCHEMA",
     "json_channel",
     "ns",
     "open_writer",
+    "scene_every",
     "write_run_mcap",
 ]
 
@@ -85,6 +91,11 @@ WIND_SCHEMA: Final = {
     },
 }
 OBJECT_SCHEMA: Final = {"type": "object"}
+SCENE_RATE_HZ: Final = 10.0
+"""The rate of the scene entities (`/scene/agents`, `/scene/slots`, `/scene/structure`): every
+frame's state is in `/agents/state` and `/agents/poses`; drawing 50 scenes a second would
+triple the cost of the file for no visible gain (bench/recording_cost.py)."""
+_JSON: Final = msgspec.json.Encoder()  # shortest round-trip floats, like json.dumps, faster
 
 
 def ns(t_s: float) -> int:
@@ -137,8 +148,11 @@ def write_run_mcap(path: Path, run: RunResult, metrics: dict[str, Any]) -> Path:
         )
         scenario_ch.log(scenario_to_dict(s), log_time=0)
         obstacles.log(scene.obstacles_update(0.0, run.field), log_time=0)
+        every = scene_every(rec.dt_s)
         for k in range(rec.frames + 1):
-            _write_frame(k, rec, state, wind, agents, slots, structure, poses)
+            _write_frame(k, rec, state, wind, poses)
+            if k % every == 0 or k == rec.frames:
+                _write_scene(k, rec, agents, slots, structure)
         end = ns(rec.frames * rec.dt_s)
         json_channel(ctx, RUN_TOPICS["metrics"], "skyflock.Metrics").log(
             json.loads(json.dumps(metrics)), log_time=end
@@ -151,14 +165,33 @@ def write_run_mcap(path: Path, run: RunResult, metrics: dict[str, Any]) -> Path:
     return path
 
 
-def _write_frame(
+def scene_every(dt_s: float) -> int:
+    """Every how many frames the scene entities are written: at about `SCENE_RATE_HZ`."""
+    return max(1, round(1.0 / (SCENE_RATE_HZ * dt_s)))
+
+
+def _write_scene(
     k: int,
-    rec: Any,
-    state: foxglove.Channel,
-    wind: foxglove.Channel,
+    rec: Recording,
     agents: SceneUpdateChannel,
     slots: SceneUpdateChannel,
     structure: SceneUpdateChannel,
+) -> None:
+    t_s = k * rec.dt_s
+    t = ns(t_s)
+    pos, vel, alive = rec.positions_m[k], rec.velocities_m_s[k], rec.alive[k]
+    agents.log(scene.agents_update(t_s, pos, vel, rec.modes[k], alive), log_time=t)
+    slots.log(scene.slots_update(t_s, rec.ideal_m[k], alive), log_time=t)
+    structure.log(
+        scene.structure_update(t_s, rec.centre_m[k], rec.heading_rad[k], alive), log_time=t
+    )
+
+
+def _write_frame(
+    k: int,
+    rec: Recording,
+    state: foxglove.Channel,
+    wind: foxglove.Channel,
     poses: PosesInFrameChannel,
 ) -> None:
     t_s = k * rec.dt_s
@@ -180,21 +213,23 @@ def _write_frame(
     )
     for i, (p, v, c, m, ideal, centre, h, w, a, done) in enumerate(rows):
         state.log(
-            {
-                "agent": i,
-                "frame": k,
-                "t_s": t_s,
-                "pos_m": p,
-                "vel_m_s": v,
-                "command_m_s": c,
-                "mode": m,
-                "ideal_m": ideal,
-                "centre_m": centre,
-                "heading_rad": h,
-                "wind_m_s": w,
-                "alive": a,
-                "route_done": done,
-            },
+            _JSON.encode(
+                {
+                    "agent": i,
+                    "frame": k,
+                    "t_s": t_s,
+                    "pos_m": p,
+                    "vel_m_s": v,
+                    "command_m_s": c,
+                    "mode": m,
+                    "ideal_m": ideal,
+                    "centre_m": centre,
+                    "heading_rad": h,
+                    "wind_m_s": w,
+                    "alive": a,
+                    "route_done": done,
+                }
+            ),
             log_time=t,
         )
     w_k = rec.wind_m_s[k]
@@ -206,10 +241,5 @@ def _write_frame(
             "wind_m_s": w_k.tolist(),
         },
         log_time=t,
-    )
-    agents.log(scene.agents_update(t_s, pos, vel, modes, alive), log_time=t)
-    slots.log(scene.slots_update(t_s, rec.ideal_m[k], alive), log_time=t)
-    structure.log(
-        scene.structure_update(t_s, rec.centre_m[k], rec.heading_rad[k], alive), log_time=t
     )
     poses.log(scene.poses(t_s, pos, vel), log_time=t)

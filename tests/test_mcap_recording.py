@@ -1,9 +1,9 @@
 """A run's flight.mcap (deploy.record_mcap) and its replay (deploy.replay), in process.
 
-Three agents, a ten-second flight past two obstacles: the file reads back with the plain `mcap`
-reader, with Foxglove's schemas for the scene and JSON schemas for the rest, one state message
-per agent per frame; the decoded poses are the npz's positions, and `skyflock replay` gives the
-run's own metrics.json.
+Three agents, a four-second flight beside two obstacles: the file reads back with the plain
+`mcap` reader, with Foxglove's schemas for the scene and JSON schemas for the rest, one state
+message and one pose per agent per frame; the decoded poses are the npz's positions, and
+`skyflock replay` gives the run's own metrics.json.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from pb_wire import poses_in_frame, scene_entities
 
 from deploy.cli import build_parser, main
 from deploy.outputs import fly_and_report
+from deploy.record_mcap import scene_every
 from deploy.replay import ReplayError, read_flight, replay_metrics
 from protocol.scenario import (
     AgentsConfig,
@@ -118,7 +119,9 @@ def test_one_message_per_agent_per_frame_and_the_poses_are_the_npz(flown: Path) 
                 obstacles.append(scene_entities(message.data))
     assert set(states.values()) == {1} and len(states) == F * N
     np.testing.assert_array_equal(np.array(poses), rec.positions_m)  # exact: float64 both ways
-    assert scene_ids == [[f"agent/{i}" for i in range(N)]] * F
+    every = scene_every(rec.dt_s)  # the scene at about 10 Hz, and the last frame
+    assert every == 5 and len(scene_ids) == len(range(0, F, every)) + ((F - 1) % every != 0)
+    assert scene_ids == [[f"agent/{i}" for i in range(N)]] * len(scene_ids)
     (obs,) = obstacles
     assert [e[3][0] for e in obs] == [b"obstacle/0", b"obstacle/1"]
     assert 8 in obs[0] and 10 in obs[1]  # a cube, a cylinder
