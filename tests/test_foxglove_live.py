@@ -15,13 +15,13 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from pb_wire import fields, scene_entities
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from deploy import cli
 from deploy.foxglove_live import FoxgloveLive, LiveSwarm, serve
 from deploy.foxglove_scene import MODE_COLOURS
+from deploy.foxglove_wire import fields, scene_entities
 from protocol.bus import MemoryHub
 from protocol.keys import Keys
 from protocol.messages import AgentBroadcast, encode

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from pb_wire import poses_in_frame, scene_entities
 
 from deploy.cli import build_parser, main
+from deploy.foxglove_wire import poses_in_frame, scene_entities
 from deploy.outputs import fly_and_report
 from deploy.record_mcap import scene_every
 from deploy.replay import ReplayError, read_flight, replay_metrics
@@ -148,3 +148,17 @@ def test_no_mcap_flag_and_bad_files(tmp_path: Path) -> None:
     with pytest.raises(ReplayError, match="junk.mcap"):
         read_flight(junk)
     assert main(["replay", str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_the_picture_is_drawn_from_the_scene_messages(flown: Path, tmp_path: Path) -> None:
+    from deploy.mcap_picture import draw, read_scene
+
+    scene = read_scene(flown / "flight.mcap")
+    rec = Recording.load(flown / "trajectories.npz")
+    every = scene_every(rec.dt_s)
+    np.testing.assert_array_equal(
+        scene["pos_m"][:-1], rec.positions_m[::every][: len(scene["pos_m"]) - 1]
+    )
+    assert [kind for kind, *_ in scene["obstacles"]] == ["cube", "cylinder"]
+    out = draw(scene, tmp_path / "flight.png")
+    assert out.stat().st_size > 10_000

@@ -1,10 +1,20 @@
-"""A minimal protobuf wire-format reader for the tests: enough to decode Foxglove's well-known
-messages (SceneUpdate, PosesInFrame) read back from an MCAP file without a protobuf library."""
+"""A minimal protobuf wire-format reader: enough of Foxglove's well-known messages (SceneUpdate,
+PosesInFrame) to read them back from an MCAP file or the live protocol without a protobuf
+library (the tests check what was written with it; deploy.mcap_picture draws a recording).
+
+Field numbers are those of Foxglove's schemas: SceneUpdate.entities = 2; SceneEntity.id = 3,
+arrows = 7, cubes = 8, spheres = 9, cylinders = 10, lines = 11; a primitive's pose = 1, its size
+(cubes, spheres, cylinders) = 2 and colour = 3 (an arrow's colour = 6); Pose.position = 1;
+Vector3 x, y, z = 1, 2, 3; Color r, g, b, a = 1, 2, 3, 4; PosesInFrame.frame_id = 2, poses = 3.
+proto3 leaves zero numbers out: a missing number reads as 0.
+"""
 
 from __future__ import annotations
 
 import struct
 from typing import Any
+
+__all__ = ["colour", "fields", "pose_position", "poses_in_frame", "scene_entities", "vector3"]
 
 
 def _varint(data: bytes, at: int) -> tuple[int, int]:
@@ -24,6 +34,7 @@ def fields(data: bytes) -> dict[int, list[Any]]:
     out: dict[int, list[Any]] = {}
     at = 0
     while at < len(data):
+        value: Any
         key, at = _varint(data, at)
         number, wire = key >> 3, key & 7
         if wire == 0:
@@ -58,6 +69,12 @@ def poses_in_frame(data: bytes) -> tuple[str, list[tuple[float, float, float]]]:
     """frame_id and the positions of a foxglove.PosesInFrame."""
     f = fields(data)
     return f.get(2, [b""])[0].decode(), [pose_position(p) for p in f.get(3, [])]
+
+
+def colour(data: bytes) -> tuple[float, float, float, float]:
+    f = fields(data)
+    r, g, b, a = (float(f.get(k, [0.0])[0]) for k in (1, 2, 3, 4))
+    return (r, g, b, a)
 
 
 def scene_entities(data: bytes) -> list[dict[int, list[Any]]]:
