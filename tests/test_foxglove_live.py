@@ -158,3 +158,25 @@ def test_monitor_foxglove_options_reach_the_server(monkeypatch: pytest.MonkeyPat
     )
     assert kw["swarm"] == "s9" and kw["duration_s"] == 3.0
     assert cli.main([*argv[:-2], "--rate", "0"]) == 2  # a clear error, not a server
+
+
+def test_a_silent_agent_turns_grey_and_a_departed_one_leaves() -> None:
+    hub = MemoryHub()
+    keys = Keys("stale")
+    view = LiveSwarm(hub.client(), keys)
+    pub = hub.client()
+    for agent in (0, 1):
+        hub.liveliness(keys.alive(agent), True)
+        pub.put(keys.peer((0, 0, 0), agent), _broadcast(agent, Mode.FORMATION))
+    pub.put(keys.peer((0, 0, 0), 2), b"\xc1")  # not msgpack: counted, not drawn
+    view.poll(100.0)
+    snap = view.snapshot(101.0)
+    assert snap.ids == [0, 1] and snap.fresh.tolist() == [True, True] and view.bad == 1
+    assert snap.ideal_m[1].tolist() == [5.0, 1.0, 20.0]  # position + formation error
+    assert view.snapshot(100.0 + 2.5).fresh.tolist() == [False, False]  # silent > 2 s: grey
+    hub.liveliness(keys.alive(1), False)
+    view.poll(103.0)
+    snap = view.snapshot(103.0)
+    assert snap.ids == [0] and snap.gone == [1]
+    assert view.snapshot(103.0).gone == []  # deleted from the scene once
+    view.close()
