@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 from protocol.errors import ConfigError
@@ -17,7 +18,9 @@ __all__ = ["COMMANDS", "add_foxglove_args", "add_parsers", "dispatch", "run_live
 COMMANDS = ("record", "replay")
 
 
-def add_parsers(sub: argparse._SubParsersAction, add_net: object) -> None:
+def add_parsers(
+    sub: argparse._SubParsersAction, add_net: Callable[[argparse.ArgumentParser], None]
+) -> None:
     """Add `record` and `replay` to `sub`; `add_net(p)` adds --connect, --swarm, --zenoh-config."""
     p = sub.add_parser(
         "record",
@@ -28,7 +31,7 @@ def add_parsers(sub: argparse._SubParsersAction, add_net: object) -> None:
         "--duration or (--until-done) the world's end of run. Open it in Foxglove or "
         "Lichtblick, or score it with `skyflock replay`.",
     )
-    add_net(p)  # type: ignore[operator]
+    add_net(p)
     p.add_argument("--out", type=Path, required=True, metavar="FILE.mcap", help="where to write")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument(
