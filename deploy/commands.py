@@ -80,6 +80,7 @@ def run_run(
     vehicles: str = "bus",
     algorithm_preset: str | None = None,
     mavlink_key: Path | None = None,
+    mcap: bool = True,
 ) -> int:
     from dataclasses import replace
 
@@ -116,13 +117,15 @@ def run_run(
         clock=clock,
         vehicles=vehicles,
         mavlink_key=mavlink_key,
+        mcap=mcap,
     )
     summary = {k: metrics[k] for k in SUMMARY_KEYS}
     summary["collisions"] = metrics["collisions"]["total"]
     print(json.dumps(rounded(summary), indent=2))
     print(outcome_text(metrics), file=sys.stderr)
     print(fence_text(metrics), file=sys.stderr)
-    written = "metrics.json, trajectories.npz" + (" and plots" if plots else "")
+    written = "metrics.json, trajectories.npz" + (", flight.mcap" if mcap else "")
+    written += " and plots" if plots else ""
     print(f"wrote {out_dir}/{written}", file=sys.stderr)
     return 0
 

@@ -74,19 +74,13 @@ def run_world(
     quiet: bool,
     mavlink_base_port: int | None = None,
     zenoh_config: Path | None = None,
-<<<<<<< HEAD
     mavlink_key: Path | None = None,
-) -> int:
-    """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
-    `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i);
-    with `mavlink_key` too they require signing with that key."""
-=======
     bus: Bus | None = None,
 ) -> int:
     """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
-    `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i); on
-    `bus` instead of a Zenoh session of its own, if given (it is closed at the end)."""
->>>>>>> drills
+    `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i);
+    with `mavlink_key` too they require signing with that key. On `bus` instead of a Zenoh
+    session of its own, if given (it is closed at the end)."""
     from world.node import WorldNode
 
     scenario = load_scenario(scenario_ref)
