@@ -37,6 +37,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from agent.assignment import SwapState, SwapTiming, assign_tick, members_changed
 from agent.fence import Fence, limit_command, prefer_open
 from agent.formation import slot_offsets, to_world
 from agent.kernel import ControlInput, control
@@ -63,6 +64,7 @@ from protocol.scenario import (
     RouteConfig,
     RouteKind,
     Shape,
+    SlotAssignment,
     StructureFeedback,
 )
 from protocol.types import Mode
@@ -135,14 +137,34 @@ class Brains:
         self.rally_m = None if rally_m is None else np.asarray(rally_m, dtype=np.float64)
         self.heard = np.zeros(b, dtype=np.bool_)  # any peer since the start: sticky
         self.rallied = np.zeros(b, dtype=np.bool_)  # reached the rally point hearing nobody
+        # Slot assignment (agent.assignment): `swap` exchanges slots; the baseline keeps ids.
+        self.swapping = (
+            algorithm.slot_assignment == SlotAssignment.SWAP and not self.leader_follower
+        )
+        self.swaps = SwapState.empty(b, comms.table_capacity)
+        self.swap_timing = SwapTiming(max(algorithm.slot_phase_s, dt_s), algorithm.slot_objective)
+        self.last_mode = np.zeros(b, dtype=np.int8)
+        self.members = np.unique(self.ids)
+        self.slot = np.searchsorted(self.members, self.ids)
         self.set_members(self.ids)
 
     # Membership ---------------------------------------------------------------------------
     def set_members(self, member_ids: np.ndarray) -> None:
         """The ids that make up the formation (from liveliness); slots are ranks among them."""
         members = np.union1d(np.asarray(member_ids, dtype=np.int64), self.ids)
+        if self.swapping:
+            self.swaps, self.slot = members_changed(
+                self.swaps,
+                self.slot,
+                self.members,
+                members,
+                self.ids,
+                self.structure.initialised,
+                self.swap_timing,
+            )
+        else:
+            self.slot = np.searchsorted(members, self.ids)
         self.members = members
-        self.slot = np.searchsorted(members, self.ids)
         self.count = np.full(self.ids.shape, members.shape[0])
         # Turning the structure moves the outermost slot at omega * r: keep that within half
         # the agents' spare speed, so that they can follow a turn without lagging.
@@ -153,6 +175,7 @@ class Brains:
             self.formation.spacing_m,
             self.formation.line_axis,
         )
+        self.all_offsets_m = all_offsets
         reach = float(np.linalg.norm(all_offsets, axis=-1).max(initial=0.0))
         spare = max(self.cfg.v_max_m_s - self.cfg.structure_speed_m_s, 0.5)
         self.max_turn_rate_rad_s = min(
@@ -214,7 +237,23 @@ class Brains:
         if len(inbox_rows):
             obs = obs.update(pos_m, inbox_rows, inp.inbox_points_m, inp.inbox_mask, now_s, stale)
         self.obstacles = obs
-
+        if self.swapping:
+            st = self.structure
+            self.swaps, self.slot = assign_tick(
+                self.swaps,
+                self.slot,
+                now_s,
+                self.swap_timing,
+                self.ids,
+                pos_m,
+                st.centre_m,
+                st.heading_rad,
+                st.initialised,
+                self.all_offsets_m,
+                self.formation.spacing_m,
+                self.peers,
+                self.last_mode == Mode.FORMATION,
+            )
         offsets = slot_offsets(
             self.formation.shape,
             self.slot,
@@ -275,6 +314,7 @@ class Brains:
         cmd, mode = control(kernel_in, self.kernel_cfg)
         if cfg.stuck_escape:
             cmd, mode = self._escape(kernel_in, cmd, mode)
+        self.last_mode = mode
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
         idle = ~st.initialised & ~rally & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)

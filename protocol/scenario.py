@@ -66,6 +66,8 @@ __all__ = [
     "Scenario",
     "SensorConfig",
     "Shape",
+    "SlotAssignment",
+    "SlotObjective",
     "StructureFeedback",
     "VehicleConfig",
     "WindAxis",
@@ -181,6 +183,26 @@ class AlgorithmPreset(enum.StrEnum):
     PRINTED = "printed"
     NO_LIVENESS = "no-liveness"
     LEADER_FOLLOWER = "leader-follower"
+
+
+class SlotAssignment(enum.StrEnum):
+    """Which agent flies to which slot (agent.assignment, docs/algorithm.md "Slot assignment").
+
+    `id`: slot i is the agent's rank among the member ids (the paper's reading of Eqs 4-13);
+    `swap`: from that ranking, pairwise exchanges that lower `slot_objective`, decided by each
+    agent from its own tables.
+    """
+
+    ID = "id"
+    SWAP = "swap"
+
+
+class SlotObjective(enum.StrEnum):
+    """What the exchanges of `slot_assignment = "swap"` lower: the sum of squared distances to
+    the slots, or the largest distance first (the sum of squares breaking ties)."""
+
+    SUM_SQUARES = "sum-squares"
+    BOTTLENECK = "bottleneck"
 
 
 class InitialFormation(enum.StrEnum):
@@ -523,6 +545,10 @@ class AlgorithmConfig:
     escape_speed_m_s: Positive = 5.0
     escape_standoff_m: Positive = 5.0
     rally_point: bool = True
+    # Slot assignment (agent.assignment, docs/algorithm.md "Slot assignment").
+    slot_assignment: SlotAssignment = SlotAssignment.SWAP
+    slot_objective: SlotObjective = SlotObjective.BOTTLENECK
+    slot_phase_s: Positive = 0.04
 
 
 # What each preset sets (docs/algorithm.md, "The paper's algorithm as printed", says why). Both
@@ -542,6 +568,7 @@ _PRINTED: dict[str, Any] = {
     "bounded_wait": False,  # addition off: the structure waits as long as Eq 18 says
     "stuck_escape": False,  # addition off: no stuck detection, no boundary following
     "rally_point": False,  # addition off: an agent that hears nobody starts its own structure
+    "slot_assignment": SlotAssignment.ID,  # Eqs 4-13: slot i is the rank of the agent's id
 }
 ALGORITHM_PRESETS: dict[AlgorithmPreset, dict[str, Any]] = {
     AlgorithmPreset.DEFAULTS: {k: getattr(AlgorithmConfig(), k) for k in (*_PRINTED, "controller")},

@@ -1,0 +1,504 @@
+"""Slot assignment: which agent flies to which slot of the formation (docs/algorithm.md,
+"Slot assignment").
+
+`id` (the paper's reading of Eqs 4-13): slot i is the agent's rank among the member ids. `swap`:
+the agents start from that ranking (one permutation every member computes alike from the member
+set) and improve it by pairwise exchanges that each strictly decrease the objective, decided from
+each agent's own tables only, with no central assigner and no extra message:
+
+- A peer's slot is read off what it broadcasts anyway (`peer_slots`): its position plus its
+  formation error is its ideal position; turned into its own structure's frame (its centre and
+  heading) that is one of the shape's slot offsets.
+- Exchanges happen in rounds of four phases on the shared clock (`SwapTiming`). A hash of
+  (id, round) makes every agent an initiator or a receiver for the round, alike in every view.
+  Phase 0: an initiator whose exchange with a heard receiver lowers the objective (in its own
+  view, by more than a margin: the hysteresis) claims that receiver's slot. Phase 1: a receiver
+  whose slot an initiator claims takes the initiator's former slot (the lowest initiator id
+  wins). Phase 2: an initiator whose receiver did not take its former slot returns to it.
+  Phase 3: a receiver whose initiator returned goes back too. Each exchange is pairwise, so the
+  assignment stays a permutation; each lowers the objective, so exchanges stop (no oscillation).
+- Objectives (`SlotObjective`): `sum-squares`, the sum of squared distances to the slots (the
+  minimum of which gives straight paths that do not cross), and `bottleneck`, the largest
+  distance first, the sum of squares breaking ties (the sorted distances fall lexically).
+- On a membership change after the structure exists (`reslot`): a departure closes the gap in
+  slot order (each survivor keeps its rank among the survivors' slots), from the departed
+  agents' last slots; a join, or a departure whose slot the row never heard, re-ranks by id. A
+  shape or spacing change keeps every slot index; the exchanges then re-optimise.
+
+`bottleneck_assignment`, `min_sum_assignment` and `rest_to_rest_s` are the centralised optima and
+the time bound the benchmarks compare against. Batch-first: B rows, the peer tables (B, C).
+
+This module imports numpy, the standard library, agent's pure modules and protocol's pure type
+modules only (scipy, for the centralised optima, inside those functions: an agent process never
+loads it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from agent.tables import PeerTable
+from protocol.scenario import SlotObjective
+from protocol.types import Mode
+
+__all__ = [
+    "assign_tick",
+    "members_changed",
+    "SwapState",
+    "SwapTiming",
+    "bottleneck_assignment",
+    "exchange_gain",
+    "initiators",
+    "min_sum_assignment",
+    "peer_slots",
+    "reslot",
+    "rest_to_rest_s",
+    "swap_tick",
+]
+
+NONE, INITIATOR, RECEIVER = 0, 1, 2
+PHASES = 4
+CHUNK = 1 << 18  # peer-slot pairs compared at once (memory, not results)
+
+
+@dataclass(frozen=True)
+class SwapTiming:
+    """The exchange rounds: `phase_s` per phase (a round is four), the objective, the margins an
+    exchange must beat (m for the bottleneck, m^2 for the sum of squares), and how many rounds
+    to sit out after a membership change (the tables settle on the new slots first)."""
+
+    phase_s: float = 0.04
+    objective: SlotObjective = SlotObjective.BOTTLENECK
+    margin_m: float = 0.5
+    margin_m2: float = 1.0
+    holdoff_rounds: int = 2
+
+
+@dataclass(frozen=True)
+class SwapState:
+    """Per row: the slot held before the current exchange (`prev`), the row's role in it, its
+    partner's id and the phase index the exchange began in, the last phase index acted on, the
+    rounds still to sit out, and the peers' slots as they were at the round's start (by sender
+    id, (B, C))."""
+
+    prev: np.ndarray
+    role: np.ndarray
+    partner: np.ndarray
+    start_k: np.ndarray
+    phase: np.ndarray
+    holdoff: np.ndarray
+    snap_sender: np.ndarray
+    snap_slot: np.ndarray
+
+    @classmethod
+    def empty(cls, rows: int, capacity: int) -> SwapState:
+        return cls(
+            prev=np.zeros(rows, dtype=np.int64),
+            role=np.zeros(rows, dtype=np.int8),
+            partner=np.full(rows, -1, dtype=np.int64),
+            start_k=np.zeros(rows, dtype=np.int64),
+            phase=np.full(rows, -1, dtype=np.int64),
+            holdoff=np.zeros(rows, dtype=np.int64),
+            snap_sender=np.full((rows, capacity), -1, dtype=np.int64),
+            snap_slot=np.full((rows, capacity), -1, dtype=np.int64),
+        )
+
+
+def assign_tick(
+    state: SwapState,
+    slot: np.ndarray,
+    now_s: float,
+    timing: SwapTiming,
+    ids: np.ndarray,
+    pos_m: np.ndarray,
+    centre_m: np.ndarray,
+    heading_rad: np.ndarray,
+    started: np.ndarray,
+    offsets_m: np.ndarray,
+    spacing_m: float,
+    peers: PeerTable,
+    formation_mode: np.ndarray,
+) -> tuple[SwapState, np.ndarray]:
+    """The agent's tick of `swap` assignment: (B,) rows with their structure's centre (B, 3) and
+    heading (B,), `started` rows that have one, `offsets_m` (N, 3) every slot's offset, the
+    peer tables and (B,) whether each row was in formation mode last tick (an agent avoiding an
+    obstacle starts no exchange, and none is started with it; it still answers one, so that the
+    assignment stays a permutation). Cheap on the ticks between phases."""
+    k = int(np.floor(now_s / timing.phase_s + 1e-9))
+    if not (state.phase != k).any():
+        return state, slot
+    claims = peer_slots(peers, offsets_m, 0.5 * spacing_m)
+    c, s = np.cos(heading_rad)[:, None], np.sin(heading_rad)[:, None]
+    ox, oy = offsets_m[None, :, 0], offsets_m[None, :, 1]
+    world = (
+        np.stack(
+            [
+                c * ox - s * oy,
+                s * ox + c * oy,
+                np.broadcast_to(offsets_m[None, :, 2], c.shape[:1] + ox.shape[1:]),
+            ],
+            -1,
+        )
+        + centre_m[:, None, :]
+    )
+    return swap_tick(
+        state,
+        slot,
+        now_s,
+        timing,
+        ids,
+        pos_m,
+        world,
+        peers,
+        claims,
+        started & formation_mode,
+        peers.entries.mode == Mode.FORMATION,
+    )
+
+
+def members_changed(
+    state: SwapState,
+    slot: np.ndarray,
+    old_members: np.ndarray,
+    new_members: np.ndarray,
+    ids: np.ndarray,
+    started: np.ndarray,
+    timing: SwapTiming,
+) -> tuple[SwapState, np.ndarray]:
+    """A membership (or shape, spacing) change: re-slot (`reslot`) and sit out
+    `holdoff_rounds` rounds. Where the slots keep their order, an exchange under way goes on in
+    the new numbering (both partners map both slots alike); a re-ranking by id ends it."""
+    args = (old_members, new_members, ids, state.snap_sender, state.snap_slot, started)
+    new_slot, keep = reslot(slot, *args)
+    new_prev, _ = reslot(state.prev, *args)
+    return (
+        replace(
+            state,
+            prev=np.where(keep, new_prev, new_slot),
+            role=np.where(keep, state.role, NONE).astype(np.int8),
+            holdoff=np.full(slot.shape[0], timing.holdoff_rounds, dtype=np.int64),
+        ),
+        new_slot,
+    )
+
+
+def initiators(ids: np.ndarray, round_index: int) -> np.ndarray:
+    """(..) bool: whose turn it is to initiate in `round_index`, the same in every view."""
+    x = (np.asarray(ids, dtype=np.uint64) + np.uint64(1)) * np.uint64(0x9E3779B97F4A7C15)
+    x ^= np.uint64((round_index * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF)
+    x ^= x >> np.uint64(29)
+    x *= np.uint64(0x94D049BB133111EB)
+    return ((x >> np.uint64(31)) & np.uint64(1)).astype(np.bool_)
+
+
+def peer_slots(peers: PeerTable, offsets_m: np.ndarray, tolerance_m: float) -> np.ndarray:
+    """(B, C) the slot each peer flies to, read off its broadcast; -1 where it has no structure
+    or its ideal position is farther than `tolerance_m` from every slot. `offsets_m` (N, 3)."""
+    e = peers.entries
+    rel = e.pos_m + e.error_m - e.centre_m
+    c, s = np.cos(e.heading_rad), np.sin(e.heading_rad)
+    local = np.stack(
+        [c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1
+    )
+    ok = peers.valid & e.structure_ok
+    out = np.full(ok.shape, -1, dtype=np.int64)
+    if not ok.any() or offsets_m.shape[0] == 0:
+        return out
+    points = local[ok]
+    found = np.full(points.shape[0], -1, dtype=np.int64)
+    step = max(1, CHUNK // offsets_m.shape[0])
+    for lo in range(0, points.shape[0], step):
+        d2 = ((points[lo : lo + step, None, :] - offsets_m[None]) ** 2).sum(-1)
+        near = d2.argmin(axis=1)
+        hit = d2[np.arange(near.shape[0]), near] <= tolerance_m**2
+        found[lo : lo + step] = np.where(hit, near, -1)
+    out[ok] = found
+    return out
+
+
+def exchange_gain(
+    objective: SlotObjective,
+    own_m: np.ndarray,
+    own_slot_m: np.ndarray,
+    peer_m: np.ndarray,
+    peer_slot_m: np.ndarray,
+    margin_m: float,
+    margin_m2: float,
+) -> np.ndarray:
+    """(B, C) how much exchanging slots with each peer lowers the objective; <= 0: not worth it.
+
+    Shapes: own (B, 3), peers (B, C, 3). Sum of squares: the fall of the pair's sum, less the
+    margin. Bottleneck: the fall of the pair's larger distance (it must not rise), or, where it
+    falls by less than the margin, the fall of the sum if that beats its margin (tie-break)."""
+    d_own = np.linalg.norm(own_m - own_slot_m, axis=-1)[:, None]
+    d_peer = np.linalg.norm(peer_m - peer_slot_m, axis=-1)
+    x_own = np.linalg.norm(own_m[:, None, :] - peer_slot_m, axis=-1)
+    x_peer = np.linalg.norm(peer_m - own_slot_m[:, None, :], axis=-1)
+    sum_fall = d_own**2 + d_peer**2 - x_own**2 - x_peer**2
+    if objective == SlotObjective.SUM_SQUARES:
+        return sum_fall - margin_m2
+    max_fall = np.maximum(d_own, d_peer) - np.maximum(x_own, x_peer)
+    tie = (max_fall >= 0.0) & (max_fall <= margin_m) & (sum_fall > margin_m2)
+    # A fall of the maximum ranks before any tie-break (the scale of a metre against a m^2).
+    return np.where(max_fall > margin_m, 1e3 * max_fall, np.where(tie, 1e-3 * sum_fall, 0.0))
+
+
+def _lookup(senders: np.ndarray, keys: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(B, C): per row, values[b, k] where keys[b, k] == senders[b, c]; -1 if none."""
+    hit = keys[:, None, :] == senders[:, :, None]
+    hit &= keys[:, None, :] >= 0
+    found = hit.any(axis=-1)
+    return np.where(found, np.take_along_axis(values, hit.argmax(axis=-1), axis=1), -1)
+
+
+def swap_tick(
+    state: SwapState,
+    slot: np.ndarray,
+    now_s: float,
+    timing: SwapTiming,
+    ids: np.ndarray,
+    pos_m: np.ndarray,
+    slots_world_m: np.ndarray,
+    peers: PeerTable,
+    claims: np.ndarray,
+    may_initiate: np.ndarray,
+    peer_may_swap: np.ndarray,
+) -> tuple[SwapState, np.ndarray]:
+    """One tick of the exchange rounds; returns the new state and the (B,) slots.
+
+    `slots_world_m` (B, N, 3): every slot in each row's own structure; `claims` (B, C) the peers'
+    slots (`peer_slots`); `may_initiate` (B,) rows that may start an exchange (structure up, not
+    avoiding); `peer_may_swap` (B, C) peers that may take part (in formation mode). A row acts
+    on its first tick in each phase; a tick late enough to skip a phase is safe: each decision
+    rests on messages stamped after the phase that makes it final (`_settle`)."""
+    k = int(np.floor(now_s / timing.phase_s + 1e-9))
+    act = state.phase != k
+    if not act.any():
+        return state, slot
+    rnd, phase = divmod(k, PHASES)
+    state = replace(state, phase=np.where(act, k, state.phase))
+    live = peers.valid & (claims >= 0)
+    state, slot = _settle(state, slot, act, k, timing.phase_s, peers, live, claims)
+    if phase == 0:
+        return _initiate(
+            state,
+            slot,
+            act,
+            rnd,
+            timing,
+            ids,
+            pos_m,
+            slots_world_m,
+            peers,
+            claims,
+            live & peer_may_swap,
+            may_initiate,
+        )
+    if phase == 1:
+        fresh = peers.entries.stamp_s >= (k - 1) * timing.phase_s - 1e-9
+        return _respond(state, slot, act, k, ids, peers.entries.sender, live & fresh, claims)
+    return state, slot
+
+
+def _settle(
+    state: SwapState,
+    slot: np.ndarray,
+    act: np.ndarray,
+    k: int,
+    phase_s: float,
+    peers: PeerTable,
+    live: np.ndarray,
+    claims: np.ndarray,
+) -> tuple[SwapState, np.ndarray]:
+    """Make pending exchanges final or undo them.
+
+    An initiator decides on its first tick from the exchange's phase 2 on: it keeps the
+    receiver's slot if a message the receiver stamped in phase 1 or later shows it on the
+    initiator's former slot, else it returns. What it broadcasts from then on shows the decision.
+    A receiver decides once it holds a message its initiator stamped in phase 2 or later: it
+    keeps the initiator's slot if that message shows the initiator on the receiver's former
+    slot, else it returns; until then it waits (and starts nothing)."""
+    heard = live & (peers.entries.sender == state.partner[:, None])
+    rows = np.arange(slot.shape[0])
+    col = heard.argmax(axis=1)
+    partner_slot = np.where(heard.any(axis=1), claims[rows, col], -2)
+    stamp = np.where(heard.any(axis=1), peers.entries.stamp_s[rows, col], -np.inf)
+    begun = state.start_k
+    initiator = act & (state.role == INITIATOR) & (k >= begun + 2)
+    followed = (partner_slot == state.prev) & (stamp >= (begun + 1) * phase_s - 1e-9)
+    receiver = act & (state.role == RECEIVER) & (stamp >= (begun + 2) * phase_s - 1e-9)
+    kept = np.where(initiator, followed, partner_slot == state.prev)
+    done = initiator | receiver
+    slot = np.where(done & ~kept, state.prev, slot)
+    role = np.where(done, NONE, state.role)
+    return replace(state, role=role, prev=np.where(done, slot, state.prev)), slot
+
+
+def _initiate(
+    state: SwapState,
+    slot: np.ndarray,
+    act: np.ndarray,
+    rnd: int,
+    timing: SwapTiming,
+    ids: np.ndarray,
+    pos_m: np.ndarray,
+    slots_world_m: np.ndarray,
+    peers: PeerTable,
+    claims: np.ndarray,
+    eligible: np.ndarray,
+    may_initiate: np.ndarray,
+) -> tuple[SwapState, np.ndarray]:
+    """Phase 0: note the peers' slots; an initiator claims its best receiver's slot."""
+    sender = peers.entries.sender
+    waiting = act & (state.holdoff > 0)
+    free = act & (state.role == NONE)
+    s = replace(
+        state,
+        prev=np.where(free, slot, state.prev),
+        holdoff=np.where(waiting, state.holdoff - 1, state.holdoff),
+        snap_sender=np.where(act[:, None], np.where(peers.valid, sender, -1), state.snap_sender),
+        snap_slot=np.where(act[:, None], claims, state.snap_slot),
+    )
+    go = free & ~waiting & may_initiate & initiators(ids, rnd)
+    if not go.any():
+        return s, slot
+    cand = eligible & ~initiators(sender, rnd) & (claims != slot[:, None])
+    rows = np.arange(slot.shape[0])
+    own_slot = slots_world_m[rows, slot]
+    peer_slot = np.take_along_axis(slots_world_m, np.maximum(claims, 0)[..., None], axis=1)
+    gain = exchange_gain(
+        timing.objective,
+        pos_m,
+        own_slot,
+        peers.entries.pos_m,
+        peer_slot,
+        timing.margin_m,
+        timing.margin_m2,
+    )
+    gain = np.where(cand, gain, 0.0)
+    best = gain.argmax(axis=1)
+    go &= gain[rows, best] > 0.0
+    slot = np.where(go, claims[rows, best], slot)
+    s = replace(
+        s,
+        role=np.where(go, INITIATOR, s.role),
+        partner=np.where(go, sender[rows, best], s.partner),
+        start_k=np.where(go, rnd * PHASES, s.start_k),
+    )
+    return s, slot
+
+
+def _respond(
+    state: SwapState,
+    slot: np.ndarray,
+    act: np.ndarray,
+    k: int,
+    ids: np.ndarray,
+    sender: np.ndarray,
+    live: np.ndarray,
+    claims: np.ndarray,
+) -> tuple[SwapState, np.ndarray]:
+    """Phase 1: a receiver whose slot an initiator claims (in a message of this round) takes
+    that initiator's former slot, as the receiver heard it at the round's start."""
+    rnd = k // PHASES
+    before = _lookup(sender, state.snap_sender, state.snap_slot)
+    asks = live & (claims == slot[:, None]) & initiators(sender, rnd)
+    asks &= (before >= 0) & (before != slot[:, None])
+    take = act & ~initiators(ids, rnd) & (state.role == NONE) & asks.any(axis=1)
+    if not take.any():
+        return state, slot
+    first = np.where(asks, sender, np.iinfo(np.int64).max).argmin(axis=1)
+    rows = np.arange(slot.shape[0])
+    s = replace(
+        state,
+        prev=np.where(take, slot, state.prev),
+        role=np.where(take, RECEIVER, state.role),
+        partner=np.where(take, sender[rows, first], state.partner),
+        start_k=np.where(take, rnd * PHASES, state.start_k),
+    )
+    return s, np.where(take, before[rows, first], slot)
+
+
+def reslot(
+    slot: np.ndarray,
+    old_members: np.ndarray,
+    new_members: np.ndarray,
+    ids: np.ndarray,
+    known_sender: np.ndarray,
+    known_slot: np.ndarray,
+    started: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(B,) slots among `new_members` after a membership change, and (B,) whether each row kept
+    its order (False: it re-ranked by id).
+
+    A row whose structure has not `started` ranks by id (at the start every view fills in its own
+    order). A departure only: each survivor keeps its rank among the survivors' slots, the
+    departed agents' slots taken from what the row last heard of them (`known_sender`,
+    `known_slot` (B, C)); a row that heard none of a departed agent's slot, or any join,
+    re-ranks by id."""
+    by_id = np.searchsorted(new_members, ids)
+    departed = np.setdiff1d(old_members, new_members)
+    joined = np.setdiff1d(new_members, old_members)
+    if joined.size or not departed.size:
+        same = np.array_equal(old_members, new_members)
+        keep = started & same
+        return np.where(keep, slot, by_id), keep
+    gone = np.isin(known_sender, departed) & (known_slot >= 0)
+    counted = np.array([np.unique(known_sender[b][gone[b]]).size for b in range(slot.shape[0])])
+    keep = started & (counted == departed.size)
+    below = (gone & (known_slot < slot[:, None])).sum(axis=1)
+    return np.where(keep, slot - below, by_id), keep
+
+
+def min_sum_assignment(start_m: np.ndarray, slots_m: np.ndarray) -> np.ndarray:
+    """(N,) slot of each agent minimising the sum of squared distances. (N, 3), (N, 3)."""
+    from scipy.optimize import linear_sum_assignment  # benchmarks only: not in an agent process
+
+    cost = ((start_m[:, None, :] - slots_m[None, :, :]) ** 2).sum(-1)
+    rows, cols = linear_sum_assignment(cost)
+    out = np.empty(start_m.shape[0], dtype=np.int64)
+    out[rows] = cols
+    return out
+
+
+def bottleneck_assignment(start_m: np.ndarray, slots_m: np.ndarray) -> tuple[np.ndarray, float]:
+    """(N,) slot of each agent minimising the largest distance (ties: the least sum of squares),
+    and that distance (m). A search over the sorted distances with a perfect matching as the
+    test (scipy's assignment solver on the allowed pairs)."""
+    from scipy.optimize import linear_sum_assignment  # benchmarks only: not in an agent process
+
+    dist = np.linalg.norm(start_m[:, None, :] - slots_m[None, :, :], axis=-1)
+    levels = np.unique(dist)
+    big = 1e9
+
+    def feasible(limit: float) -> np.ndarray | None:
+        cost = np.where(dist <= limit, dist**2, big)
+        rows, cols = linear_sum_assignment(cost)
+        if (cost[rows, cols] >= big).any():
+            return None
+        out = np.empty(dist.shape[0], dtype=np.int64)
+        out[rows] = cols
+        return out
+
+    lo, hi = 0, levels.size - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if feasible(float(levels[mid])) is None:
+            lo = mid + 1
+        else:
+            hi = mid
+    best = feasible(float(levels[lo]))
+    assert best is not None
+    return best, float(levels[lo])
+
+
+def rest_to_rest_s(
+    distance_m: np.ndarray | float, v_max_m_s: float, a_max_m_s2: float, tolerance_m: float
+) -> np.ndarray:
+    """The least time to cover `distance_m` less `tolerance_m` from rest to rest at the speed and
+    acceleration limits (accelerate, cruise, brake; a triangle profile if the distance is short)."""
+    d = np.maximum(np.asarray(distance_m, dtype=np.float64) - tolerance_m, 0.0)
+    short = d <= v_max_m_s**2 / a_max_m_s2
+    return np.where(short, 2.0 * np.sqrt(d / a_max_m_s2), d / v_max_m_s + v_max_m_s / a_max_m_s2)

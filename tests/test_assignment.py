@@ -1,0 +1,334 @@
+"""Slot assignment (agent.assignment): the centralised optima, reading a peer's slot off its
+broadcast, convergence of the exchanges from partial views with delayed messages, no
+oscillation, and re-slotting on a departure and on a shape change."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent.assignment import (
+    SwapState,
+    SwapTiming,
+    assign_tick,
+    bottleneck_assignment,
+    exchange_gain,
+    min_sum_assignment,
+    peer_slots,
+    reslot,
+    rest_to_rest_s,
+)
+from agent.brain import Brains, TickInput
+from agent.formation import slot_offsets, to_world
+from agent.tables import PeerState, PeerTable
+from protocol.scenario import Shape, SlotObjective
+from protocol.scenario_file import load_scenario, with_overrides
+from world.kinematics import VehicleLimits, step_vehicles
+from world.spawn import spawn
+
+D = 6.0
+DT = 0.02
+
+
+def test_rest_to_rest_accelerates_cruises_and_brakes() -> None:
+    # 1 m tolerance; 10 m/s, 10 m/s^2: 36 m left is 3.6 s cruise + 1 s of ramps.
+    np.testing.assert_allclose(
+        rest_to_rest_s([37.0, 6.0, 0.5], 10.0, 10.0, 1.0), [4.6, 2 * 0.5**0.5, 0.0]
+    )
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(2, 5), st.integers(0, 10_000))
+def test_bottleneck_and_sum_optima_match_brute_force(n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    start, slots = rng.uniform(-20, 20, (n, 3)), rng.uniform(-20, 20, (n, 3))
+    dist = np.linalg.norm(start[:, None] - slots[None], axis=-1)
+    perms = [np.array(p) for p in itertools.permutations(range(n))]
+    best_max = min(dist[np.arange(n), p].max() for p in perms)
+    best_sum = min((dist[np.arange(n), p] ** 2).sum() for p in perms)
+    assign, worst = bottleneck_assignment(start, slots)
+    assert sorted(assign) == list(range(n))
+    assert worst == pytest.approx(best_max) == dist[np.arange(n), assign].max()
+    s = min_sum_assignment(start, slots)
+    assert (dist[np.arange(n), s] ** 2).sum() == pytest.approx(best_sum)
+
+
+def _table(
+    pos: np.ndarray,
+    slot: np.ndarray,
+    offsets: np.ndarray,
+    view: np.ndarray,
+    stamp_s: float,
+    centre: np.ndarray,
+    heading: np.ndarray,
+) -> PeerTable:
+    """Each row's table of the peers it hears (`view` (N, N)), from what they broadcast."""
+    n = pos.shape[0]
+    ideal = to_world(centre, heading, offsets[slot])
+    full = lambda x: np.broadcast_to(x[None], (n,) + x.shape).copy()  # noqa: E731
+    entries = PeerState(
+        sender=full(np.arange(n)),
+        seq=np.zeros((n, n), dtype=np.int64),
+        stamp_s=np.full((n, n), stamp_s),
+        pos_m=full(pos),
+        vel_m_s=np.zeros((n, n, 3)),
+        error_m=full(ideal - pos),
+        centre_m=full(centre),
+        heading_rad=full(heading),
+        mode=np.zeros((n, n), dtype=np.int8),
+        structure_ok=np.ones((n, n), dtype=np.bool_),
+        formed=np.zeros((n, n), dtype=np.bool_),
+    )
+    valid = view & ~np.eye(n, dtype=np.bool_)
+    return PeerTable(entries=entries, valid=valid, received_s=np.where(valid, stamp_s, -np.inf))
+
+
+def _fly_rounds(
+    pos: np.ndarray,
+    view: np.ndarray,
+    shape: Shape,
+    ticks: int,
+    objective: SlotObjective,
+    delay_ticks: int = 1,
+) -> list[np.ndarray]:
+    """The exchanges alone: still agents, one structure, each row hearing the rows of `view`
+    through messages `delay_ticks` old. Returns the slots after every tick."""
+    n = pos.shape[0]
+    offsets = slot_offsets(shape, np.arange(n), np.full(n, n), D)
+    centre, heading = np.zeros((n, 3)), np.full(n, 0.3)
+    timing = SwapTiming(phase_s=2 * DT, objective=objective)
+    state, slot = SwapState.empty(n, n), np.arange(n)
+    sent = [(slot.copy(), 0.0)] * delay_ticks
+    history = []
+    for t in range(1, ticks + 1):
+        seen, stamp = sent[-delay_ticks]
+        peers = _table(pos, seen, offsets, view, stamp, centre, heading)
+        state, slot = assign_tick(
+            state,
+            slot,
+            t * DT,
+            timing,
+            np.arange(n),
+            pos,
+            centre,
+            heading,
+            np.ones(n, dtype=np.bool_),
+            offsets,
+            D,
+            peers,
+            np.ones(n, dtype=np.bool_),
+        )
+        sent.append((slot.copy(), t * DT))
+        history.append(slot.copy())
+    return history
+
+
+def _connected_view(rng: np.random.Generator, n: int, extra: float) -> np.ndarray:
+    """A random connected, symmetric view: a random spanning tree plus some other pairs."""
+    view = rng.random((n, n)) < extra
+    order = rng.permutation(n)
+    for k in range(1, n):
+        a, b = order[k], order[rng.integers(0, k)]
+        view[a, b] = True
+    view = view | view.T
+    np.fill_diagonal(view, False)
+    return view
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.integers(3, 12),
+    st.integers(0, 100_000),
+    st.floats(0.0, 1.0),
+    st.sampled_from(list(Shape)),
+    st.sampled_from(list(SlotObjective)),
+    st.integers(1, 2),
+)
+def test_exchanges_from_partial_views_settle_on_one_permutation(
+    n: int, seed: int, extra: float, shape: Shape, objective: SlotObjective, delay: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-30, 30, (n, 3)) * [1, 1, 0.2]
+    view = _connected_view(rng, n, extra)
+    history = _fly_rounds(pos, view, shape, 600, objective, delay)
+    final = history[-1]
+    assert sorted(final) == list(range(n))  # conflict-free
+    # Settled: nothing changed over the last 25 rounds (no oscillation).
+    assert all(np.array_equal(h, final) for h in history[-200:])
+    # No pair that hears each other has an exchange left that beats the margins.
+    offsets = slot_offsets(shape, np.arange(n), np.full(n, n), D)
+    world = to_world(np.zeros((n, 3)), np.full(n, 0.3), offsets)
+    gain = exchange_gain(
+        objective,
+        pos,
+        world[final],
+        np.broadcast_to(pos, (n, n, 3)),
+        np.broadcast_to(world[final], (n, n, 3)),
+        0.5,
+        1.0,
+    )
+    assert not (gain > 0)[view].any()
+    # And the assignment is no worse than the ranking by id it started from.
+    d_end = np.linalg.norm(pos - world[final], axis=-1)
+    d_start = np.linalg.norm(pos - world, axis=-1)
+    if objective == SlotObjective.BOTTLENECK:
+        assert d_end.max() <= d_start.max() + 1e-9
+    else:
+        assert (d_end**2).sum() <= (d_start**2).sum() + 1e-9
+    changes = sum(int((a != b).sum()) for a, b in zip(history, history[1:], strict=False))
+    assert changes <= 4 * n * n  # a bounded number of exchanges
+
+
+def test_full_view_reaches_near_the_bottleneck_optimum() -> None:
+    rng = np.random.default_rng(3)
+    n = 12
+    pos = rng.uniform(-25, 25, (n, 3)) * [1, 1, 0.2]
+    view = ~np.eye(n, dtype=np.bool_)
+    final = _fly_rounds(pos, view, Shape.LINE, 600, SlotObjective.BOTTLENECK)[-1]
+    offsets = slot_offsets(Shape.LINE, np.arange(n), np.full(n, n), D)
+    world = to_world(np.zeros((n, 3)), np.full(n, 0.3), offsets)
+    _, best = bottleneck_assignment(pos, world)
+    got = np.linalg.norm(pos - world[final], axis=-1).max()
+    by_id = np.linalg.norm(pos - world, axis=-1).max()
+    assert got <= 1.15 * best < by_id
+
+
+def test_a_peer_slot_is_read_off_its_broadcast() -> None:
+    rng = np.random.default_rng(0)
+    n = 9
+    offsets = slot_offsets(Shape.TRIANGLE, np.arange(n), np.full(n, n), D)
+    slot = rng.permutation(n)
+    pos = rng.uniform(-20, 20, (n, 3))
+    centre, heading = rng.uniform(-5, 5, (n, 3)), rng.uniform(-3, 3, n)  # each its own estimate
+    table = _table(pos, slot, offsets, np.ones((n, n), dtype=np.bool_), 0.0, centre, heading)
+    claims = peer_slots(table, offsets, D / 2)
+    want = np.where(table.valid, slot[None, :], -1)
+    np.testing.assert_array_equal(claims, want)
+
+
+def test_a_departure_closes_the_gap_in_slot_order() -> None:
+    old, new = np.arange(6), np.array([0, 1, 2, 4, 5])
+    ids = np.array([0, 1, 2, 4, 5])
+    slot = np.array([4, 0, 1, 3, 5])  # agent 3 held slot 2
+    sender = np.tile(np.arange(6), (5, 1))
+    known = np.tile(np.array([4, 0, 1, 2, 3, 5]), (5, 1))
+    got, kept = reslot(slot, old, new, ids, sender, known, np.ones(5, dtype=np.bool_))
+    np.testing.assert_array_equal(got, [3, 0, 1, 2, 4])
+    assert kept.all()
+    # A row that never heard the departed agent's slot, or a join: rank by id.
+    got, kept = reslot(slot, old, new, ids, np.full((5, 6), -1), known, np.ones(5, dtype=np.bool_))
+    np.testing.assert_array_equal(got, np.arange(5))
+    assert not kept.any()
+    got, kept = reslot(slot[:5], new, old, np.arange(5), sender, known, np.ones(5, dtype=np.bool_))
+    np.testing.assert_array_equal(got, np.arange(5))
+
+
+# --------------------------------------------------------------------------- in the agent's logic
+
+
+def _flight(
+    n: int, slot_assignment: str, ticks: int, events: dict[int, Any], seed: int = 1
+) -> tuple[list[Brains], np.ndarray, np.ndarray]:
+    """`n` agents of the formation scenario, one `Brains` (B = 1) each as in agent processes,
+    every broadcast delivered the next tick. `events[k](agents, alive)` runs before tick k; a
+    dead agent is neither ticked nor heard. Returns the agents, (K, n, 3) positions, alive."""
+    s = with_overrides(load_scenario("formation"), agents=n, seed=seed)
+    alg = dataclasses.replace(s.algorithm, slot_assignment=slot_assignment)
+    pos, vel = spawn(s.agents, np.random.default_rng(s.seed))
+    limits = VehicleLimits.from_config(s.vehicle)
+    agents = [
+        Brains(np.array([i]), alg, s.formation, s.route, s.comms, s.dt_s, 1) for i in range(n)
+    ]
+    for a in agents:
+        a.set_members(np.arange(n))
+    alive = np.ones(n, dtype=np.bool_)
+    sent: PeerState | None = None
+    track = []
+    cmd = np.zeros((n, 3))
+    for k in range(ticks):
+        if k in events:
+            events[k](agents, alive)
+        outs = []
+        for i in np.flatnonzero(alive):
+            if sent is None:
+                inbox = PeerState.none()
+            else:
+                near = np.linalg.norm(sent.pos_m - pos[i], axis=-1) <= s.comms.broadcast_radius_m
+                inbox = sent.take(near & (sent.sender != i))
+            m = len(inbox)
+            sl = slice(i, i + 1)
+            out = agents[i].tick(
+                TickInput(
+                    (k + 1) * s.dt_s,
+                    pos[sl],
+                    vel[sl],
+                    np.zeros((1, 1, 3)),
+                    np.zeros((1, 1), bool),
+                    np.zeros(m, np.int64),
+                    inbox,
+                    np.zeros((m, 1, 3)),
+                    np.zeros((m, 1), bool),
+                )
+            )
+            cmd[i] = out.command_m_s[0]
+            outs.append(out.broadcast)
+        sent = PeerState(
+            **{
+                f.name: np.concatenate([getattr(o, f.name) for o in outs])
+                for f in dataclasses.fields(PeerState)
+            }
+        )
+        cmd = np.where(alive[:, None], cmd, 0.0)
+        pos, vel = step_vehicles(pos, vel, cmd, np.zeros_like(pos), limits, s.dt_s)
+        track.append(pos.copy())
+    return agents, np.array(track), alive
+
+
+def _leave(agent: int) -> Any:
+    def go(agents: list[Brains], alive: np.ndarray) -> None:
+        alive[agent] = False
+        for i in np.flatnonzero(alive):
+            agents[i].drop_peers(np.array([agent]))
+            agents[i].set_members(np.setdiff1d(agents[i].members, [agent]))
+
+    return go
+
+
+def _formed_permutation(agents: list[Brains], rows: np.ndarray) -> None:
+    assert sorted(int(agents[i].slot[0]) for i in rows) == list(range(rows.size))
+    assert {int(agents[i].count[0]) for i in rows} == {rows.size}
+
+
+def test_a_departure_re_slots_the_rest_and_moves_them_less_than_by_id() -> None:
+    n, gone, at = 5, 2, 300
+    rest = np.setdiff1d(np.arange(n), [gone])
+    moved = {}
+    for mode in ("swap", "id"):
+        agents, track, _ = _flight(n, mode, 520, {at: _leave(gone)})
+        _formed_permutation(agents, rest)
+        # The rest re-formed: the ideal positions of the survivors' slots are reached.
+        step = np.linalg.norm(np.diff(track[at:], axis=0), axis=-1)[:, rest]
+        assert step[-50:].max() < 0.05  # settled
+        moved[mode] = float(step.sum())
+    assert moved["swap"] < moved["id"], moved
+
+
+def test_a_shape_change_keeps_slots_then_reoptimises_to_a_permutation() -> None:
+    n = 4
+
+    def circle(agents: list[Brains], alive: np.ndarray) -> None:
+        for a in agents:
+            a.apply_mission(shape=Shape.CIRCLE)
+
+    agents, track, _ = _flight(n, "swap", 520, {260: circle})
+    _formed_permutation(agents, np.arange(n))
+    for a in agents:
+        assert a.formation.shape == Shape.CIRCLE
+        err = np.linalg.norm(a.peers.entries.error_m[a.peers.valid], axis=-1)
+        assert err.max() < 1.0  # every peer reports itself at its circle slot
