@@ -70,7 +70,7 @@ class SwapTiming:
     to sit out after a membership change (the tables settle on the new slots first)."""
 
     phase_s: float = 0.04
-    objective: SlotObjective = SlotObjective.BOTTLENECK
+    objective: SlotObjective = SlotObjective.SUM_SQUARES
     margin_m: float = 0.5
     margin_m2: float = 1.0
     holdoff_rounds: int = 2

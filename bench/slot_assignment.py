@@ -5,13 +5,14 @@ Run: python bench/slot_assignment.py [--agents 3-18] [--shapes line,circle,trian
      [--seeds 10] [--assignments id,swap] [--objectives bottleneck] [--jobs 1] [--out FILE.json]
      python bench/slot_assignment.py --agents 50,100 --shapes line,circle,triangle --seeds 1
 
-The bound of a run (`formation_bound`): its start positions, its final slots (the ideal
-positions when the formation first completes), the assignment of the one to the other that
-minimises the largest distance, and the least time to fly that distance less the formation
-tolerance from rest to rest at the vehicle's limits (`algorithm.v_max_m_s`,
-`vehicle.max_accel_m_s2`). Prints, per assignment and shape, the success rate, the median and
-worst ratio of formation time to the bound, collisions, and the minimum separation during
-form-up (frames 0 to formation); `--out` keeps every run.
+The bound of a run (`deploy.paper.formation_bound`, as `skyflock paper formation` reports
+it): its start positions, its final slots (the ideal positions when the formation first
+completes), the assignment of the one to the other that minimises the largest distance, and
+the least time to fly that distance less the formation tolerance from rest to rest at the
+vehicle's limits (`algorithm.v_max_m_s`, `vehicle.max_accel_m_s2`). Prints, per assignment
+and shape, the success rate, the median and worst ratio of formation time to the bound,
+collisions, and the minimum separation during form-up (frames 0 to formation); `--out` keeps
+every run.
 """
 
 from __future__ import annotations
@@ -23,28 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from agent.assignment import bottleneck_assignment, rest_to_rest_s
 from deploy.outputs import fly, scenario_metrics
+from deploy.paper import formation_bound
 from deploy.progress import map_with_progress
 from protocol.scenario import Scenario
 from protocol.scenario_file import load_scenario, with_overrides
 from world.metrics import separation_series
-
-
-def formation_bound(run: Any, frame: int) -> dict[str, float]:
-    """The bottleneck-assignment bound of a run that formed at `frame` (module docstring)."""
-    s: Scenario = run.scenario
-    rec = run.recording
-    start, final = rec.positions_m[0], rec.ideal_m[frame]
-    _, worst_m = bottleneck_assignment(start, final)
-    own_m = float(np.linalg.norm(final - start, axis=-1).max())
-    limits = (s.algorithm.v_max_m_s, s.vehicle.max_accel_m_s2, s.algorithm.formation_tolerance_m)
-    return {
-        "bottleneck_m": worst_m,
-        "own_worst_m": own_m,
-        "bound_s": float(rest_to_rest_s(worst_m, *limits)),
-        "own_bound_s": float(rest_to_rest_s(own_m, *limits)),
-    }
 
 
 def run_one(job: tuple[dict[str, Any], Scenario]) -> dict[str, Any]:
@@ -57,7 +42,7 @@ def run_one(job: tuple[dict[str, Any], Scenario]) -> dict[str, Any]:
     sep = separation_series(run.recording)
     row["min_separation_formup_m"] = float(np.nanmin(sep[: (f if f is not None else None)]))
     if f is not None:
-        row.update(formation_bound(run, f))
+        row.update(formation_bound(run))
         row["formation_s"] = f * run.recording.dt_s
         row["ratio"] = row["formation_s"] / max(row["bound_s"], 1e-9)
     return row

@@ -6,7 +6,8 @@ results (docs/results.md). Runs are spread over the machine's cores, one process
 
 | experiment    | paper          | what is varied                                                |
 |---------------|----------------|---------------------------------------------------------------|
-| formation     | Fig 7          | N = 3..18 x line, circle, triangle x seeds; frames to form    |
+| formation     | Fig 7          | N = 3..18 x shapes x seeds x slot assignment; frames to form, |
+|               |                | and the time over the bottleneck-assignment bound             |
 | figure-eight  | Figs 9-11      | the three shapes along two circles of radius 65 m             |
 | obstacles     | Figs 13-15     | the three shapes through the cross, and through several       |
 | recovery      | Figs 17-19     | N = 3..18 x shapes x seeds; frames to re-form after the cross  |
@@ -34,13 +35,15 @@ import numpy as np
 from deploy.outputs import fly, scenario_metrics
 from deploy.progress import map_with_progress
 from protocol.errors import ConfigError
-from protocol.scenario import Scenario, Shape, WindConfig
+from protocol.scenario import Scenario, Shape, SlotAssignment, WindConfig
 from protocol.scenario_file import load_scenario, with_overrides
 
 __all__ = ["EXPERIMENTS", "PAPER_RESULTS", "run_experiments", "trimmed_mean"]
 
 SHAPES = (Shape.LINE, Shape.CIRCLE, Shape.TRIANGLE)
 COUNTS = tuple(range(3, 19))
+# Fig 7 is flown with both: the paper's slots by id and the agents' own exchanges.
+ASSIGNMENTS = (SlotAssignment.ID.value, SlotAssignment.SWAP.value)
 # The cross as shipped (a plate lying on the path), the paper's own axis reading of it (y up: a
 # sheet standing beside the path), and several obstacles.
 OBSTACLE_SCENARIOS = ("cross", "cross-upright", "obstacles")
@@ -130,32 +133,87 @@ def _counts(rows: list[dict[str, Any]]) -> list[int]:
 
 
 def formation_jobs(seeds: int) -> list[Job]:
-    return _sweep(_stop(load_scenario("formation"), stop_on_formation=True), seeds)
+    """Fig 7's sweep once per slot assignment (`ASSIGNMENTS`), each run with its bound."""
+    base = _stop(load_scenario("formation"), stop_on_formation=True)
+    return [
+        replace(
+            j,
+            key={"assignment": a, **j.key},
+            scenario=_with_assignment(j.scenario, a),
+            extra=formation_bound,
+        )
+        for a in ASSIGNMENTS
+        for j in _sweep(base, seeds)
+    ]
+
+
+def _with_assignment(s: Scenario, assignment: str) -> Scenario:
+    return replace(s, algorithm=replace(s.algorithm, slot_assignment=SlotAssignment(assignment)))
+
+
+def formation_bound(run: Any) -> dict[str, float | None]:
+    """The run's bottleneck-assignment bound (docs/algorithm.md, "Slot assignment"): from its
+    start positions to its final slots (the ideal positions when the formation first
+    completes), the assignment of the one to the other that minimises the largest distance, and
+    the least time to fly that distance less the formation tolerance, rest to rest at the
+    vehicle's limits (`algorithm.v_max_m_s`, `vehicle.max_accel_m_s2`). None if it never formed."""
+    from agent.assignment import bottleneck_assignment, rest_to_rest_s
+    from world.metrics import formation_complete_series
+
+    s: Scenario = run.scenario
+    rec = run.recording
+    tol = s.algorithm.formation_tolerance_m
+    done = np.flatnonzero(formation_complete_series(rec, tol))
+    if done.size == 0:
+        return {"bottleneck_m": None, "bound_s": None, "own_worst_m": None}
+    start, final = rec.positions_m[0], rec.ideal_m[int(done[0])]
+    _, worst_m = bottleneck_assignment(start, final)
+    limits = (s.algorithm.v_max_m_s, s.vehicle.max_accel_m_s2, tol)
+    return {
+        "bottleneck_m": worst_m,
+        "bound_s": float(rest_to_rest_s(worst_m, *limits)),
+        "own_worst_m": float(np.linalg.norm(final - start, axis=-1).max()),
+    }
+
+
+def _ratio(row: dict[str, Any]) -> float | None:
+    """A run's formation time over its bound."""
+    f, bound = row["metrics"]["formation_frames"], (row.get("extra") or {}).get("bound_s")
+    if f is None or not bound:
+        return None
+    return float(f * row["metrics"]["dt_s"] / bound)
 
 
 def formation_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per assignment and shape ("swap/line"): success, frames and the ratio to the bound."""
     table: dict[str, Any] = {}
-    for shape in SHAPES:
-        per_n = {}
-        for n in _counts(rows):
-            frames = [
-                r["metrics"]["formation_frames"]
-                for r in rows
-                if r["shape"] == shape and r["agents"] == n
-            ]
-            ok = [f for f in frames if f is not None]
-            per_n[n] = {
-                "runs": len(frames),
-                "success": len(ok) / max(len(frames), 1),
-                "median_frames": float(np.median(ok)) if ok else None,
-                "max_frames": max(ok) if ok else None,
+    for a in ASSIGNMENTS:
+        for shape in SHAPES:
+            mine = [r for r in rows if r.get("assignment", "id") == a and r["shape"] == shape]
+            if not mine:
+                continue
+            per_n = {}
+            for n in _counts(mine):
+                rs = [r for r in mine if r["agents"] == n]
+                frames = [r["metrics"]["formation_frames"] for r in rs]
+                ok = [f for f in frames if f is not None]
+                ratios = [x for x in map(_ratio, rs) if x is not None]
+                per_n[n] = {
+                    "runs": len(frames),
+                    "success": len(ok) / max(len(frames), 1),
+                    "median_frames": float(np.median(ok)) if ok else None,
+                    "max_frames": max(ok) if ok else None,
+                    "median_ratio_to_bound": float(np.median(ratios)) if ratios else None,
+                }
+            all_ok = [v["median_frames"] for v in per_n.values() if v["median_frames"] is not None]
+            ratios = [x for x in map(_ratio, mine) if x is not None]
+            table[f"{a}/{shape}"] = {
+                "per_agents": per_n,
+                "success": float(np.mean([v["success"] for v in per_n.values()])),
+                "median_of_medians_frames": float(np.median(all_ok)) if all_ok else None,
+                "median_ratio_to_bound": float(np.median(ratios)) if ratios else None,
+                "collisions": sum(r["metrics"]["collisions"]["total"] for r in mine),
             }
-        all_ok = [v["median_frames"] for v in per_n.values() if v["median_frames"] is not None]
-        table[str(shape)] = {
-            "per_agents": per_n,
-            "success": float(np.mean([v["success"] for v in per_n.values()])),
-            "median_of_medians_frames": float(np.median(all_ok)) if all_ok else None,
-        }
     return table
 
 
@@ -390,6 +448,13 @@ def run_experiments(
         if algorithm_preset is not None:
             todo = [
                 replace(j, scenario=with_overrides(j.scenario, algorithm_preset=algorithm_preset))
+                for j in todo
+            ]
+            # A run keyed by its slot assignment keeps it under any preset (formation).
+            todo = [
+                replace(j, scenario=_with_assignment(j.scenario, j.key["assignment"]))
+                if "assignment" in j.key
+                else j
                 for j in todo
             ]
         todo = [replace(j, scenario=cap_duration(j.scenario, max_duration_s)) for j in todo]

@@ -41,9 +41,11 @@ def _time(series: dict[str, Any], key: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def plot_formation(rows: Rows, table: dict[str, Any], out: Path) -> None:
-    """Fig 7: frames to form vs number of agents, per shape (median, min-max band)."""
+    """Fig 7: frames to form vs number of agents, per shape (median, min-max band); one line
+    per slot assignment (`swap/line`: solid, `id/line`: dashed)."""
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for shape, t in table.items():
+    for key, t in table.items():
+        assignment, _, shape = key.rpartition("/")
         ns = sorted(int(n) for n in t["per_agents"])
         med = [t["per_agents"][n]["median_frames"] for n in ns]
         lo, hi = [], []
@@ -52,20 +54,23 @@ def plot_formation(rows: Rows, table: dict[str, Any], out: Path) -> None:
                 r["metrics"]["formation_frames"]
                 for r in rows
                 if r["shape"] == shape
+                and r.get("assignment", assignment) == assignment
                 and r["agents"] == n
                 and r["metrics"]["formation_frames"] is not None
             ]
             lo.append(min(f) if f else np.nan)
             hi.append(max(f) if f else np.nan)
         med_f = [np.nan if m is None else m for m in med]
-        ax.plot(ns, med_f, "o-", color=COLOURS[shape], label=f"{shape} (median)")
-        ax.fill_between(ns, lo, hi, color=COLOURS[shape], alpha=0.15)
+        style = "o--" if assignment == "id" else "o-"
+        ax.plot(ns, med_f, style, color=COLOURS[shape], label=f"{key} (median)")
+        if assignment != "id":
+            ax.fill_between(ns, lo, hi, color=COLOURS[shape], alpha=0.15)
     ax.axhline(1000, ls="--", c="grey", lw=1, label="paper's bound (1000 frames)")
     _label(
         ax,
         "number of agents N",
         "frames to form (1 frame = 1/50 s)",
-        "Formation generation (paper Fig 7)",
+        "Formation generation (paper Fig 7), slots by id and by exchange",
     )
     _save(fig, out / "formation_fig7.png")
 

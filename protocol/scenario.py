@@ -547,7 +547,7 @@ class AlgorithmConfig:
     rally_point: bool = True
     # Slot assignment (agent.assignment, docs/algorithm.md "Slot assignment").
     slot_assignment: SlotAssignment = SlotAssignment.SWAP
-    slot_objective: SlotObjective = SlotObjective.BOTTLENECK
+    slot_objective: SlotObjective = SlotObjective.SUM_SQUARES
     slot_phase_s: Positive = 0.04
 
 

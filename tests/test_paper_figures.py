@@ -47,7 +47,7 @@ def test_select_agents_keeps_only_those_n_of_a_sweep() -> None:
     jobs = formation_jobs(2)
     kept = select_agents(jobs, [3, 9])
     assert {j.key["agents"] for j in kept} == {3, 9}
-    assert len(kept) == 2 * 3 * 2  # N x shapes x seeds
+    assert len(kept) == 2 * 2 * 3 * 2  # assignments x N x shapes x seeds
     assert all(j.scenario.agents.count == j.key["agents"] for j in kept)
     assert select_agents(jobs, None) is jobs
 
