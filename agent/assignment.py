@@ -436,8 +436,9 @@ def reslot(
     A row whose structure has not `started` ranks by id (at the start every view fills in its own
     order). A departure only: each survivor keeps its rank among the survivors' slots, the
     departed agents' slots taken from what the row last heard of them (`known_sender`,
-    `known_slot` (B, C)); a row that heard none of a departed agent's slot, or any join,
-    re-ranks by id."""
+    `known_slot` (B, C)), or, if it missed one, the old slots no one it heard held, when there
+    are exactly as many as departed agents. A row left without them, or any join, re-ranks by
+    id."""
     by_id = np.searchsorted(new_members, ids)
     departed = np.setdiff1d(old_members, new_members)
     joined = np.setdiff1d(new_members, old_members)
@@ -446,9 +447,18 @@ def reslot(
         keep = started & same
         return np.where(keep, slot, by_id), keep
     gone = np.isin(known_sender, departed) & (known_slot >= 0)
-    counted = np.array([np.unique(known_sender[b][gone[b]]).size for b in range(slot.shape[0])])
-    keep = started & (counted == departed.size)
+    rows = slot.shape[0]
+    counted = np.array([np.unique(known_sender[b][gone[b]]).size for b in range(rows)])
     below = (gone & (known_slot < slot[:, None])).sum(axis=1)
+    held = np.zeros((rows, old_members.size + 1), dtype=np.bool_)
+    stays = (known_slot >= 0) & (known_slot < old_members.size) & ~gone & (known_sender >= 0)
+    r, c = np.nonzero(stays)
+    held[r, known_slot[r, c]] = True
+    held[np.arange(rows), np.clip(slot, 0, old_members.size)] = True
+    free = ~held[:, : old_members.size]
+    guessed = (counted < departed.size) & (free.sum(axis=1) == departed.size)
+    below = np.where(guessed, (free & (np.arange(old_members.size) < slot[:, None])).sum(1), below)
+    keep = started & ((counted == departed.size) | guessed)
     return np.where(keep, slot - below, by_id), keep
 
 

@@ -73,6 +73,15 @@ CHOICES: list[tuple[str, str, str, list[dict[str, Any]]]] = [
             {"initial_formation": "none"},
         ],
     ),
+    *[
+        (
+            f"Slot assignment, {name}",
+            name,
+            "slot_assignment",
+            [{"slot_assignment": "swap"}, {"slot_assignment": "id"}],
+        )
+        for name in ("formation", "recovery", "cross", "obstacles", "figure-eight")
+    ],
 ]
 
 

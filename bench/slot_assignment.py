@@ -1,7 +1,8 @@
 """Slot assignment: formation generation (Fig 7's runs) with `id` against `swap`, and each run's
 time against the bottleneck-assignment bound.
 
-Run: python bench/slot_assignment.py [--agents 3-18] [--shapes line,circle,triangle]
+Run: python bench/slot_assignment.py --leave [--agents 9] [--seeds 2]
+     python bench/slot_assignment.py [--agents 3-18] [--shapes line,circle,triangle]
      [--seeds 10] [--assignments id,swap] [--objectives bottleneck] [--jobs 1] [--out FILE.json]
      python bench/slot_assignment.py --agents 50,100 --shapes line,circle,triangle --seeds 1
 
@@ -13,6 +14,14 @@ vehicle's limits (`algorithm.v_max_m_s`, `vehicle.max_accel_m_s2`). Prints, per 
 and shape, the success rate, the median and worst ratio of formation time to the bound,
 collisions, and the minimum separation during form-up (frames 0 to formation); `--out` keeps
 every run.
+
+`--leave`: each N flown as N agents of one `Brains` each (B = 1, as agent processes), every
+broadcast delivered the next tick; once formed (3 s after the formation completes) the agent
+with the middle id leaves; the others drop it from their tables and members as the membership
+watch would, and re-form. Prints, per assignment and shape, the survivors' total path from the
+leave until they are settled again (m), the least total motion that closing the gap needs (the
+minimum-sum assignment of their positions at the leave to the new slots), how many moved more
+than 1 m, and the time to re-form.
 """
 
 from __future__ import annotations
@@ -54,14 +63,17 @@ def jobs(
     seeds: int,
     variants: list[tuple[str, str]],
     phase_s: float | None = None,
+    first_seed: int = 0,
 ) -> list[tuple[dict[str, Any], Scenario]]:
     base = load_scenario("formation")
     base = replace(base, run=replace(base.run, stop_on_arrival=False, stop_on_formation=True))
     out = []
-    for assignment, objective in variants:
+    # Seeds outermost, the variants innermost: a grid cut short still covers every N and shape
+    # and compares the variants on the same runs.
+    for seed in range(first_seed, first_seed + seeds):
         for shape in shapes:
             for n in counts:
-                for seed in range(seeds):
+                for assignment, objective in variants:
                     s = with_overrides(base, agents=n, shape=shape, seed=seed)
                     alg = replace(s.algorithm, slot_assignment=assignment, slot_objective=objective)
                     if phase_s is not None:
@@ -74,6 +86,9 @@ def jobs(
                     key |= {"shape": shape, "agents": n, "seed": seed}
                     out.append((key, replace(s, algorithm=alg)))
     return out
+
+
+KEY = ("assignment", "objective", "shape", "agents", "seed")
 
 
 def summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -102,6 +117,120 @@ def summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def fly_agents(
+    scenario: Scenario, ticks: int, leave_after_formed_s: float | None
+) -> dict[str, Any]:
+    """The `--leave` flight (module docstring)."""
+    from agent.brain import Brains, TickInput
+    from agent.formation import slot_offsets, to_world
+    from agent.tables import PeerState
+    from world.kinematics import VehicleLimits, step_vehicles
+    from world.spawn import spawn
+
+    s = scenario
+    n, dt = s.agents.count, s.dt_s
+    pos, vel = spawn(s.agents, np.random.default_rng(s.seed))
+    limits = VehicleLimits.from_config(s.vehicle)
+    agents = [
+        Brains(np.array([i]), s.algorithm, s.formation, s.route, s.comms, dt, 1) for i in range(n)
+    ]
+    for a in agents:
+        a.set_members(np.arange(n))
+    alive = np.ones(n, dtype=np.bool_)
+    sent: PeerState | None = None
+    cmd = np.zeros((n, 3))
+    gone, left_at, formed_at, reformed_at = n // 2, None, None, None
+    track = []
+    tol = s.algorithm.formation_tolerance_m
+    for k in range(ticks):
+        if formed_at is not None and left_at is None and k * dt >= formed_at + leave_after_formed_s:
+            left_at = k
+            alive[gone] = False
+            for i in np.flatnonzero(alive):
+                agents[i].drop_peers(np.array([gone]))
+                agents[i].set_members(np.setdiff1d(agents[i].members, [gone]))
+        outs, err = [], np.zeros(n)
+        for i in np.flatnonzero(alive):
+            if sent is None:
+                inbox = PeerState.none()
+            else:
+                near = np.linalg.norm(sent.pos_m - pos[i], axis=-1) <= s.comms.broadcast_radius_m
+                inbox = sent.take(near & (sent.sender != i) & alive[sent.sender])
+            m = len(inbox)
+            sl = slice(i, i + 1)
+            out = agents[i].tick(
+                TickInput(
+                    (k + 1) * dt,
+                    pos[sl],
+                    vel[sl],
+                    np.zeros((1, 1, 3)),
+                    np.zeros((1, 1), bool),
+                    np.zeros(m, np.int64),
+                    inbox,
+                    np.zeros((m, 1, 3)),
+                    np.zeros((m, 1), bool),
+                )
+            )
+            cmd[i] = out.command_m_s[0]
+            err[i] = (
+                np.linalg.norm(out.broadcast.error_m[0])
+                if out.broadcast.structure_ok[0]
+                else np.inf
+            )
+            outs.append(out.broadcast)
+        sent = PeerState(
+            **{
+                f.name: np.concatenate([getattr(o, f.name) for o in outs])
+                for f in _fields(PeerState)
+            }
+        )
+        done = bool((err[alive] <= tol).all())
+        if formed_at is None and done:
+            formed_at = k * dt
+        if left_at is not None and reformed_at is None and done and k > left_at + 5:
+            reformed_at = k
+        if reformed_at is not None and k > reformed_at + int(2.0 / dt):
+            break
+        cmd = np.where(alive[:, None], cmd, 0.0)
+        pos, vel = step_vehicles(pos, vel, cmd, np.zeros_like(pos), limits, dt)
+        track.append(pos.copy())
+    rest = np.flatnonzero(alive)
+    row: dict[str, Any] = {"formed_s": formed_at, "left": left_at is not None}
+    if left_at is None or reformed_at is None:
+        return row | {"reformed": False}
+    path = np.linalg.norm(np.diff(np.array(track[left_at:]), axis=0), axis=-1)[:, rest]
+    a0 = agents[int(rest[0])]
+    offsets = slot_offsets(
+        a0.formation.shape, np.arange(n - 1), np.full(n - 1, n - 1), a0.formation.spacing_m
+    )
+    st = a0.structure
+    slots = to_world(np.repeat(st.centre_m, n - 1, 0), np.repeat(st.heading_rad, n - 1), offsets)
+    at_leave = np.array(track[left_at])[rest]
+    from scipy.optimize import linear_sum_assignment
+
+    d = np.linalg.norm(at_leave[:, None] - slots[None], axis=-1)
+    r, c = linear_sum_assignment(d)
+    moved = np.linalg.norm(np.array(track[-1])[rest] - at_leave, axis=-1)
+    return row | {
+        "reformed": True,
+        "reform_s": (reformed_at - left_at) * dt,
+        "total_path_m": float(path.sum()),
+        "least_total_m": float(d[r, c].sum()),
+        "moved_over_1m": int((moved > 1.0).sum()),
+    }
+
+
+def _fields(cls: type) -> Any:
+    from dataclasses import fields
+
+    return fields(cls)
+
+
+def leave_job(job: tuple[dict[str, Any], Scenario]) -> dict[str, Any]:
+    key, scenario = job
+    return key | fly_agents(scenario, int(60.0 / scenario.dt_s), 3.0)
+
+
 def _parse_counts(text: str) -> list[int]:
     if "-" in text:
         lo, hi = map(int, text.split("-"))
@@ -118,14 +247,55 @@ def main() -> None:
     ap.add_argument("--objectives", default="bottleneck")
     ap.add_argument("--phase-s", type=float, default=None, help="slot_phase_s (default: its)")
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--rows", default=None, help="append each run to this JSON-lines file")
+    ap.add_argument("--leave", action="store_true", help="measure the motion on a departure")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     variants = []
     for assignment in a.assignments.split(","):
         for objective in a.objectives.split(",") if assignment == "swap" else ["bottleneck"]:
             variants.append((assignment, objective))
-    todo = jobs(_parse_counts(a.agents), a.shapes.split(","), a.seeds, variants, a.phase_s)
-    rows = map_with_progress(run_one, todo, "slot assignment", False, a.jobs)
+    todo = jobs(
+        _parse_counts(a.agents), a.shapes.split(","), a.seeds, variants, a.phase_s, a.first_seed
+    )
+    if a.leave:
+        rows = map_with_progress(leave_job, todo, "slot assignment, leave", False, a.jobs)
+        print(
+            "| assignment | shape | N | runs | re-formed | total path (m) | least (m) "
+            "| moved > 1 m | re-form (s) |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|")
+        seen = sorted({(r["assignment"], r["shape"], r["agents"]) for r in rows})
+        for asg, shape, n in seen:
+            rs = [r for r in rows if (r["assignment"], r["shape"], r["agents"]) == (asg, shape, n)]
+            ok = [r for r in rs if r.get("reformed")]
+            cells = [
+                f"{np.median([r[k] for r in ok]):.1f}" if ok else "-"
+                for k in ("total_path_m", "least_total_m", "moved_over_1m", "reform_s")
+            ]
+            print(f"| {asg} | {shape} | {n} | {len(rs)} | {len(ok)} | " + " | ".join(cells) + " |")
+        if a.out:
+            with open(a.out, "w") as f:
+                json.dump({"rows": rows}, f, indent=1)
+        return
+    if a.rows:  # one JSON line per run as it ends: a long grid can be read while it runs
+        rows = []
+        try:  # and a grid started again goes on where it stopped
+            with open(a.rows) as f:
+                rows = [json.loads(line) for line in f if line.strip()]
+        except FileNotFoundError:
+            pass
+        done = {tuple(r[k] for k in KEY) for r in rows}
+        with open(a.rows, "a") as f:
+            for job in todo:
+                if tuple(job[0][k] for k in KEY) in done:
+                    continue
+                rows.append(run_one(job))
+                f.write(json.dumps(rows[-1]) + "\n")
+                f.flush()
+    else:
+        rows = map_with_progress(run_one, todo, "slot assignment", False, a.jobs)
     table = summary(rows)
     cols = list(table[0])
     print("| " + " | ".join(cols) + " |")

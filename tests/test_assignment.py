@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,9 +27,10 @@ from agent.assignment import (
     rest_to_rest_s,
 )
 from agent.brain import Brains, TickInput
-from agent.formation import slot_offsets, to_world
+from agent.formation import rotation_z, slot_offsets, to_world
 from agent.tables import PeerState, PeerTable
-from protocol.scenario import Shape, SlotObjective
+from deploy.outputs import fly, scenario_metrics
+from protocol.scenario import AgentsConfig, RunConfig, Shape, SlotObjective
 from protocol.scenario_file import load_scenario, with_overrides
 from world.kinematics import VehicleLimits, step_vehicles
 from world.spawn import spawn
@@ -221,7 +224,11 @@ def test_a_departure_closes_the_gap_in_slot_order() -> None:
     got, kept = reslot(slot, old, new, ids, sender, known, np.ones(5, dtype=np.bool_))
     np.testing.assert_array_equal(got, [3, 0, 1, 2, 4])
     assert kept.all()
-    # A row that never heard the departed agent's slot, or a join: rank by id.
+    # A row that missed the departed agent's slot but heard every other: the one no one held.
+    partial = np.where(sender == 3, -1, sender)
+    got, kept = reslot(slot, old, new, ids, partial, known, np.ones(5, dtype=np.bool_))
+    np.testing.assert_array_equal(got, [3, 0, 1, 2, 4])
+    # A row that heard no slot at all, or a join: rank by id.
     got, kept = reslot(slot, old, new, ids, np.full((5, 6), -1), known, np.ones(5, dtype=np.bool_))
     np.testing.assert_array_equal(got, np.arange(5))
     assert not kept.any()
@@ -332,3 +339,35 @@ def test_a_shape_change_keeps_slots_then_reoptimises_to_a_permutation() -> None:
         assert a.formation.shape == Shape.CIRCLE
         err = np.linalg.norm(a.peers.entries.error_m[a.peers.valid], axis=-1)
         assert err.max() < 1.0  # every peer reports itself at its circle slot
+
+
+def _final_slots(run: Any) -> np.ndarray:
+    """(N,) the slot index each agent holds at the end, read off the recording."""
+    rec, s = run.recording, run.scenario
+    n = rec.agents
+    offsets = slot_offsets(s.formation.shape, np.arange(n), np.full(n, n), s.formation.spacing_m)
+    local = np.einsum(
+        "nji,nj->ni",
+        rotation_z(rec.heading_rad[-1]),
+        rec.ideal_m[-1] - rec.centre_m[-1],
+    )
+    return np.linalg.norm(local[:, None] - offsets[None], axis=-1).argmin(axis=1)
+
+
+@pytest.mark.slow
+def test_processes_exchange_slots_as_in_process(tmp_path: Path) -> None:
+    s = replace(
+        load_scenario("formation"),
+        name="small",
+        seed=2,
+        agents=AgentsConfig(count=4, start_extent_m=(30.0, 30.0, 6.0)),
+        run=RunConfig(max_duration_s=8.0, stop_on_arrival=False),
+    )
+    inproc = fly(s)
+    procs = fly(s, backend="processes", out_dir=tmp_path)
+    want = _final_slots(inproc)
+    assert not np.array_equal(want, np.arange(4))  # the swarm exchanged slots
+    np.testing.assert_array_equal(_final_slots(procs), want)
+    for run in (inproc, procs):
+        m = scenario_metrics(run)
+        assert m["formation_frames"] is not None and m["collisions"]["total"] == 0
