@@ -39,8 +39,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from agent.formation import nearest_slot, slot_offsets
 from agent.tables import PeerTable
-from protocol.scenario import SlotObjective
+from protocol.scenario import FormationConfig, LineAxis, Shape, SlotObjective
 from protocol.types import Mode
 
 __all__ = [
@@ -60,7 +61,6 @@ __all__ = [
 
 NONE, INITIATOR, RECEIVER = 0, 1, 2
 PHASES = 4
-CHUNK = 1 << 18  # peer-slot pairs compared at once (memory, not results)
 
 
 @dataclass(frozen=True)
@@ -117,19 +117,21 @@ def assign_tick(
     heading_rad: np.ndarray,
     started: np.ndarray,
     offsets_m: np.ndarray,
-    spacing_m: float,
+    formation: FormationConfig,
     peers: PeerTable,
     formation_mode: np.ndarray,
 ) -> tuple[SwapState, np.ndarray]:
     """The agent's tick of `swap` assignment: (B,) rows with their structure's centre (B, 3) and
-    heading (B,), `started` rows that have one, `offsets_m` (N, 3) every slot's offset, the
+    heading (B,), `started` rows that have one, `offsets_m` (N, 3) every slot's offset in
+    `formation`, the
     peer tables and (B,) whether each row was in formation mode last tick (an agent avoiding an
     obstacle starts no exchange, and none is started with it; it still answers one, so that the
     assignment stays a permutation). Cheap on the ticks between phases."""
     k = int(np.floor(now_s / timing.phase_s + 1e-9))
     if not (state.phase != k).any():
         return state, slot
-    claims = peer_slots(peers, offsets_m, 0.5 * spacing_m)
+    f = formation
+    claims = peer_slots(peers, f.shape, offsets_m.shape[0], f.spacing_m, f.line_axis)
     c, s = np.cos(heading_rad)[:, None], np.sin(heading_rad)[:, None]
     ox, oy = offsets_m[None, :, 0], offsets_m[None, :, 1]
     world = (
@@ -193,28 +195,29 @@ def initiators(ids: np.ndarray, round_index: int) -> np.ndarray:
     return ((x >> np.uint64(31)) & np.uint64(1)).astype(np.bool_)
 
 
-def peer_slots(peers: PeerTable, offsets_m: np.ndarray, tolerance_m: float) -> np.ndarray:
-    """(B, C) the slot each peer flies to, read off its broadcast; -1 where it has no structure
-    or its ideal position is farther than `tolerance_m` from every slot. `offsets_m` (N, 3)."""
+def peer_slots(
+    peers: PeerTable,
+    shape: Shape,
+    count: int,
+    spacing_m: float,
+    line_axis: LineAxis = LineAxis.LATERAL,
+) -> np.ndarray:
+    """(B, C) the slot (of `count`) each peer flies to, read off its broadcast; -1 where it has
+    no structure or its ideal position is farther than D/2 from every slot (slots are at least
+    D apart, so at most one is that near)."""
     e = peers.entries
-    rel = e.pos_m + e.error_m - e.centre_m
-    c, s = np.cos(e.heading_rad), np.sin(e.heading_rad)
-    local = np.stack(
-        [c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1
-    )
     ok = peers.valid & e.structure_ok
     out = np.full(ok.shape, -1, dtype=np.int64)
-    if not ok.any() or offsets_m.shape[0] == 0:
+    if not ok.any() or count < 1:
         return out
-    points = local[ok]
-    found = np.full(points.shape[0], -1, dtype=np.int64)
-    step = max(1, CHUNK // offsets_m.shape[0])
-    for lo in range(0, points.shape[0], step):
-        d2 = ((points[lo : lo + step, None, :] - offsets_m[None]) ** 2).sum(-1)
-        near = d2.argmin(axis=1)
-        hit = d2[np.arange(near.shape[0]), near] <= tolerance_m**2
-        found[lo : lo + step] = np.where(hit, near, -1)
-    out[ok] = found
+    rel = (e.pos_m + e.error_m - e.centre_m)[ok]
+    h = e.heading_rad[ok]
+    c, s = np.cos(h), np.sin(h)
+    local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], -1)
+    idx = nearest_slot(shape, local, count, spacing_m, line_axis)
+    near = slot_offsets(shape, idx, np.full(idx.shape, count), spacing_m, line_axis)
+    hit = ((local - near) ** 2).sum(-1) <= (0.5 * spacing_m) ** 2
+    out[ok] = np.where(hit, idx, -1)
     return out
 
 

@@ -250,7 +250,7 @@ class Brains:
                 st.heading_rad,
                 st.initialised,
                 self.all_offsets_m,
-                self.formation.spacing_m,
+                self.formation,
                 self.peers,
                 self.last_mode == Mode.FORMATION,
             )

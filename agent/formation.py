@@ -25,6 +25,7 @@ from protocol.scenario import LineAxis, Shape
 __all__ = [
     "circle_offsets",
     "line_offsets",
+    "nearest_slot",
     "rotation_z",
     "slot_offsets",
     "to_world",
@@ -112,6 +113,55 @@ def slot_offsets(
     if shape == Shape.TRIANGLE:
         return triangle_offsets(slot, spacing_m)
     raise ValueError(f"unknown formation shape {shape!r}")
+
+
+def nearest_slot(
+    shape: Shape,
+    local_m: np.ndarray,
+    count: int,
+    spacing_m: float,
+    line_axis: LineAxis = LineAxis.LATERAL,
+) -> np.ndarray:
+    """The slot of `count` whose offset is nearest each local point (M, 3): the inverse of
+    `slot_offsets` near a slot, in O(M) (agent.assignment reads peers' slots with it). Far
+    from every slot the answer is some slot; the caller checks the distance."""
+    p = np.asarray(local_m, dtype=np.float64)
+    if shape == Shape.LINE:
+        along = p[:, 1 if line_axis == LineAxis.LATERAL else 0]
+        idx = np.rint(along / spacing_m + (count - 1) / 2.0)
+    elif shape == Shape.CIRCLE:
+        angle = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2.0 * np.pi)
+        idx = np.mod(np.rint(angle / (2.0 * np.pi / max(count, 1))), max(count, 1))
+    elif shape == Shape.TRIANGLE:
+        return _nearest_triangle_slot(p, count, spacing_m)
+    else:
+        raise ValueError(f"unknown formation shape {shape!r}")
+    return np.clip(idx, 0, max(count - 1, 0)).astype(np.int64)
+
+
+def _nearest_triangle_slot(p: np.ndarray, count: int, spacing_m: float) -> np.ndarray:
+    """`nearest_slot` of the triangle: layer L's slots lie on the triangle whose edge S (vertex S
+    to S + 1) has its outward normal at 60 + 120 S degrees, D L / 2 from the centre; of the two
+    layers either side of a point, the nearer slot."""
+    normals = np.array([[np.cos(a), np.sin(a)] for a in np.pi / 3.0 + _TWO_PI_3 * np.arange(3)])
+    reach = p[:, :2] @ normals.T
+    side0 = reach.argmax(axis=1)
+    lo = np.maximum(np.floor(2.0 * reach.max(axis=1) / spacing_m), 1).astype(np.int64)
+    best = np.zeros(p.shape[0], dtype=np.int64)
+    best_d2 = np.full(p.shape[0], np.inf)
+    for layer in (lo, lo + 1):
+        v0 = _triangle_vertex(layer, side0, spacing_m)[:, :2]
+        v1 = _triangle_vertex(layer, (side0 + 1) % 3, spacing_m)[:, :2]
+        edge = v1 - v0
+        frac = ((p[:, :2] - v0) * edge).sum(-1) / np.maximum((edge * edge).sum(-1), 1e-12)
+        j = np.clip(np.rint(frac * layer), 0, layer).astype(np.int64)
+        wrap = j == layer  # the far end of an edge is the next side's first slot
+        side, j = np.where(wrap, (side0 + 1) % 3, side0), np.where(wrap, 0, j)
+        idx = 3 * (layer - 1) * layer // 2 + 3 * j + side
+        d2 = ((triangle_offsets(idx, spacing_m) - p) ** 2).sum(-1)
+        better = (idx < count) & (d2 < best_d2)
+        best, best_d2 = np.where(better, idx, best), np.where(better, d2, best_d2)
+    return best
 
 
 def rotation_z(heading_rad: np.ndarray) -> np.ndarray:

@@ -27,10 +27,10 @@ from agent.assignment import (
     rest_to_rest_s,
 )
 from agent.brain import Brains, TickInput
-from agent.formation import rotation_z, slot_offsets, to_world
+from agent.formation import nearest_slot, rotation_z, slot_offsets, to_world
 from agent.tables import PeerState, PeerTable
 from deploy.outputs import fly, scenario_metrics
-from protocol.scenario import AgentsConfig, RunConfig, Shape, SlotObjective
+from protocol.scenario import AgentsConfig, FormationConfig, RunConfig, Shape, SlotObjective
 from protocol.scenario_file import load_scenario, with_overrides
 from world.kinematics import VehicleLimits, step_vehicles
 from world.spawn import spawn
@@ -104,6 +104,7 @@ def _fly_rounds(
     through messages `delay_ticks` old. Returns the slots after every tick."""
     n = pos.shape[0]
     offsets = slot_offsets(shape, np.arange(n), np.full(n, n), D)
+    formation = FormationConfig(shape=shape, spacing_m=D)
     centre, heading = np.zeros((n, 3)), np.full(n, 0.3)
     timing = SwapTiming(phase_s=2 * DT, objective=objective)
     state, slot = SwapState.empty(n, n), np.arange(n)
@@ -123,7 +124,7 @@ def _fly_rounds(
             heading,
             np.ones(n, dtype=np.bool_),
             offsets,
-            D,
+            formation,
             peers,
             np.ones(n, dtype=np.bool_),
         )
@@ -202,17 +203,33 @@ def test_full_view_reaches_near_the_bottleneck_optimum() -> None:
     assert got <= 1.15 * best < by_id
 
 
-def test_a_peer_slot_is_read_off_its_broadcast() -> None:
-    rng = np.random.default_rng(0)
-    n = 9
-    offsets = slot_offsets(Shape.TRIANGLE, np.arange(n), np.full(n, n), D)
+@pytest.mark.parametrize("shape", list(Shape))
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 9, 18, 31])
+def test_a_peer_slot_is_read_off_its_broadcast(shape: Shape, n: int) -> None:
+    rng = np.random.default_rng(n)
+    offsets = slot_offsets(shape, np.arange(n), np.full(n, n), D)
     slot = rng.permutation(n)
     pos = rng.uniform(-20, 20, (n, 3))
     centre, heading = rng.uniform(-5, 5, (n, 3)), rng.uniform(-3, 3, n)  # each its own estimate
     table = _table(pos, slot, offsets, np.ones((n, n), dtype=np.bool_), 0.0, centre, heading)
-    claims = peer_slots(table, offsets, D / 2)
+    claims = peer_slots(table, shape, n, D)
     want = np.where(table.valid, slot[None, :], -1)
     np.testing.assert_array_equal(claims, want)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(list(Shape)), st.integers(1, 60), st.integers(0, 10_000))
+def test_nearest_slot_matches_brute_force_within_half_a_spacing(
+    shape: Shape, n: int, seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    offsets = slot_offsets(shape, np.arange(n), np.full(n, n), D)
+    # Points scattered around the slots, some near one, some between.
+    pts = offsets[rng.integers(0, n, 200)] + rng.normal(0.0, D / 3, (200, 3)) * [1, 1, 0.1]
+    d2 = ((pts[:, None] - offsets[None]) ** 2).sum(-1)
+    near = d2.min(axis=1) <= (D / 2) ** 2
+    got = nearest_slot(shape, pts, n, D)
+    np.testing.assert_array_equal(got[near], d2.argmin(axis=1)[near])
 
 
 def test_a_departure_closes_the_gap_in_slot_order() -> None:
