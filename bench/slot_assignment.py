@@ -260,7 +260,10 @@ def main() -> None:
         _parse_counts(a.agents), a.shapes.split(","), a.seeds, variants, a.phase_s, a.first_seed
     )
     if a.leave:
-        rows = map_with_progress(leave_job, todo, "slot assignment, leave", False, a.jobs)
+        rows = []
+        for job in todo:
+            rows.append(leave_job(job))
+            print(json.dumps(rows[-1]), flush=True)
         print(
             "| assignment | shape | N | runs | re-formed | total path (m) | least (m) "
             "| moved > 1 m | re-form (s) |"

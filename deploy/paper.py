@@ -176,6 +176,14 @@ def formation_bound(run: Any) -> dict[str, float | None]:
     }
 
 
+def _kept(row: dict[str, Any]) -> dict[str, Any]:
+    """What OUT/EXPERIMENT.json keeps of a run: not its series; its bound and ratio (formation)."""
+    kept = {k: v for k, v in row.items() if k not in ("series", "extra")}
+    if "assignment" in row and isinstance(row.get("extra"), dict):
+        kept |= {"bound": row["extra"], "ratio_to_bound": _ratio(row)}
+    return kept
+
+
 def _ratio(row: dict[str, Any]) -> float | None:
     """A run's formation time over its bound."""
     f, bound = row["metrics"]["formation_frames"], (row.get("extra") or {}).get("bound_s")
@@ -468,7 +476,7 @@ def run_experiments(
             "agents": None if agents is None else list(agents),
             "table": table,
             "settings": rows[0]["metrics"]["settings"] if rows else {},
-            "runs": [{k: v for k, v in r.items() if k not in ("series", "extra")} for r in rows],
+            "runs": [_kept(r) for r in rows],
         }
         (out / f"{n}.json").write_text(json.dumps(doc, indent=1))
         (exp.plot or PLOTTERS[n])(rows, table, out)
