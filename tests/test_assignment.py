@@ -388,3 +388,27 @@ def test_processes_exchange_slots_as_in_process(tmp_path: Path) -> None:
     for run in (inproc, procs):
         m = scenario_metrics(run)
         assert m["formation_frames"] is not None and m["collisions"]["total"] == 0
+
+
+def test_the_paper_formation_table_puts_both_assignments_side_by_side() -> None:
+    from deploy.paper import formation_jobs, formation_table
+
+    jobs = formation_jobs(1)
+    assert {j.key["assignment"] for j in jobs} == {"id", "swap"}
+    assert all(j.scenario.algorithm.slot_assignment == j.key["assignment"] for j in jobs)
+    rows = [
+        {
+            "assignment": a,
+            "shape": "line",
+            "agents": 4,
+            "seed": 0,
+            "metrics": {"formation_frames": f, "dt_s": 0.02, "collisions": {"total": 0}},
+            "extra": {"bound_s": 2.0},
+        }
+        for a, f in (("id", 200), ("swap", 110))
+    ]
+    table = formation_table(rows)
+    assert set(table) == {"id/line", "swap/line"}
+    assert table["id/line"]["median_ratio_to_bound"] == pytest.approx(2.0)
+    assert table["swap/line"]["median_ratio_to_bound"] == pytest.approx(1.1)
+    assert table["swap/line"]["per_agents"][4]["median_frames"] == 110
