@@ -329,18 +329,32 @@ def _formed_permutation(agents: list[Brains], rows: np.ndarray) -> None:
     assert {int(agents[i].count[0]) for i in rows} == {rows.size}
 
 
-def test_a_departure_re_slots_the_rest_and_moves_them_less_than_by_id() -> None:
+def test_a_departure_closes_the_gap_in_order_with_about_the_least_motion() -> None:
     n, gone, at = 5, 2, 300
     rest = np.setdiff1d(np.arange(n), [gone])
-    moved = {}
-    for mode in ("swap", "id"):
-        agents, track, _ = _flight(n, mode, 520, {at: _leave(gone)})
-        _formed_permutation(agents, rest)
-        # The rest re-formed: the ideal positions of the survivors' slots are reached.
-        step = np.linalg.norm(np.diff(track[at:], axis=0), axis=-1)[:, rest]
-        assert step[-50:].max() < 0.05  # settled
-        moved[mode] = float(step.sum())
-    assert moved["swap"] < moved["id"], moved
+    before: dict[int, int] = {}
+
+    def leave(agents: list[Brains], alive: np.ndarray) -> None:
+        before.update({int(i): int(agents[i].slot[0]) for i in rest})
+        _leave(gone)(agents, alive)
+
+    agents, track, _ = _flight(n, "swap", 520, {at: leave})
+    _formed_permutation(agents, rest)
+    after = [int(agents[i].slot[0]) for i in rest]
+    # The survivors kept their order (the gap closed, nobody re-ranked).
+    assert np.argsort([before[int(i)] for i in rest]).tolist() == np.argsort(after).tolist()
+    step = np.linalg.norm(np.diff(track[at:], axis=0), axis=-1)[:, rest]
+    assert step[-50:].max() < 0.05  # settled again
+    # And they flew about the least total motion the new slots need (from where they were).
+    gap = np.linalg.norm(track[at - 1][rest][:, None] - track[-1][rest][None], axis=-1)
+    least = min_sum_distance(gap)
+    assert step.sum() <= 1.3 * least + 1.0, (step.sum(), least)
+
+
+def min_sum_distance(dist: np.ndarray) -> float:
+    """The least total of a one-to-one assignment under `dist` (N, N), by brute force."""
+    n = dist.shape[0]
+    return min(float(dist[np.arange(n), list(p)].sum()) for p in itertools.permutations(range(n)))
 
 
 def test_a_shape_change_keeps_slots_then_reoptimises_to_a_permutation() -> None:
