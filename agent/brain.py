@@ -38,6 +38,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from agent.assignment import SwapState, SwapTiming, assign_tick, members_changed
 from agent.braking import brake_first
 from agent.fence import Fence, floor_stopped, limit_command, prefer_open
 from agent.formation import slot_offsets, to_world
@@ -65,6 +66,7 @@ from protocol.scenario import (
     RouteConfig,
     RouteKind,
     Shape,
+    SlotAssignment,
     StructureFeedback,
 )
 from protocol.types import Mode
@@ -138,14 +140,34 @@ class Brains:
         self.heard = np.zeros(b, dtype=np.bool_)  # any peer since the start: sticky
         self.rallied = np.zeros(b, dtype=np.bool_)  # reached the rally point hearing nobody
         self.floor_up = np.zeros(b, dtype=np.bool_)  # the floor stopped it in this avoidance
+        # Slot assignment (agent.assignment): `swap` exchanges slots; the baseline keeps ids.
+        self.swapping = (
+            algorithm.slot_assignment == SlotAssignment.SWAP and not self.leader_follower
+        )
+        self.swaps = SwapState.empty(b, comms.table_capacity)
+        self.swap_timing = SwapTiming(max(algorithm.slot_phase_s, dt_s), algorithm.slot_objective)
+        self.last_mode = np.zeros(b, dtype=np.int8)
+        self.members = np.unique(self.ids)
+        self.slot = np.searchsorted(self.members, self.ids)
         self.set_members(self.ids)
 
     # Membership ---------------------------------------------------------------------------
     def set_members(self, member_ids: np.ndarray) -> None:
         """The ids that make up the formation (from liveliness); slots are ranks among them."""
         members = np.union1d(np.asarray(member_ids, dtype=np.int64), self.ids)
+        if self.swapping:
+            self.swaps, self.slot = members_changed(
+                self.swaps,
+                self.slot,
+                self.members,
+                members,
+                self.ids,
+                self.structure.initialised,
+                self.swap_timing,
+            )
+        else:
+            self.slot = np.searchsorted(members, self.ids)
         self.members = members
-        self.slot = np.searchsorted(members, self.ids)
         self.count = np.full(self.ids.shape, members.shape[0])
         # Turning the structure moves the outermost slot at omega * r: keep that within half
         # the agents' spare speed, so that they can follow a turn without lagging.
@@ -156,6 +178,7 @@ class Brains:
             self.formation.spacing_m,
             self.formation.line_axis,
         )
+        self.all_offsets_m = all_offsets
         reach = float(np.linalg.norm(all_offsets, axis=-1).max(initial=0.0))
         spare = max(self.cfg.v_max_m_s - self.cfg.structure_speed_m_s, 0.5)
         self.max_turn_rate_rad_s = min(
@@ -220,7 +243,23 @@ class Brains:
         if len(inbox_rows):
             obs = obs.update(pos_m, inbox_rows, inp.inbox_points_m, inp.inbox_mask, now_s, stale)
         self.obstacles = obs
-
+        if self.swapping:
+            st = self.structure
+            self.swaps, self.slot = assign_tick(
+                self.swaps,
+                self.slot,
+                now_s,
+                self.swap_timing,
+                self.ids,
+                pos_m,
+                st.centre_m,
+                st.heading_rad,
+                st.initialised,
+                self.all_offsets_m,
+                self.formation,
+                self.peers,
+                self.last_mode == Mode.FORMATION,
+            )
         offsets = slot_offsets(
             self.formation.shape,
             self.slot,
@@ -283,6 +322,7 @@ class Brains:
             cmd, mode = self._escape(kernel_in, cmd, mode)
         if cfg.brake_accel_m_s2 > 0.0:  # braking first (agent.braking), with the braking limit
             cmd = self._brake_first(kernel_in, cmd, vel_m_s)
+        self.last_mode = mode
         # Before the structure exists the agent only avoids; otherwise it slows to a hover.
         idle = ~st.initialised & ~rally & (mode == Mode.FORMATION)
         cmd = np.where(idle[:, None], (1.0 - cfg.alpha) * self.vel_state_m_s, cmd)
