@@ -20,6 +20,7 @@ import numpy as np
 
 from protocol.scenario import AlgorithmConfig, AvoidanceLaw, FormationLaw, ObstacleRepulsion
 from protocol.types import Mode
+from protocol.vec import norm
 
 __all__ = [
     "ControlInput",
@@ -43,7 +44,7 @@ _BRAKE_PASSES = 12
 
 def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(unit vectors, norms) of (..., 3); a zero vector gives a zero unit vector."""
-    n = np.linalg.norm(v, axis=-1)
+    n = norm(v)
     return v / np.maximum(n, _EPS)[..., None], n
 
 
@@ -165,8 +166,8 @@ def escape(
     n_hat, f = _unit(repulsion)
     into = np.minimum((goal_vel_m_s * n_hat).sum(-1), 0.0)
     tangential = goal_vel_m_s - into[:, None] * n_hat
-    speed = np.linalg.norm(goal_vel_m_s, axis=-1)
-    blocked = np.clip(1.0 - np.linalg.norm(tangential, axis=-1) / np.maximum(speed, _EPS), 0, 1)
+    speed = norm(goal_vel_m_s)
+    blocked = np.clip(1.0 - norm(tangential) / np.maximum(speed, _EPS), 0, 1)
     pref_t = preferred - (preferred * n_hat).sum(-1)[:, None] * n_hat
     pref_u, _ = _unit(pref_t)
     out = weight * (tangential + (blocked * speed)[:, None] * pref_u)
@@ -204,16 +205,29 @@ def brake(
     n_hat, d = _unit(diff)
     allowed = np.sqrt(2.0 * accel_m_s2 * np.clip(d - margin_m, 0.0, None))
     other = 0.0 if points_vel_m_s is None else (points_vel_m_s * n_hat).sum(-1)
-    rows = np.arange(v.shape[0])
     # Alternating projections onto the half-spaces {v : v.n_k - other_k <= allowed_k}: each
     # pass removes the largest remaining excess of every row; a few passes settle them all.
+    # A row with no excess left keeps its velocity in every later pass: it leaves the passes
+    # (`act`, its rows of `v`; `sub_*`, the arrays of those rows).
+    v = v.copy()
+    act = np.arange(v.shape[0])
+    sub_v, sub_n, sub_mask, sub_allowed, sub_other = v, n_hat, mask, allowed, other
     for _ in range(_BRAKE_PASSES):
-        excess = np.where(mask, (v[:, None, :] * n_hat).sum(-1) - other - allowed, 0.0)
+        closing = (sub_v[:, None, :] * sub_n).sum(-1)
+        excess = np.where(sub_mask, closing - sub_other - sub_allowed, 0.0)
         worst = np.argmax(excess, axis=1)
+        rows = np.arange(act.shape[0])
         amount = np.clip(excess[rows, worst], 0.0, None)
         if not (amount > 1e-12).any():
             break
-        v = v - amount[:, None] * n_hat[rows, worst]
+        sub_v = sub_v - amount[:, None] * sub_n[rows, worst]
+        v[act] = sub_v
+        going = amount > 0.0
+        if not going.all():
+            act, sub_v, sub_n = act[going], sub_v[going], sub_n[going]
+            sub_mask, sub_allowed = sub_mask[going], sub_allowed[going]
+            if points_vel_m_s is not None:
+                sub_other = sub_other[going]
     # Projections converge slowly between nearly opposed faces: scale what is still too fast.
     closing = (v[:, None, :] * n_hat).sum(-1)
     over = mask & (closing - other - allowed > 1e-12) & (closing > 0)
@@ -260,9 +274,10 @@ def clamp_speed(vel_m_s: np.ndarray, v_min_m_s: float, v_max_m_s: float) -> np.n
 
     A zero velocity stays zero (it has no direction to scale along); non-finite rows become zero.
     """
-    v = np.where(np.isfinite(vel_m_s).all(-1, keepdims=True), vel_m_s, 0.0)
-    speed = np.linalg.norm(v, axis=-1)
-    target = np.clip(speed, v_min_m_s, v_max_m_s)
+    finite = np.isfinite(vel_m_s)
+    v = vel_m_s if finite.all() else np.where(finite.all(-1, keepdims=True), vel_m_s, 0.0)
+    speed = norm(v)
+    target = np.minimum(np.maximum(speed, v_min_m_s), v_max_m_s)
     scale = np.where(speed > _EPS, target / np.maximum(speed, _EPS), 0.0)
     return v * scale[:, None]
 

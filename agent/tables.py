@@ -22,6 +22,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from protocol.vec import norm
+
 __all__ = ["ObstacleTable", "PeerState", "PeerTable", "PrivateTables", "classify", "compact"]
 
 
@@ -58,6 +60,9 @@ class PeerState:
     def take(self, index: np.ndarray) -> PeerState:
         """The broadcasts at `index` (an int array or a boolean mask)."""
         return PeerState(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+
+_STATE_FIELDS = tuple(f.name for f in fields(PeerState))
 
 
 def _empty_like_state(shape: tuple[int, ...]) -> dict[str, np.ndarray]:
@@ -157,34 +162,36 @@ class PeerTable:
         # without room first evicts its least recently received entries not refreshed now;
         # messages that still do not fit are dropped (capacity keeps the most recently heard).
         new = inc[~found]
-        nr = rows[new]
-        q = np.arange(new.shape[0]) - np.searchsorted(nr, np.arange(b))[nr]
         valid = valid.copy()
-        need = np.bincount(nr, minlength=b) - (c - valid.sum(axis=1))
-        if (need > 0).any():
-            refreshed = np.zeros((b, c), dtype=np.bool_)
-            refreshed[ur, uc] = True
-            vr, vc = np.nonzero(valid & ~refreshed & (need > 0)[:, None])
-            o = np.lexsort((self.received_s[vr, vc], vr))
-            vr, vc = vr[o], vc[o]
-            rank = np.arange(vr.shape[0]) - np.searchsorted(vr, np.arange(b))[vr]
-            out = rank < need[vr]
-            valid[vr[out], vc[out]] = False
-        fr, fc = np.nonzero(~valid)
-        fstart = np.searchsorted(fr, np.arange(b))
-        fits = q < np.bincount(fr, minlength=b)[nr]
-        new, nr, q = new[fits], nr[fits], q[fits]
-        ncol = fc[fstart[nr] + q]
-        all_msg = pick[np.concatenate([upd, new])]
-        all_r = np.concatenate([ur, nr])
-        all_c = np.concatenate([uc, ncol])
-        flat = all_r * c + all_c
+        if new.shape[0]:
+            nr = rows[new]
+            q = np.arange(new.shape[0]) - np.searchsorted(nr, np.arange(b))[nr]
+            need = np.bincount(nr, minlength=b) - (c - valid.sum(axis=1))
+            if (need > 0).any():
+                refreshed = np.zeros((b, c), dtype=np.bool_)
+                refreshed[ur, uc] = True
+                vr, vc = np.nonzero(valid & ~refreshed & (need > 0)[:, None])
+                o = np.lexsort((self.received_s[vr, vc], vr))
+                vr, vc = vr[o], vc[o]
+                rank = np.arange(vr.shape[0]) - np.searchsorted(vr, np.arange(b))[vr]
+                out = rank < need[vr]
+                valid[vr[out], vc[out]] = False
+            fr, fc = np.nonzero(~valid)
+            fstart = np.searchsorted(fr, np.arange(b))
+            fits = q < np.bincount(fr, minlength=b)[nr]
+            new, nr, q = new[fits], nr[fits], q[fits]
+            ncol = fc[fstart[nr] + q]
+            all_msg = pick[np.concatenate([upd, new])]
+            flat = np.concatenate([ur, nr]) * c + np.concatenate([uc, ncol])
+        else:  # every message from a known sender (steady flight)
+            all_msg = pick[upd]
+            flat = ur * c + uc
         entries = {}
-        for f in fields(PeerState):
-            arr = getattr(self.entries, f.name).copy()
-            src = getattr(msgs, f.name)
-            arr.reshape((b * c,) + src.shape[1:])[flat] = src.take(all_msg, axis=0)
-            entries[f.name] = arr
+        for name in _STATE_FIELDS:
+            arr = getattr(self.entries, name).copy()
+            src = getattr(msgs, name)
+            arr.reshape((b * c,) + src.shape[1:])[flat] = src[all_msg]
+            entries[name] = arr
         valid.reshape(-1)[flat] = True
         received = self.received_s.copy()
         received.reshape(-1)[flat] = now_s
@@ -237,21 +244,24 @@ class ObstacleTable:
         fresh = self.valid & (now_s - self.received_s <= stale_after_s)
         point = self.point_m.copy()
         received = np.where(fresh, self.received_s, -np.inf)
-        best = np.where(fresh, np.linalg.norm(point - owner_pos_m[:, None, :], axis=-1), np.inf)
-        rows = np.asarray(rows, dtype=np.int64)
+        best = np.where(fresh, norm(point - owner_pos_m[:, None, :]), np.inf)
         width = min(self.capacity, points_m.shape[1])
-        for o in np.flatnonzero(mask[:, :width].any(axis=0)):  # only obstacles offered
-            m = mask[:, o]
-            r, p = rows[m], points_m[m, o]
-            d = np.linalg.norm(p - owner_pos_m[r], axis=-1)
-            order = np.lexsort((d, r))
-            r, p, d = r[order], p[order], d[order]
-            first = np.ones(r.shape, dtype=np.bool_)
-            first[1:] = r[1:] != r[:-1]
-            r, p, d = r[first], p[first], d[first]
+        m, o = np.nonzero(mask[:, :width])  # every offered (reading, obstacle), by reading
+        if m.shape[0]:
+            r = np.asarray(rows, dtype=np.int64)[m]
+            p = points_m[m, o]
+            d = norm(p - owner_pos_m[r])
+            # Per (row, obstacle) the closest offered point, the first offered among equals.
+            key = r * width + o
+            order = np.lexsort((d, key))
+            key = key[order]
+            first = np.ones(key.shape, dtype=np.bool_)
+            first[1:] = key[1:] != key[:-1]
+            pick = order[first]
+            r, o, d = r[pick], o[pick], d[pick]
             better = d <= best[r, o]
-            r, p, d = r[better], p[better], d[better]
-            point[r, o], best[r, o], received[r, o] = p, d, now_s
+            r, o, pick = r[better], o[better], pick[better]
+            point[r, o], best[r, o], received[r, o] = p[pick], d[better], now_s
         return ObstacleTable(point_m=point, valid=np.isfinite(best), received_s=received)
 
 

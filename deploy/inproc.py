@@ -51,6 +51,8 @@ from world.world import Progress, RunResult, World
 
 __all__ = ["Deliveries", "cell_pairs", "due_ticks", "radius_pairs", "run_inproc"]
 
+_DENSE_PAIRS = 128 * 128  # senders x receivers up to which `radius_pairs` tests every pair
+
 
 def radius_pairs(
     sender_pos_m: np.ndarray, receiver_pos_m: np.ndarray, radius_m: float
@@ -59,6 +61,14 @@ def radius_pairs(
     sorted by receiver, then sender."""
     if sender_pos_m.shape[0] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    if sender_pos_m.shape[0] * receiver_pos_m.shape[0] <= _DENSE_PAIRS:
+        # Few agents: every pair at once is cheaper than two trees. The tree's own test,
+        # (dx^2 + dy^2) + dz^2 <= r^2, so both give the same pairs.
+        d = receiver_pos_m[:, None, :] - sender_pos_m[None, :, :]
+        d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+        rows, cols = np.nonzero(d2 <= radius_m * radius_m)
+        keep = rows != cols
+        return rows[keep], cols[keep]
     recv_tree, send_tree = cKDTree(receiver_pos_m), cKDTree(sender_pos_m)
     csr = recv_tree.sparse_distance_matrix(send_tree, radius_m, output_type="coo_matrix").tocsr()
     csr.sort_indices()

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -309,9 +309,21 @@ class ObstacleField:
     """
 
     obstacles: tuple[Obstacle, ...] = ()
+    _aligned: npt.NDArray[np.int64] = field(init=False, repr=False, compare=False)
+    _boxes: _AlignedBoxes | None = field(init=False, repr=False, compare=False)
+    _rest: list[int] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
+        # Axis-aligned boxes are queried together (`_AlignedBoxes`); the rest one by one.
+        aligned = [
+            (i, ob) for i, ob in enumerate(self.obstacles) if isinstance(ob, Box) and ob.yaw_deg == 0
+        ]
+        boxes = _AlignedBoxes([ob for _, ob in aligned]) if len(aligned) > 1 else None
+        together = {i for i, _ in aligned} if boxes is not None else set()
+        object.__setattr__(self, "_aligned", np.array(sorted(together), dtype=np.int64))
+        object.__setattr__(self, "_boxes", boxes)
+        object.__setattr__(self, "_rest", [i for i in range(len(self)) if i not in together])
 
     @classmethod
     def from_configs(
@@ -340,14 +352,26 @@ class ObstacleField:
         p = as_points(points_m)
         if not self.obstacles:
             return np.empty((p.shape[0], 0))
-        return np.stack([obs.signed_distance(p) for obs in self.obstacles], axis=1)
+        if self._boxes is None:
+            return np.stack([obs.signed_distance(p) for obs in self.obstacles], axis=1)
+        out = np.empty((p.shape[0], len(self.obstacles)))
+        out[:, self._aligned] = self._boxes.signed_distance(p)
+        for i in self._rest:
+            out[:, i] = self.obstacles[i].signed_distance(p)
+        return out
 
     def closest_points(self, points_m: npt.ArrayLike) -> FloatArray:
         """Closest surface point (M, n_obs, 3) of each obstacle to each point, metres ENU."""
         p = as_points(points_m)
         if not self.obstacles:
             return np.empty((p.shape[0], 0, 3))
-        return np.stack([obs.closest_point(p) for obs in self.obstacles], axis=1)
+        if self._boxes is None:
+            return np.stack([obs.closest_point(p) for obs in self.obstacles], axis=1)
+        out = np.empty((p.shape[0], len(self.obstacles), 3))
+        out[:, self._aligned] = self._boxes.closest_point(p)
+        for i in self._rest:
+            out[:, i] = self.obstacles[i].closest_point(p)
+        return out
 
     def min_clearance(self, points_m: npt.ArrayLike) -> FloatArray:
         """Smallest signed distance (M,) to any obstacle; +inf where there are none."""
@@ -361,6 +385,39 @@ class ObstacleField:
             o_lo, o_hi = obs.bounds()
             lo, hi = np.minimum(lo, o_lo), np.maximum(hi, o_hi)
         return lo, hi
+
+
+class _AlignedBoxes:
+    """Several boxes with yaw 0 queried at once: (M, n) and (M, n, 3) answers, the floats of
+    each `Box`'s own query (its rotation is then the identity, and a product with it is exact)."""
+
+    def __init__(self, boxes: Sequence[Box]) -> None:
+        self.centre_m = np.array([b.centre_m for b in boxes], dtype=np.float64)  # (n, 3)
+        self.half_m = np.array([b._half_m() for b in boxes])  # (n, 3)
+
+    def _local(self, p: FloatArray) -> FloatArray:
+        return p[:, None, :] - self.centre_m  # (M, n, 3)
+
+    def closest_point(self, p: FloatArray) -> FloatArray:
+        q = self._local(p)
+        half = self.half_m
+        inside = np.all(np.abs(q) <= half, axis=2, keepdims=True)
+        local = np.minimum(np.maximum(q, -half), half)
+        if inside.any():
+            # Box._push_to_nearest_face: onto the nearest face, ties to the lowest axis.
+            axis = np.argmax(np.abs(q) - half, axis=2)[..., None]
+            side = np.where(np.take_along_axis(q, axis, 2) < 0.0, -1.0, 1.0)
+            pushed = q.copy()
+            face = side * np.take_along_axis(np.broadcast_to(half, q.shape), axis, 2)
+            np.put_along_axis(pushed, axis, face, 2)
+            local = np.where(inside, pushed, local)
+        return local + self.centre_m
+
+    def signed_distance(self, p: FloatArray) -> FloatArray:
+        excess = np.abs(self._local(p)) - self.half_m
+        outside = np.sqrt(np.add.reduce(np.square(np.maximum(excess, 0.0)), axis=2))
+        inside = np.minimum(np.max(excess, axis=2), 0.0)
+        return outside + inside
 
 
 def sense(

@@ -1,0 +1,22 @@
+"""protocol.vec.norm gives exactly the floats of np.linalg.norm(axis=-1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocol.vec import norm
+
+
+@pytest.mark.parametrize("shape", [(1, 3), (5, 3), (37, 3), (37, 64, 3), (200, 96, 3), (4, 2)])
+def test_norm_is_linalg_norm_bit_for_bit(shape: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(len(shape) * 100 + shape[0])
+    x = rng.normal(size=shape) * rng.exponential(size=shape) * 100.0
+    assert np.array_equal(norm(x), np.linalg.norm(x, axis=-1))
+    sliced = x[..., ::-1]  # a non-contiguous view
+    assert np.array_equal(norm(sliced), np.linalg.norm(sliced, axis=-1))
+
+
+def test_norm_of_zero_and_inf() -> None:
+    x = np.array([[0.0, 0.0, 0.0], [np.inf, 0.0, 1.0]])
+    assert norm(x).tolist() == [0.0, np.inf]
