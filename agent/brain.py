@@ -66,12 +66,13 @@ from protocol.scenario import (
     StructureFeedback,
 )
 from protocol.types import Mode
+from protocol.vec import norm
 
 __all__ = ["Brains", "Structure", "TickInput", "TickOutput"]
 
 
 def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = norm(v)[..., None]
     return v * np.minimum(1.0, limit / np.maximum(n, 1e-12))
 
 
@@ -504,7 +505,7 @@ class Brains:
         peer_ok = ~known | (
             self.peers.entries.structure_ok & (np.einsum("bki,bki->bk", err, err) <= tol**2)
         )
-        complete = st.initialised & (np.linalg.norm(own_error_m, axis=-1) <= tol)
+        complete = st.initialised & (norm(own_error_m) <= tol)
         complete &= peer_ok.all(axis=1)
         heard = (known & self.peers.entries.formed).any(axis=1)
         formed = st.formed | complete | (heard & st.initialised)
@@ -520,7 +521,7 @@ class Brains:
         h = self.structure.heading_rad
         left = np.stack([-np.sin(h), np.cos(h), np.zeros_like(h)], -1)
         pref = lateral[:, None] * left * 0.5 + vertical[:, None] * np.array([0.0, 0.0, 1.0])
-        pref = pref / np.linalg.norm(pref, axis=-1, keepdims=True)
+        pref = pref / norm(pref)[:, None]
         if self.fence is None:
             return pref
         return prefer_open(self.fence, ideal_m, pref, self.cfg.obstacle_radius_m)

@@ -63,6 +63,7 @@ class PeerState:
 
 
 _STATE_FIELDS = tuple(f.name for f in fields(PeerState))
+_XYZ = np.arange(3)
 
 
 def _empty_like_state(shape: tuple[int, ...]) -> dict[str, np.ndarray]:
@@ -186,11 +187,14 @@ class PeerTable:
         else:  # every message from a known sender (steady flight)
             all_msg = pick[upd]
             flat = ur * c + uc
+        # One flat index per element written: numpy's 1-D put is several times cheaper than a
+        # scatter of rows.
+        flat3 = (flat[:, None] * 3 + _XYZ).reshape(-1)
         entries = {}
         for name in _STATE_FIELDS:
             arr = getattr(self.entries, name).copy()
-            src = getattr(msgs, name)
-            arr.reshape((b * c,) + src.shape[1:])[flat] = src[all_msg]
+            src = getattr(msgs, name).take(all_msg, axis=0)
+            arr.put(flat3 if src.ndim == 2 else flat, src)
             entries[name] = arr
         valid.reshape(-1)[flat] = True
         received = self.received_s.copy()

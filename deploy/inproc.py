@@ -47,6 +47,7 @@ from protocol.errors import ConfigError
 from protocol.impairment import impairing_fields
 from protocol.impairment_batch import BatchImpairment
 from protocol.scenario import Scenario
+from protocol.vec import norm
 from world.world import Progress, RunResult, World
 
 __all__ = ["Deliveries", "cell_pairs", "due_ticks", "radius_pairs", "run_inproc"]
@@ -146,7 +147,7 @@ class Deliveries:
         combined = _concat_outboxes([p[0] for p in parts])
         rows = np.concatenate([p[1] for p in parts])
         idx = np.concatenate([p[2] for p in parts])
-        near = np.linalg.norm(combined.broadcast.pos_m[idx] - pos_m[rows], axis=1)
+        near = norm(combined.broadcast.pos_m[idx] - pos_m[rows])
         keep = near <= self.radius_m
         rows, idx = rows[keep], idx[keep]
         b = combined.broadcast
