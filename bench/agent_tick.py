@@ -5,7 +5,8 @@ It builds N agent nodes (the same `AgentNode` an agent process runs, each with i
 kernel and tables) on the in-memory bus in this one process, starts them spread so that every
 agent has its peers within R, and ticks them together for `--ticks` ticks, each on its own
 vehicle state (a first-order vehicle integrating the agent's command), after a 20-tick warm-up
-it continues from. It prints the mean peers received per tick and the wall time per agent tick:
+it continues from. It prints the mean peers received per tick and the CPU time (this thread) per
+agent tick, so that the machine's other load does not count:
 in total, in the receive path (drain, decode, checks, impairment), in `Brains.tick` (table
 merge and classification, structure, kernel) and the rest (encoding and publishing, which here
 includes the in-memory hub copying each message into its subscribers' queues). `--profile`
@@ -57,11 +58,11 @@ class Flight:
 
         def timed(fn: Callable[..., Any], phase: str) -> Callable[..., Any]:
             def run(*a: Any) -> Any:
-                t = time.perf_counter()
+                t = time.thread_time()
                 try:
                     return fn(*a)
                 finally:
-                    phases[phase] += time.perf_counter() - t
+                    phases[phase] += time.thread_time() - t
 
             return run
 
@@ -80,9 +81,9 @@ class Flight:
                         pos_m=tuple(map(float, pos[i])),  # type: ignore[arg-type]
                         vel_m_s=tuple(map(float, vel[i])),  # type: ignore[arg-type]
                     )
-                    t = time.perf_counter()
+                    t = time.thread_time()
                     cmd = node.step(state)
-                    phases["total"] += time.perf_counter() - t
+                    phases["total"] += time.thread_time() - t
                     cmds[i] = cmd.vel_m_s
                 vel += (cmds - vel) * min(1.0, dt / 0.3)
                 pos += vel * dt

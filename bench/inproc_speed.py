@@ -1,23 +1,36 @@
-"""How fast the in-process runner steps N agents (frames per second of wall time, one core).
+"""How fast the in-process runner steps N agents (frames per second, one core).
 
-Run: python bench/inproc_speed.py [--agents 10 100 300 1000] [--frames 200]
-Prints one row per N: wall time per frame, frames per second, and the cost per agent, plus the
-share of each phase (sensing, delivery, agent logic, world) measured with cProfile-free timers.
-The swarm starts spread out at the density of the demo (about one agent per 2,000 m^3), so
-every agent has a realistic number of peers within the broadcast radius.
+Run: python bench/inproc_speed.py [--agents 10 100 300 1000] [--frames 200] [--radius 60 30]
+                                  [--scenario FILE ...] [--against DIR]
+Prints one row per N: CPU time per frame (this process: the machine's other load does not
+count, wall time does), frames per second of CPU time, the cost per agent, and the share of
+each phase (sensing, delivery pairs, agent logic, world step). The swarm starts spread out at
+the density of the demo (about one agent per 2,000 m^3), so every agent has a realistic number
+of peers within the broadcast radius. `--scenario FILE` adds a row per scenario file, flown as
+it is (e.g. an environment of bench/environments.py written with `--write-toml`), cut to
+`--frames` frames. `--against DIR` measures every row twice, in fresh processes taking turns:
+once with this tree and once with the tree at DIR (for instance an unmodified checkout), and
+prints the ratio of the CPU times.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import subprocess
+import sys
 import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from deploy import inproc
 from protocol.scenario import AgentsConfig, CommsConfig, RunConfig, Scenario
+
+HERE = Path(__file__).resolve().parent.parent
 
 
 def scenario(n: int, frames: int, radius_m: float = 60.0) -> Scenario:
@@ -30,26 +43,78 @@ def scenario(n: int, frames: int, radius_m: float = 60.0) -> Scenario:
     )
 
 
-class PhaseTimer:
-    """Wraps the runner's phases (module-level functions) to add up their wall time."""
+def measure(row: dict[str, Any], frames: int) -> dict[str, Any]:
+    """Fly one row in this process: CPU and wall seconds per frame, phase shares of CPU."""
+    from agent.brain import Brains
+    from deploy import inproc
+    from world.world import World
 
-    def __init__(self) -> None:
-        self.totals: dict[str, float] = {}
+    if "scenario" in row:
+        from protocol.scenario_file import load_scenario
 
-    def wrap(self, name: str, fn):  # type: ignore[no-untyped-def]
-        def timed(*a, **k):  # type: ignore[no-untyped-def]
-            t = time.perf_counter()
+        s = load_scenario(row["scenario"])
+        s = replace(s, run=replace(s.run, max_duration_s=frames * s.dt_s))
+    else:
+        s = scenario(row["agents"], frames, row["radius_m"])
+    totals: dict[str, float] = {}
+
+    def wrap(name: str, fn: Any) -> Any:
+        def timed(*a: Any, **k: Any) -> Any:
+            t = time.process_time()
             try:
                 return fn(*a, **k)
             finally:
-                self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - t
+                totals[name] = totals.get(name, 0.0) + time.process_time() - t
 
         return timed
+
+    patched = [(World, "sense"), (World, "step"), (Brains, "tick"), (inproc, "radius_pairs")]
+    saved = [getattr(owner, name) for owner, name in patched]
+    names = ["sense", "world", "agents", "pairs"]
+    for (owner, attr), fn, name in zip(patched, saved, names, strict=True):
+        setattr(owner, attr, wrap(name, fn))
+    try:
+        t0, c0 = time.perf_counter(), time.process_time()
+        run = inproc.run_inproc(s)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    finally:
+        for (owner, attr), fn in zip(patched, saved, strict=True):
+            setattr(owner, attr, fn)
+    n_frames = run.recording.frames + 1
+    pos = run.recording.positions_m[-1]
+    rows, _ = inproc.radius_pairs(pos, pos, s.comms.broadcast_radius_m)
+    return {
+        "agents": s.agents.count,
+        "radius_m": s.comms.broadcast_radius_m,
+        "msgs": rows.shape[0] / s.agents.count,
+        "frames": n_frames,
+        "cpu_s": cpu / n_frames,
+        "wall_s": wall / n_frames,
+        "shares": {k: v / cpu for k, v in sorted(totals.items())},
+    }
+
+
+def in_subprocess(tree: Path, row: dict[str, Any], frames: int) -> dict[str, Any]:
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--one", json.dumps(row)]
+    out = subprocess.run(
+        [*cmd, "--frames", str(frames)], env=env, check=True, capture_output=True, text=True
+    )
+    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def line(label: str, r: dict[str, Any]) -> str:
+    per = r["cpu_s"]
+    shares = " ".join(f"{k} {v:4.0%}" for k, v in r["shares"].items())
+    return (
+        f"{label:>16} {r['agents']:>6} {r['msgs']:>6.1f} {per * 1e3:>8.2f} {1 / per:>8.1f} "
+        f"{per / r['agents'] * 1e6:>8.1f} {r['wall_s'] * 1e3:>8.2f}  {shares}"
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--agents", type=int, nargs="+", default=[10, 100, 300, 1000])
+    ap.add_argument("--agents", type=int, nargs="*", default=[10, 100, 300, 1000])
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument(
         "--radius",
@@ -58,41 +123,33 @@ def main() -> None:
         default=[60.0, 30.0],
         help="broadcast radii R to measure (m)",
     )
+    ap.add_argument("--scenario", nargs="*", default=[], help="scenario files to fly as well")
+    ap.add_argument("--against", type=Path, help="a second tree to measure every row with")
+    ap.add_argument("--one", help=argparse.SUPPRESS)  # one row, as JSON, printed as JSON
     args = ap.parse_args()
+    if args.one:
+        print(json.dumps(measure(json.loads(args.one), args.frames)))
+        return
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"python {platform.python_version()}, numpy {np.__version__}"
     )
     print(
-        f"{'R m':>5} {'agents':>7} {'msgs/agent':>10} {'ms/frame':>9} {'frames/s':>9} "
-        f"{'us/agent':>9}  phases (share of wall)"
+        f"{'row':>16} {'agents':>6} {'msgs':>6} {'cpu ms':>8} {'frames/s':>8} {'us/agent':>8} "
+        f"{'wall ms':>8}  phases (share of CPU)"
     )
-    for radius, n in [(r, n) for r in args.radius for n in args.agents]:
-        timer = PhaseTimer()
-        originals = {k: getattr(inproc, k) for k in ("sense", "radius_pairs", "step_vehicles")}
-        brains_tick = inproc.Brains.tick
-        for k, fn in originals.items():
-            setattr(inproc, k, timer.wrap(k, fn))
-        inproc.Brains.tick = timer.wrap("agents", brains_tick)  # type: ignore[method-assign]
-        try:
-            s = scenario(n, args.frames, radius)
-            t0 = time.perf_counter()
-            run = inproc.run_inproc(s)
-            wall = time.perf_counter() - t0
-        finally:
-            for k, fn in originals.items():
-                setattr(inproc, k, fn)
-            inproc.Brains.tick = brains_tick  # type: ignore[method-assign]
-        frames = run.recording.frames + 1
-        per = wall / frames
-        shares = " ".join(f"{k} {v / wall:4.0%}" for k, v in sorted(timer.totals.items()))
-        pos = run.recording.positions_m[-1]
-        rows, _ = inproc.radius_pairs(pos, pos, radius)
-        msgs = rows.shape[0] / n
-        print(
-            f"{radius:>5.0f} {n:>7} {msgs:>10.1f} {per * 1e3:>9.2f} {1 / per:>9.1f} "
-            f"{per / n * 1e6:>9.1f}  {shares}"
-        )
+    rows: list[dict[str, Any]] = [{"scenario": str(Path(f).resolve())} for f in args.scenario]
+    rows += [{"agents": n, "radius_m": r} for r in args.radius for n in args.agents]
+    for row in rows:
+        label = Path(row["scenario"]).stem if "scenario" in row else f"R {row['radius_m']:.0f}"
+        if args.against is None:
+            print(line(label, measure(row, args.frames)), flush=True)
+            continue
+        here = in_subprocess(HERE, row, args.frames)
+        there = in_subprocess(args.against, row, args.frames)
+        print(line(f"{label} this", here), flush=True)
+        print(line(f"{label} against", there), flush=True)
+        print(f"{'':>16} CPU per frame: {there['cpu_s'] / here['cpu_s']:.2f} x faster", flush=True)
 
 
 if __name__ == "__main__":
