@@ -136,6 +136,8 @@ class Brains:
         self.rally_m = None if rally_m is None else np.asarray(rally_m, dtype=np.float64)
         self.heard = np.zeros(b, dtype=np.bool_)  # any peer since the start: sticky
         self.rallied = np.zeros(b, dtype=np.bool_)  # reached the rally point hearing nobody
+        self._offsets_key: tuple[object, ...] | None = None
+        self._offsets = np.zeros((b, 3))
         self.set_members(self.ids)
 
     # Membership ---------------------------------------------------------------------------
@@ -216,13 +218,7 @@ class Brains:
             obs = obs.update(pos_m, inbox_rows, inp.inbox_points_m, inp.inbox_mask, now_s, stale)
         self.obstacles = obs
 
-        offsets = slot_offsets(
-            self.formation.shape,
-            self.slot,
-            self.count,
-            self.formation.spacing_m,
-            self.formation.line_axis,
-        )
+        offsets = self._slot_offsets()
         self._initialise(now_s, pos_m)
         st = self.structure
         ideal = to_world(st.centre_m, st.heading_rad, offsets)
@@ -303,6 +299,17 @@ class Brains:
         return TickOutput(cmd, mode, ideal, broadcast, sensed_points_m, sensed_mask)
 
     # Virtual structure ----------------------------------------------------------------------
+    def _slot_offsets(self) -> np.ndarray:
+        """(B, 3) each row's slot offset in the structure's frame (agent.formation), computed
+        again only when the formation, the slots or the member count change."""
+        key = (self.formation, self.slot.tobytes(), self.count.tobytes())
+        if self._offsets_key != key:
+            f = self.formation
+            self._offsets = slot_offsets(f.shape, self.slot, self.count, f.spacing_m, f.line_axis)
+            self._offsets.flags.writeable = False  # shared by the ticks until the key changes
+            self._offsets_key = key
+        return self._offsets
+
     def _slot_reference(
         self, pos_m: np.ndarray, offsets: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -204,7 +204,9 @@ def brake(
     diff = points_m - pos_m[:, None, :]
     n_hat, d = _unit(diff)
     allowed = np.sqrt(2.0 * accel_m_s2 * np.clip(d - margin_m, 0.0, None))
-    other = 0.0 if points_vel_m_s is None else (points_vel_m_s * n_hat).sum(-1)
+    other: np.ndarray | float = 0.0
+    if points_vel_m_s is not None:
+        other = (points_vel_m_s * n_hat).sum(-1)
     # Alternating projections onto the half-spaces {v : v.n_k - other_k <= allowed_k}: each
     # pass removes the largest remaining excess of every row; a few passes settle them all.
     # A row with no excess left keeps its velocity in every later pass: it leaves the passes
@@ -226,7 +228,7 @@ def brake(
         if not going.all():
             act, sub_v, sub_n = act[going], sub_v[going], sub_n[going]
             sub_mask, sub_allowed = sub_mask[going], sub_allowed[going]
-            if points_vel_m_s is not None:
+            if isinstance(sub_other, np.ndarray):
                 sub_other = sub_other[going]
     # Projections converge slowly between nearly opposed faces: scale what is still too fast.
     closing = (v[:, None, :] * n_hat).sum(-1)
