@@ -316,9 +316,8 @@ class ObstacleField:
     def __post_init__(self) -> None:
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
         # Axis-aligned boxes are queried together (`_AlignedBoxes`); the rest one by one.
-        aligned = [
-            (i, ob) for i, ob in enumerate(self.obstacles) if isinstance(ob, Box) and ob.yaw_deg == 0
-        ]
+        obstacles = enumerate(self.obstacles)
+        aligned = [(i, ob) for i, ob in obstacles if isinstance(ob, Box) and ob.yaw_deg == 0]
         boxes = _AlignedBoxes([ob for _, ob in aligned]) if len(aligned) > 1 else None
         together = {i for i, _ in aligned} if boxes is not None else set()
         object.__setattr__(self, "_aligned", np.array(sorted(together), dtype=np.int64))
