@@ -35,3 +35,13 @@ def test_field_queries_equal_per_obstacle_queries(seed: int) -> None:
     assert np.array_equal(field.closest_points(p), want_points)
     assert np.array_equal(field.signed_distance(p), want_dist)
     assert (field.signed_distance(p) < 0).any()  # some points are inside
+
+
+def test_field_pickles_and_compares_by_its_obstacles() -> None:
+    import pickle
+
+    field = ObstacleField((Box((0.0, 0.0, 0.0), (2.0, 2.0, 2.0)), Box((5.0, 0.0, 0.0), (1, 1, 1))))
+    back = pickle.loads(pickle.dumps(field))
+    assert back == field and repr(back) == repr(field)
+    p = np.array([[0.2, 0.1, 0.0], [9.0, 1.0, 1.0]])
+    assert np.array_equal(back.closest_points(p), field.closest_points(p))
