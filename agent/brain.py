@@ -70,12 +70,13 @@ from protocol.scenario import (
     StructureFeedback,
 )
 from protocol.types import Mode
+from protocol.vec import norm
 
 __all__ = ["Brains", "Structure", "TickInput", "TickOutput"]
 
 
 def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = norm(v)[..., None]
     return v * np.minimum(1.0, limit / np.maximum(n, 1e-12))
 
 
@@ -149,6 +150,8 @@ class Brains:
         self.last_mode = np.zeros(b, dtype=np.int8)
         self.members = np.unique(self.ids)
         self.slot = np.searchsorted(self.members, self.ids)
+        self._offsets_key: tuple[object, ...] | None = None
+        self._offsets = np.zeros((b, 3))
         self.set_members(self.ids)
 
     # Membership ---------------------------------------------------------------------------
@@ -260,13 +263,7 @@ class Brains:
                 self.peers,
                 self.last_mode == Mode.FORMATION,
             )
-        offsets = slot_offsets(
-            self.formation.shape,
-            self.slot,
-            self.count,
-            self.formation.spacing_m,
-            self.formation.line_axis,
-        )
+        offsets = self._slot_offsets()
         self._initialise(now_s, pos_m)
         st = self.structure
         ideal = to_world(st.centre_m, st.heading_rad, offsets)
@@ -354,6 +351,17 @@ class Brains:
         return TickOutput(cmd, mode, ideal, broadcast, sensed_points_m, sensed_mask)
 
     # Virtual structure ----------------------------------------------------------------------
+    def _slot_offsets(self) -> np.ndarray:
+        """(B, 3) each row's slot offset in the structure's frame (agent.formation), computed
+        again only when the formation, the slots or the member count change."""
+        key = (self.formation, self.slot.tobytes(), self.count.tobytes())
+        if self._offsets_key != key:
+            f = self.formation
+            self._offsets = slot_offsets(f.shape, self.slot, self.count, f.spacing_m, f.line_axis)
+            self._offsets.flags.writeable = False  # shared by the ticks until the key changes
+            self._offsets_key = key
+        return self._offsets
+
     def _slot_reference(
         self, pos_m: np.ndarray, offsets: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -571,7 +579,7 @@ class Brains:
         peer_ok = ~known | (
             self.peers.entries.structure_ok & (np.einsum("bki,bki->bk", err, err) <= tol**2)
         )
-        complete = st.initialised & (np.linalg.norm(own_error_m, axis=-1) <= tol)
+        complete = st.initialised & (norm(own_error_m) <= tol)
         complete &= peer_ok.all(axis=1)
         heard = (known & self.peers.entries.formed).any(axis=1)
         formed = st.formed | complete | (heard & st.initialised)
@@ -588,7 +596,7 @@ class Brains:
         h = self.structure.heading_rad
         left = np.stack([-np.sin(h), np.cos(h), np.zeros_like(h)], -1)
         pref = lateral[:, None] * left * 0.5 + vertical[:, None] * np.array([0.0, 0.0, 1.0])
-        pref = pref / np.linalg.norm(pref, axis=-1, keepdims=True)
+        pref = pref / norm(pref)[:, None]
         if self.fence is None:
             return pref
         return prefer_open(self.fence, ideal_m, pref, self.cfg.obstacle_radius_m, self.floor_up)
