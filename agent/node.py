@@ -123,7 +123,7 @@ class AgentNode:
         )
         self.inbox = self.link.inbox
         self._mission_sub = bus.subscribe(self.keys.mission(), capacity=16)
-        self._control_sub = bus.subscribe(self.keys.control(), capacity=16)
+        self._control_sub = bus.subscribe(self.keys.control_all(), capacity=16)
         self._token = bus.token(self.keys.alive(agent_id))
         self._reporter = StatusReporter(
             agent_id,

@@ -51,7 +51,7 @@ def run_monitor(
     latest: dict[int, tuple[AgentStatus, float]] = {}
     bad = 0
     sub = bus.subscribe(keys.monitor(), capacity=4096)
-    control = bus.subscribe(keys.control(), capacity=16)
+    control = bus.subscribe(keys.control_all(), capacity=16)
     start = time.monotonic()
     tty = sys.stdout.isatty()
     try:

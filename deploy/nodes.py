@@ -227,7 +227,7 @@ def run_mission(
             sent.append(msg)
         if run_state is not None:
             ctl = RunControl(seq=seq, state=run_state, tick=0, stamp_s=0.0)
-            bus.put(Keys(swarm).control(), encode(ctl))
+            bus.put(Keys(swarm).operator_control(), encode(ctl))
             sent.append(ctl)
         time.sleep(0.3)
     finally:

@@ -6,8 +6,9 @@ or deploy. Layout, under `skyflock/{swarm}/`:
     peer/{cx}/{cy}/{cz}/{id}    an agent's broadcast, on the spatial cell it is in (cells.py)
     vehicle/{i}/state           the world to agent i: its vehicle state and sensor reading
     vehicle/{i}/cmd             agent i to the world: its velocity command
-    mission                     operator to all
-    control                     the world's run control
+    mission                     the operator's mission changes, to all
+    control/world               the world's run control (its start tick and its "done")
+    control/operator            the operator's run commands (start, hold, resume, land)
     alive/{i}                   agent i's liveliness token
     monitor/...                 reserved for monitoring tools
 
@@ -130,8 +131,18 @@ class Keys:
     def mission(self) -> str:
         return f"{self.prefix}/mission"
 
-    def control(self) -> str:
-        return f"{self.prefix}/control"
+    def world_control(self) -> str:
+        """The world's `RunControl`: the start of the flight and its end."""
+        return f"{self.prefix}/control/world"
+
+    def operator_control(self) -> str:
+        """The operator's `RunControl` (`skyflock mission --start/--hold/--resume/--land`)."""
+        return f"{self.prefix}/control/operator"
+
+    def control_all(self) -> str:
+        """Both run-control keys: agents and monitors subscribe to this. Two keys, so that
+        access control can let the world and the operator, and no one else, publish each."""
+        return f"{self.prefix}/control/*"
 
     def monitor(self) -> str:
         """Everything agents publish for monitoring tools, under `monitor/`."""

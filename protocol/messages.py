@@ -74,7 +74,7 @@ __all__ = [
     "wire_fields",
 ]
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
 
 Status = Literal["ok", "degraded", "lost"]
 RunState = Literal["running", "done", "hold", "land"]

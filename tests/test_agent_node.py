@@ -18,6 +18,7 @@ from protocol.keys import Keys
 from protocol.messages import (
     AgentBroadcast,
     Mission,
+    RunControl,
     VehicleState,
     VelocityCommand,
     decode,
@@ -191,6 +192,21 @@ def test_a_mission_goes_to_brains_apply_mission() -> None:
     assert (b.formation.shape, b.formation.spacing_m) == (Shape.LINE, 7.5)
     assert b.route.end_m == pytest.approx((0.0, 90.0, 30.0))
     np.testing.assert_array_equal(b.structure.route_s_m, [0.0])
+    node.close()
+
+
+def test_run_control_of_the_previous_schema_version_is_dropped_and_counted() -> None:
+    node, clock, bus = realtime_node()
+    node.step(vehicle_state(1))
+    for key in (KEYS.world_control(), KEYS.operator_control()):
+        old = {**msgspec.msgpack.decode(encode(RunControl(9, "land", 0, 0.0))), "v": 1}
+        bus.put(key, msgspec.msgpack.encode(old))
+    node.step(vehicle_state(2))
+    assert not node.done
+    assert node.stats.drops["schema_version"] == 2
+    bus.put(KEYS.operator_control(), encode(RunControl(9, "land", 0, 0.0)))
+    node.step(vehicle_state(3))
+    assert node.done
     node.close()
 
 

@@ -262,7 +262,7 @@ def test_monitor_reaches_the_router_of_its_zenoh_config(
 
     def say_done() -> None:
         while not stop.wait(0.1):
-            world.put(Keys("cfg").control(), encode(RunControl(1, "done", 0, 0.0)))
+            world.put(Keys("cfg").world_control(), encode(RunControl(1, "done", 0, 0.0)))
 
     t = threading.Thread(target=say_done, daemon=True)
     t.start()

@@ -596,7 +596,7 @@ def test_an_agent_node_flies_within_its_autopilots_fence(flavour: str) -> None:
         route=replace(s.route, destination_m=(10.0, 0.0, 30.0)),
     )
     hub = MemoryHub()
-    operator = hub.client().publisher(Keys("t").control())
+    operator = hub.client().publisher(Keys("t").operator_control())
     node = AgentNode(0, s, hub.client(), swarm="t", clock=rig.clock, vehicle=rig.v)
     high = [0.0]
 

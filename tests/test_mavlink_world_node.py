@@ -152,7 +152,7 @@ class Agent:
         keys = Keys(SWARM)
         bus = self.hub.client()
         token = bus.token(keys.alive(self.i))
-        self._control = bus.subscribe(keys.control())
+        self._control = bus.subscribe(keys.control_all())
         v = self.vehicle
         try:
             v.prepare(self.service, lambda: self.running or self.done)

@@ -122,7 +122,7 @@ def test_wire_fields_are_the_struct_fields() -> None:
 def test_a_third_party_msgpack_client_reads_the_broadcast_as_a_plain_map() -> None:
     obj = msgpack.unpackb(encode(BROADCAST), raw=False)
     assert obj == {
-        "v": 1,
+        "v": 2,
         "t": "AgentBroadcast",
         "sender": 3,
         "seq": 41,
@@ -147,7 +147,7 @@ def test_exact_bytes_of_a_run_control() -> None:
     data = encode(RunControl(seq=5, state="done", tick=12, stamp_s=0.5))
     assert data == (
         b"\x86"  # map of 6
-        b"\xa1v\x01"
+        b"\xa1v\x02"
         b"\xa1t\xaaRunControl"
         b"\xa3seq\x05"
         b"\xa5state\xa4done"
@@ -176,8 +176,8 @@ def test_decoded_enums_are_the_project_enums() -> None:
 
 
 def test_mission_optional_fields_may_be_nil_or_absent() -> None:
-    assert decode(pack({"v": 1, "t": "Mission", "seq": 4}), Mission) == Mission(seq=4)
-    nil = {"v": 1, "t": "Mission", "seq": 4, "formation": None, "destination_m": None}
+    assert decode(pack({"v": 2, "t": "Mission", "seq": 4}), Mission) == Mission(seq=4)
+    nil = {"v": 2, "t": "Mission", "seq": 4, "formation": None, "destination_m": None}
     assert decode(pack(nil), Mission) == Mission(seq=4)
 
 
@@ -209,8 +209,9 @@ def test_a_list_instead_of_a_map_is_malformed() -> None:
     assert reason(pack([1, "AgentBroadcast"])) == "malformed"
 
 
-def test_schema_version_two_or_missing() -> None:
-    assert reason(tampered(v=2)) == "schema_version"
+def test_schema_version_other_or_missing() -> None:
+    assert reason(tampered(v=3)) == "schema_version"
+    assert reason(tampered(v=1)) == "schema_version"
     assert reason(tampered(v=...)) == "schema_version"
     assert reason(tampered(v=True)) == "schema_version"
 
@@ -232,7 +233,7 @@ def test_fields_with_a_default_are_still_required_on_the_wire() -> None:
     cmd = wire(EXAMPLES[3])
     del cmd["route_done"]
     assert reason(pack(cmd), VelocityCommand) == "missing_field"
-    assert reason(pack({"v": 1, "t": "Mission"}), Mission) == "missing_field"  # seq has no default
+    assert reason(pack({"v": 2, "t": "Mission"}), Mission) == "missing_field"  # seq has no default
 
 
 def test_missing_pos_is_missing_field() -> None:
@@ -286,9 +287,9 @@ def test_other_range_rules() -> None:
     assert reason(tampered(seq=2**64 - 1)) == "out_of_range"  # beyond int64
     assert reason(tampered(status="fine")) == "out_of_range"
     assert reason(tampered(obstacles=[[-2, 0.0, 0.0, 0.0]])) == "out_of_range"
-    run = {"v": 1, "t": "RunControl", "seq": 1, "state": "paused", "tick": 0, "stamp_s": 0.0}
+    run = {"v": 2, "t": "RunControl", "seq": 1, "state": "paused", "tick": 0, "stamp_s": 0.0}
     assert reason(pack(run), RunControl) == "out_of_range"
-    mission = {"v": 1, "t": "Mission", "seq": 1}
+    mission = {"v": 2, "t": "Mission", "seq": 1}
     assert reason(pack({**mission, "formation": "square"}), Mission) == "out_of_range"
     assert reason(pack({**mission, "spacing_m": 0.0}), Mission) == "out_of_range"
     assert reason(pack({**mission, "spacing_m": -1}), Mission) == "out_of_range"
@@ -466,7 +467,13 @@ def test_deep_nesting_is_malformed_not_a_crash() -> None:
 
 
 def test_schema_version_constant() -> None:
-    assert SCHEMA_VERSION == 1
+    assert SCHEMA_VERSION == 2  # 2: run control split into control/world and control/operator
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
+def test_a_message_of_the_previous_schema_version_is_rejected(msg: Any) -> None:
+    old = {**msgpack.unpackb(encode(msg), raw=False), "v": 1}
+    assert reason(msgpack.packb(old), type(msg)) == "schema_version"
 
 
 @pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)

@@ -140,7 +140,7 @@ def _junk(keys: Keys, centre: np.ndarray, radius_m: float) -> list[tuple[str, by
             out.append((keys.peer(cell, 7), p))
         out.append((keys.peer(cell, 1), encode(good)))  # spoofed: sender 3 on agent 1's key
     out += [(keys.vehicle_cmd(0), p) for p in payloads]
-    out += [(keys.mission(), b"\x00\x01"), (keys.control(), msgpack.packb({"v": 1}))]
+    out += [(keys.mission(), b"\x00\x01"), (keys.operator_control(), msgpack.packb({"v": 1}))]
     return out
 
 

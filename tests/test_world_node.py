@@ -219,7 +219,7 @@ def test_close_closes_every_handle_it_opened() -> None:
     keys = Keys(SWARM)
     assert ("subscription", keys.vehicle_cmd_all()) in opened
     assert ("watch", keys.alive_all()) in opened
-    assert ("publisher", keys.control()) in opened
+    assert ("publisher", keys.world_control()) in opened
     assert sum(kind == "publisher" for kind, _ in opened) == 3 + 1  # a state per vehicle
     node.close()
     assert bus.open_handles() == []

@@ -114,7 +114,7 @@ class WorldNode:
         self._cmd_sub = bus.subscribe(self.keys.vehicle_cmd_all(), capacity=65536)
         self._watch = bus.watch(self.keys.alive_all())
         self._state_pubs = [bus.publisher(self.keys.vehicle_state(i)) for i in range(self.n)]
-        self._control = bus.publisher(self.keys.control())
+        self._control = bus.publisher(self.keys.world_control())
         self._seq = 0
         self._tick = 0
 
