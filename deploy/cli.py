@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from deploy.keys_cli import add_keys_parser, run_keys
 from protocol.clock import Pacing
 from protocol.errors import ConfigError, SkyflockError
 from protocol.impairment import IMPAIRMENT_FIELDS
@@ -81,6 +82,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="output folder (default: out/SCENARIO)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--secure",
+        type=Path,
+        metavar="DIR",
+        help="processes backend: a credentials directory (skyflock keys init); every process "
+        "on TLS with its own certificate, the router with the swarm's access control",
+    )
 
 
 def _add_preset(p: argparse.ArgumentParser) -> None:
@@ -170,6 +178,13 @@ def _add_net(p: argparse.ArgumentParser) -> None:
         help="a Zenoh JSON5 config (e.g. deploy/companion/zenoh-client.json5); its endpoints "
         "are used unless --connect is given; multicast and gossip scouting stay off",
     )
+    p.add_argument(
+        "--secure",
+        type=Path,
+        metavar="DIR",
+        help="a credentials directory (skyflock keys init): TLS with this node's certificate, "
+        "the router checks it and applies the swarm's access control",
+    )
 
 
 def _add_processes(sub: argparse._SubParsersAction) -> None:
@@ -186,6 +201,20 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
         metavar="ENDPOINT",
         help="another router to join (a router-to-router mesh; retried while it is away); "
         "clients then list several routers with --connect",
+    )
+    p.add_argument(
+        "--secure",
+        type=Path,
+        metavar="DIR",
+        help="a credentials directory (skyflock keys init): serve TLS (default "
+        "tls/127.0.0.1:7447), require client certificates from the swarm's authority and "
+        "apply its access control",
+    )
+    p.add_argument(
+        "--name",
+        default="router-0",
+        help="with --secure: this router's certificate (router-0 default; router-K from "
+        "skyflock keys add-router)",
     )
     p = sub.add_parser("world", help="the simulated vehicles, obstacles and wind, on the bus")
     p.add_argument("scenario", help="name or path")
@@ -276,22 +305,37 @@ def build_parser() -> argparse.ArgumentParser:
     _add_paper(sub)
     _add_sweep(sub)
     _add_processes(sub)
+    add_keys_parser(sub)
     return parser
 
 
 def _run_process(args: argparse.Namespace) -> int:
     from deploy import nodes
+    from protocol.security import (
+        DEFAULT_SECURE_ENDPOINT,
+        agent_name,
+        client_profile,
+        router_profile,
+    )
     from protocol.zenoh_bus import DEFAULT_ENDPOINT
 
     if args.command == "router":
-        return nodes.run_router(args.listen or [DEFAULT_ENDPOINT], args.connect or [])
+        if args.secure is None:
+            return nodes.run_router(args.listen or [DEFAULT_ENDPOINT], args.connect or [])
+        profile = router_profile(args.secure, args.name)
+        listen = args.listen or [DEFAULT_SECURE_ENDPOINT]
+        return nodes.run_router(listen, args.connect or [], profile)
     if args.command == "autopilots":
         return nodes.run_autopilots(
             args.scenario, base_port=args.mavlink, host=args.host, duration_s=args.duration
         )
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
-    connect = args.connect or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
+    default = DEFAULT_SECURE_ENDPOINT if args.secure is not None else DEFAULT_ENDPOINT
+    connect = args.connect or ([] if args.zenoh_config else [default])
+    identity = {"world": "world", "monitor": "monitor", "mission": "operator"}
+    name = agent_name(args.id) if args.command == "agent" else identity[args.command]
+    secure = client_profile(args.secure, name) if args.secure is not None else None
     if args.command == "world":
         return nodes.run_world(
             args.scenario,
@@ -302,6 +346,7 @@ def _run_process(args: argparse.Namespace) -> int:
             quiet=args.quiet,
             mavlink_base_port=args.mavlink,
             zenoh_config=args.zenoh_config,
+            secure=secure,
         )
     if args.command == "agent":
         return nodes.run_agent(
@@ -313,6 +358,7 @@ def _run_process(args: argparse.Namespace) -> int:
             vehicle=args.vehicle,
             system=args.system,
             zenoh_config=args.zenoh_config,
+            secure=secure,
             takeoff_alt_m=args.takeoff_alt,
         )
     if args.command == "monitor":
@@ -326,6 +372,7 @@ def _run_process(args: argparse.Namespace) -> int:
             interval_s=args.interval,
             duration_s=args.duration,
             zenoh_config=args.zenoh_config,
+            secure=secure,
         )
     if args.spacing is not None and not (math.isfinite(args.spacing) and args.spacing > 0):
         raise ConfigError("--spacing", "a number > 0", args.spacing)
@@ -338,6 +385,7 @@ def _run_process(args: argparse.Namespace) -> int:
         destination_m=_destination(args.destination),
         run_state={"start": "running", "resume": "running"}.get(run_state or "", run_state),
         zenoh_config=args.zenoh_config,
+        secure=secure,
     )
 
 
@@ -366,7 +414,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 clock=args.clock,
                 impairment=imp,
                 vehicles=args.vehicles,
+                secure=args.secure,
             )
+        if args.command == "keys":
+            return run_keys(args)
         if args.command in ("router", "world", "agent", "mission", "monitor", "autopilots"):
             return _run_process(args)
         if args.command == "paper":

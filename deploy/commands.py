@@ -78,6 +78,7 @@ def run_run(
     clock: str = "lockstep",
     impairment: Mapping[str, float] | None = None,
     vehicles: str = "bus",
+    secure: Path | None = None,
     algorithm_preset: str | None = None,
 ) -> int:
     from dataclasses import replace
@@ -97,10 +98,28 @@ def run_run(
         comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
         scenario = validate_scenario(replace(scenario, comms=comms))
     if backend == "inproc":  # fly() refuses these too; here before anything is written
-        refuse_for_inproc(clock=clock, vehicles=vehicles)
+        refuse_for_inproc(clock=clock, vehicles=vehicles, secure=secure)
+    if secure is not None:
+        from protocol.security import Manifest
+
+        # A clear error now rather than a process that does not start.
+        missing = sorted(set(range(scenario.agents.count)) - set(Manifest.load(secure).agents))
+        if missing:
+            raise ConfigError(
+                "--secure",
+                f"credentials for agents 0..{scenario.agents.count - 1}",
+                f"{secure} without agent {missing[0]} (skyflock keys add-agent)",
+            )
     out_dir = out if out is not None else Path("out") / scenario.name
     metrics = fly_and_report(
-        scenario, out_dir, backend=backend, plots=plots, quiet=quiet, clock=clock, vehicles=vehicles
+        scenario,
+        out_dir,
+        backend=backend,
+        plots=plots,
+        quiet=quiet,
+        clock=clock,
+        vehicles=vehicles,
+        secure=secure,
     )
     summary = {k: metrics[k] for k in SUMMARY_KEYS}
     summary["collisions"] = metrics["collisions"]["total"]

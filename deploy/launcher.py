@@ -143,6 +143,9 @@ class Launcher:
     port: int = 0
     routers: int = 1  # 2: a second router meshed with the first; clients list both
     port_b: int = 0
+    # A credentials directory (`skyflock keys init`): every process on TLS with its certificate,
+    # the routers with access control (router-0, and router-1 as the second router).
+    secure: Path | None = None
     grace_s: float = 5.0
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     killed: set[str] = field(default_factory=set)
@@ -150,13 +153,22 @@ class Launcher:
     _signals: ExitStack = field(default_factory=ExitStack, repr=False)
 
     @property
+    def _scheme(self) -> str:
+        return "tls" if self.secure is not None else "tcp"
+
+    def _secure_args(self, name: str = "") -> list[str]:
+        if self.secure is None:
+            return []
+        return ["--secure", str(self.secure), *(["--name", name] if name else [])]
+
+    @property
     def endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.port}"
+        return f"{self._scheme}/127.0.0.1:{self.port}"
 
     @property
     def endpoints(self) -> list[str]:
         """Every router's endpoint, the primary first (what the clients connect to)."""
-        second = [f"tcp/127.0.0.1:{self.port_b}"] if self.routers > 1 else []
+        second = [f"{self._scheme}/127.0.0.1:{self.port_b}"] if self.routers > 1 else []
         return [self.endpoint, *second]
 
     def _spawn(
@@ -218,7 +230,9 @@ class Launcher:
         for attempt in range(1, ROUTER_STARTS + 1):
             if not chosen:
                 self.port = free_port()
-            router = self._spawn("router", _cli("router", "--listen", self.endpoint))
+            router = self._spawn(
+                "router", _cli("router", "--listen", self.endpoint, *self._secure_args())
+            )
             try:
                 wait_listening(
                     router,
@@ -237,6 +251,7 @@ class Launcher:
         if not self.port_b:
             self.port_b = free_port()
         argv = ["router", "--listen", self.endpoints[1], "--connect", self.endpoint]
+        argv += self._secure_args("router-1")
         router = self._spawn("router-b", _cli(*argv))
         wait_listening(router, self.port_b, 20.0, self.out_dir / "logs/router-b.log")
 
@@ -248,7 +263,7 @@ class Launcher:
             self._start_second_router()
         self._check_signal()
         common = [a for e in self.endpoints for a in ("--connect", e)]
-        common += ["--swarm", self.swarm, "--clock", self.clock]
+        common += ["--swarm", self.swarm, "--clock", self.clock, *self._secure_args()]
         world = ["--out", str(self.out_dir), "--quiet"]
         if self.vehicles == "mavlink":
             if not self.mavlink_base_port:
@@ -296,7 +311,9 @@ class Launcher:
         logs = self.out_dir / "logs"
         with suppress(OSError):  # keep the first router's log
             (logs / "router.log").replace(logs / f"router-{old.pid}.log")
-        router = self._spawn("router", _cli("router", "--listen", self.endpoint))
+        router = self._spawn(
+            "router", _cli("router", "--listen", self.endpoint, *self._secure_args())
+        )
         self.killed.discard("router")
         wait_listening(router, self.port, 20.0, self.out_dir / "logs/router.log")
 

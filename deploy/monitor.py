@@ -15,6 +15,7 @@ from pathlib import Path
 from protocol.errors import PeerMessageError
 from protocol.keys import Keys
 from protocol.messages import AgentStatus, RunControl, decode
+from protocol.security import SecureProfile
 from protocol.types import Mode
 from protocol.zenoh_bus import ZenohBus
 
@@ -45,9 +46,10 @@ def run_monitor(
     interval_s: float,
     duration_s: float | None,
     zenoh_config: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> int:
     keys = Keys(swarm)
-    bus = ZenohBus(connect, config_file=zenoh_config)
+    bus = ZenohBus(connect, config_file=zenoh_config, secure=secure)
     latest: dict[int, tuple[AgentStatus, float]] = {}
     bad = 0
     sub = bus.subscribe(keys.monitor(), capacity=4096)

@@ -20,6 +20,7 @@ from protocol.errors import ConfigError
 from protocol.keys import Keys
 from protocol.messages import Mission, RunControl, encode
 from protocol.scenario_file import load_scenario
+from protocol.security import SecureProfile
 from protocol.zenoh_bus import ZenohBus, open_router
 
 __all__ = ["run_agent", "run_autopilots", "run_mission", "run_router", "run_world"]
@@ -41,14 +42,17 @@ def _mavlink_ports(flag: str, base_port: int, n: int) -> list[int]:
     return [base_port + i for i in range(n)]
 
 
-def run_router(listen: Sequence[str], connect: Sequence[str] = ()) -> int:
+def run_router(
+    listen: Sequence[str], connect: Sequence[str] = (), secure: SecureProfile | None = None
+) -> int:
     """A Zenoh router (no zenohd binary needed) until SIGTERM or Ctrl-C; joined to the routers
-    at `connect`, if any (a mesh)."""
+    at `connect`, if any (a mesh); with `secure`, TLS, client certificates and access control."""
     stop = _stop_event()
-    session = open_router(listen, connect)
+    session = open_router(listen, connect, secure)
     joined = f"; joining {', '.join(connect)}" if connect else ""
+    how = f"; mTLS as {secure.name}, access control on" if secure is not None else ""
     print(
-        f"skyflock router listening on {', '.join(listen)}{joined} (multicast scouting off)",
+        f"skyflock router listening on {', '.join(listen)}{joined} (multicast scouting off{how})",
         flush=True,
     )
     try:
@@ -69,6 +73,7 @@ def run_world(
     quiet: bool,
     mavlink_base_port: int | None = None,
     zenoh_config: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> int:
     """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
     `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i)."""
@@ -79,7 +84,7 @@ def run_world(
     if mavlink_base_port is not None:
         ports = _mavlink_ports("--mavlink", mavlink_base_port, scenario.agents.count)
     out.mkdir(parents=True, exist_ok=True)
-    bus = ZenohBus(connect, config_file=zenoh_config)
+    bus = ZenohBus(connect, config_file=zenoh_config, secure=secure)
     progress_file = out / "progress.json"
     last = [0.0]
 
@@ -125,6 +130,7 @@ def run_agent(
     system: int | None = None,
     takeoff_alt_m: float | None = None,
     zenoh_config: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> int:
     """One UAV: its own tables, fed only by what it receives; until the world says done.
     `vehicle` is "bus" (the world's simulated vehicle) or "mavlink:URL" (an autopilot)."""
@@ -139,7 +145,7 @@ def run_agent(
         raise ConfigError("--takeoff-alt", "a world altitude in metres > 0", takeoff_alt_m)
     if system is not None and not 1 <= system <= 255:
         raise ConfigError("--system", "a MAVLink system id in 1..255", system)
-    bus = ZenohBus(connect, config_file=zenoh_config)
+    bus = ZenohBus(connect, config_file=zenoh_config, secure=secure)
     mav = None
     node_clock = system_clock(clock)  # one clock for the node and its vehicle
     try:
@@ -205,6 +211,7 @@ def run_mission(
     destination_m: tuple[float, float, float] | None,
     run_state: str | None = None,
     zenoh_config: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> int:
     """Publish one mission message (and, with `run_state`, a run control) to a swarm."""
     if (formation, spacing_m, destination_m, run_state) == (None, None, None, None):
@@ -214,7 +221,7 @@ def run_mission(
             "--resume, --land",
             "none",
         )
-    bus = ZenohBus(connect, config_file=zenoh_config)
+    bus = ZenohBus(connect, config_file=zenoh_config, secure=secure)
     seq = int(time.time() * 1000)
     sent: list[object] = []
     try:

@@ -44,18 +44,20 @@ def fly(
     out_dir: Path | None = None,
     clock: str = "lockstep",
     vehicles: str = "bus",
+    secure: Path | None = None,
 ) -> RunResult:
     """Fly `scenario` on `backend` and return the run (recording, obstacles, outcome).
 
     The mission is first fitted to the fence (`agent.fence.fit_mission`): the run's scenario is
     the fitted one and `RunResult.fence_fit` says how. `processes` needs `out_dir` (logs, the
-    resolved scenario, the world's recording)."""
+    resolved scenario, the world's recording); `secure`, a credentials directory
+    (`skyflock keys init`), secures its bus (TLS, certificates, access control)."""
     fit = fit_mission(scenario)  # the route and formation every agent and the world use
     scenario = fit.apply(scenario)
     frames = scenario.frames
     label = f"{scenario.name} ({scenario.agents.count} agents, {backend})"
     if backend == "inproc":
-        refuse_for_inproc(clock=clock, vehicles=vehicles)
+        refuse_for_inproc(clock=clock, vehicles=vehicles, secure=secure)
         with progress_bar(frames, label, quiet) as bar:
             run = run_inproc(scenario, progress=bar)
     elif backend != "processes":
@@ -63,14 +65,14 @@ def fly(
     elif out_dir is None:
         raise ConfigError("--out", "an output folder for the processes backend", None)
     else:
-        run = _fly_processes(scenario, out_dir, label, frames, quiet, clock, vehicles)
+        run = _fly_processes(scenario, out_dir, label, frames, quiet, clock, vehicles, secure)
     run.fence_fit = fit.summary()
     return run
 
 
-def refuse_for_inproc(*, clock: str, vehicles: str) -> None:
+def refuse_for_inproc(*, clock: str, vehicles: str, secure: Path | None = None) -> None:
     """Raise a ConfigError for what the in-process runner cannot honour: it steps in lockstep
-    (simulated time) and flies the world's own vehicles."""
+    (simulated time), flies the world's own vehicles and has no bus to secure."""
     if clock not in set(Pacing):
         raise ConfigError("--clock", " or ".join(Pacing), clock)
     if clock != Pacing.LOCKSTEP:
@@ -84,6 +86,13 @@ def refuse_for_inproc(*, clock: str, vehicles: str) -> None:
         raise ConfigError(
             "--vehicles", "bus with --backend inproc (mavlink needs processes)", vehicles
         )
+    if secure is not None:
+        raise ConfigError(
+            "--secure",
+            "no credentials with --backend inproc (it has no bus to secure; "
+            "--secure needs --backend processes)",
+            str(secure),
+        )
 
 
 def _fly_processes(
@@ -94,6 +103,7 @@ def _fly_processes(
     quiet: bool,
     clock: str,
     vehicles: str = "bus",
+    secure: Path | None = None,
 ) -> RunResult:
     from deploy.launcher import Launcher
     from world.recording import Recording
@@ -106,7 +116,9 @@ def _fly_processes(
     timeout = max(300.0, 20.0 * scenario.run.max_duration_s)
     with (
         progress_bar(frames, label, quiet) as bar,
-        Launcher(path, scenario.agents.count, out_dir, clock=clock, vehicles=vehicles) as launcher,
+        Launcher(
+            path, scenario.agents.count, out_dir, clock=clock, vehicles=vehicles, secure=secure
+        ) as launcher,
     ):
         launcher.wait_world(timeout, progress=bar)
     rec = Recording.load(out_dir / "trajectories.npz")
@@ -202,11 +214,18 @@ def fly_and_report(
     quiet: bool,
     clock: str = "lockstep",
     vehicles: str = "bus",
+    secure: Path | None = None,
 ) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(scenario), indent=2))
     run = fly(
-        scenario, backend=backend, quiet=quiet, out_dir=out_dir, clock=clock, vehicles=vehicles
+        scenario,
+        backend=backend,
+        quiet=quiet,
+        out_dir=out_dir,
+        clock=clock,
+        vehicles=vehicles,
+        secure=secure,
     )
     # The scenario flown: the mission fitted to the fence (the same when it fits).
     (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(run.scenario), indent=2))

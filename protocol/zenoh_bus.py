@@ -25,7 +25,8 @@ from typing import Generic, TypeVar
 import zenoh
 
 from protocol.bus import LivelinessWatch, Publisher, Subscription, Token
-from protocol.errors import SkyflockError
+from protocol.errors import ConfigError, SkyflockError
+from protocol.security import SecureProfile
 
 __all__ = ["DEFAULT_ENDPOINT", "BusError", "ZenohBus", "open_router", "zenoh_config"]
 
@@ -49,8 +50,16 @@ def zenoh_config(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     config_file: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config: `mode` client, peer or router; scouting off; explicit endpoints."""
+    """A Zenoh config: `mode` client, peer or router; scouting off; explicit endpoints. With
+    `secure`, TLS with certificates both ways (mTLS) and, on a router, access control; every
+    endpoint must then be a `tls/` one, so that nothing bypasses the certificates."""
+    if secure is not None:
+        for flag, endpoints in (("--connect", connect), ("--listen", listen)):
+            plain = [e for e in endpoints if not e.startswith("tls/")]
+            if plain:
+                raise ConfigError(flag, "tls/HOST:PORT endpoints with --secure", plain[0])
     try:
         conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
@@ -58,11 +67,16 @@ def zenoh_config(
         conf.insert_json5("scouting/gossip/enabled", "false")
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if secure is not None:
+            conf.insert_json5("transport/link/tls", json.dumps(secure.tls))
+            if secure.acl is not None:
+                conf.insert_json5("access_control", json.dumps(secure.acl))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         elif mode != "client":
             # Zenoh's default would listen on every interface: loopback unless asked otherwise.
-            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+            here = "tls/127.0.0.1:0" if secure is not None else "tcp/127.0.0.1:0"
+            conf.insert_json5("listen/endpoints", json.dumps([here]))
         if config_file is None and (mode == "client" or connect):
             # Keep trying the router instead of failing when it starts a moment later, and
             # come back to it (or another endpoint) soon after it is lost.
@@ -77,12 +91,16 @@ def zenoh_config(
 
 
 def open_router(
-    listen: Sequence[str] = (DEFAULT_ENDPOINT,), connect: Sequence[str] = ()
+    listen: Sequence[str] = (DEFAULT_ENDPOINT,),
+    connect: Sequence[str] = (),
+    secure: SecureProfile | None = None,
 ) -> zenoh.Session:
     """A Zenoh session in router mode listening on `listen` (the embedded router), joined to the
-    routers at `connect` (a mesh; they may start later or restart: the router retries)."""
+    routers at `connect` (a mesh; they may start later or restart: the router retries); with
+    `secure`, TLS with client certificates and the swarm's access control."""
+    conf = zenoh_config("router", connect=connect, listen=listen, secure=secure)
     try:
-        return zenoh.open(zenoh_config("router", connect=connect, listen=listen))
+        return zenoh.open(conf)
     except Exception as exc:
         raise BusError(f"cannot start a Zenoh router on {list(listen)}: {exc}") from exc
 
@@ -141,10 +159,12 @@ class ZenohBus:
         connect: Sequence[str] = (DEFAULT_ENDPOINT,),
         mode: str = "client",
         config_file: Path | None = None,
+        secure: SecureProfile | None = None,
     ) -> None:
         self.mode = mode
+        conf = zenoh_config(mode, connect=connect, config_file=config_file, secure=secure)
         try:
-            self.session = zenoh.open(zenoh_config(mode, connect=connect, config_file=config_file))
+            self.session = zenoh.open(conf)
         except BusError:
             raise
         except Exception as exc:
