@@ -46,14 +46,14 @@ def stranger(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return d
 
 
-def _router(creds: Path, out: Path) -> tuple[subprocess.Popen[bytes], str]:
+def _router(creds: Path, out: Path, *extra: str) -> tuple[subprocess.Popen[bytes], str]:
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
     log = out / f"router-{port}.log"
     with open(log, "wb") as f:
         proc = subprocess.Popen(
             [sys.executable, "-m", "deploy.cli", "router", "--secure", str(creds)]
-            + ["--listen", endpoint],
+            + ["--listen", endpoint, *extra],
             stdout=f,
             stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
@@ -347,3 +347,38 @@ def test_a_revoked_agent_connects_but_may_do_nothing(tmp_path: Path) -> None:
                 bus.close()
     finally:
         _stop(proc)
+
+
+def test_routers_each_with_their_certificate_mesh_and_a_foreign_router_cannot(
+    tmp_path: Path, stranger: Path
+) -> None:
+    d = tmp_path / "swarm"
+    init_keys(d, 2)
+    assert add_router(d, ["127.0.0.1"]) == "router-1"
+    first, a = _router(d, tmp_path)
+    procs = [first]
+    try:
+        second, b = _router(d, tmp_path, "--name", "router-1", "--connect", a)
+        procs.append(second)
+        foreign, c = _router(stranger, tmp_path, "--connect", a)  # its own swarm's router-0
+        procs.append(foreign)
+        world = _bus(d, "world", a)
+        agent = _bus(d, "agent-1", b)
+        outsider = _bus(stranger, "agent-1", c)
+        try:
+            sub = world.subscribe("skyflock/sec/**")
+            deadline = time.monotonic() + WAIT_S
+            want = {(KEYS.peer((0, 0, 0), 1), b"through two routers")}
+            got: set[tuple[str, bytes]] = set()
+            while not want <= got and time.monotonic() < deadline:
+                outsider.put(KEYS.peer((0, 0, 0), 1), b"from another swarm")
+                agent.put(KEYS.peer((0, 0, 0), 1), b"through two routers")
+                time.sleep(0.2)
+                got |= set(sub.drain())
+            assert got == want
+        finally:
+            for bus in (outsider, agent, world):
+                bus.close()
+    finally:
+        for proc in procs:
+            _stop(proc)
