@@ -87,6 +87,11 @@ def zenoh_config(
             conf.insert_json5("connect/retry", json.dumps({**retry, "period_increase_factor": 2}))
     except Exception as exc:  # zenoh raises its own ZError for any bad value
         raise BusError(f"bad Zenoh configuration: {exc}") from exc
+    if secure is not None and config_file is not None:
+        endpoints = json.loads(conf.get_json("connect/endpoints"))  # a list, or a map per mode
+        for e in endpoints if isinstance(endpoints, list) else []:
+            if not str(e).startswith("tls/"):
+                raise ConfigError(str(config_file), "connect: tls/ endpoints with --secure", e)
     return conf
 
 

@@ -1,0 +1,105 @@
+"""The cost of a secured bus: the same realtime flight on plain TCP and on `--secure` (TLS with
+client certificates both ways, the router's access control on), at each swarm size.
+
+Run: nice -n 10 python bench/security_cost.py [--agents 10 30] [--seconds 10] [--repeats 1]
+For each N it flies `bench/processes_scale.py`'s scenario (the `formation` scenario spread out,
+the structure holding still, realtime clock, 20 Hz) once plain and once secured, alternating,
+and prints: age at receipt p50/p99 (sender's stamp to receiver's wall clock), in-radius loss,
+CPU share (of one core) per agent process, of the router and of the world, sampled over the
+middle 80 % of the flight. Nothing here is a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from processes_scale import cpu_s, scale_scenario  # noqa: E402
+
+from deploy.keys import init_keys  # noqa: E402
+from deploy.launcher import Launcher  # noqa: E402
+from protocol.scenario_file import scenario_to_dict  # noqa: E402
+
+RATE_HZ = 20.0
+
+
+def fly(n: int, seconds: float, out: Path, secure: Path | None) -> dict[str, float]:
+    s = scale_scenario(n, seconds, RATE_HZ)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "scenario.json"
+    path.write_text(json.dumps(scenario_to_dict(s)))
+    with Launcher(path, n, out, clock="realtime", secure=secure) as launcher:
+        while not (out / "progress.json").exists():
+            time.sleep(0.1)
+        pids = {k: p.pid for k, p in launcher.procs.items()}
+        time.sleep(seconds * 0.1)
+        c0 = {k: cpu_s(pid) for k, pid in pids.items()}
+        t0 = time.monotonic()
+        time.sleep(seconds * 0.8)
+        c1 = {k: cpu_s(pid) for k, pid in pids.items() if Path(f"/proc/{pid}").exists()}
+        t1 = time.monotonic()
+        launcher.wait_world(seconds * 10 + 120)
+    rows = []
+    for log in (out / "logs").glob("agent-*.log"):
+        for line in log.read_text().splitlines():
+            if line.startswith("agent summary "):
+                rows.append(json.loads(line.removeprefix("agent summary ")))
+    share = {k: (c1[k] - c0[k]) / (t1 - t0) for k in c1}
+    agents = [v for k, v in share.items() if k.startswith("agent-")]
+    got = sum(r["in_radius_received"] for r in rows)
+    gaps = sum(r["in_radius_gaps"] for r in rows)
+    p50 = [r["age_p50_s"] for r in rows if r["age_p50_s"] is not None]
+    p99 = [r["age_p99_s"] for r in rows if r["age_p99_s"] is not None]
+    return {
+        "reporting": len(rows),
+        "age_p50_ms": 1e3 * float(np.median(p50)) if p50 else float("nan"),
+        "age_p99_ms": 1e3 * float(np.median(p99)) if p99 else float("nan"),
+        "loss": gaps / max(got + gaps, 1),
+        "cpu_agent": float(np.mean(agents)) if agents else float("nan"),
+        "cpu_router": share.get("router", float("nan")),
+        "cpu_world": share.get("world", float("nan")),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--agents", type=int, nargs="+", default=[10, 30])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--repeats", type=int, default=1)
+    args = ap.parse_args()
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
+        f"{platform.python_version()}, nice {os.nice(0)}; realtime clock, {RATE_HZ:.0f} Hz, "
+        f"{args.seconds:.0f} s flights"
+    )
+    print(
+        f"{'agents':>6} {'bus':>7} {'age p50 ms':>10} {'age p99 ms':>10} {'in-R loss':>9} "
+        f"{'CPU/agent':>9} {'router CPU':>10} {'world CPU':>9} {'reporting':>9}"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        creds = Path(tmp) / "creds"
+        init_keys(creds, max(args.agents))
+        for n in args.agents:
+            for k in range(args.repeats):
+                for label, secure in (("plain", None), ("secure", creds)):
+                    r = fly(n, args.seconds, Path(tmp) / f"{n}-{label}-{k}", secure)
+                    print(
+                        f"{n:>6} {label:>7} {r['age_p50_ms']:>10.2f} {r['age_p99_ms']:>10.2f} "
+                        f"{r['loss']:>9.4f} {r['cpu_agent']:>9.1%} {r['cpu_router']:>10.1%} "
+                        f"{r['cpu_world']:>9.1%} {r['reporting']:>9d}",
+                        flush=True,
+                    )
+
+
+if __name__ == "__main__":
+    main()
