@@ -4,9 +4,12 @@ client certificates both ways, the router's access control on), at each swarm si
 Run: nice -n 10 python bench/security_cost.py [--agents 10 30] [--seconds 10] [--repeats 1]
 For each N it flies `bench/processes_scale.py`'s scenario (the `formation` scenario spread out,
 the structure holding still, realtime clock, 20 Hz) once plain and once secured, alternating,
-and prints: age at receipt p50/p99 (sender's stamp to receiver's wall clock), in-radius loss,
-CPU share (of one core) per agent process, of the router and of the world, sampled over the
-middle 80 % of the flight. Nothing here is a test.
+and prints: age at receipt p50/p99 (sender's stamp to receiver's wall clock, which includes
+the wait for the receiver's next tick), in-radius loss, CPU share (of one core) per agent
+process, of the router and of the world, sampled over the middle 80 % of the flight.
+Then the transport alone (`--pings`): two sessions of this process, agent-0 and agent-1, through
+a router process, one 200-byte ping answered by a pong at a time; one-way latency is half the
+round trip. Nothing here is a test.
 """
 
 from __future__ import annotations
@@ -21,14 +24,19 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from processes_scale import cpu_s, scale_scenario  # noqa: E402
 
 from deploy.keys import init_keys  # noqa: E402
-from deploy.launcher import Launcher  # noqa: E402
+from deploy.launcher import Launcher, wait_listening  # noqa: E402
+from deploy.ports import free_port  # noqa: E402
+from protocol.keys import Keys  # noqa: E402
 from protocol.scenario_file import scenario_to_dict  # noqa: E402
+from protocol.security import client_profile  # noqa: E402
+from protocol.zenoh_bus import zenoh_config  # noqa: E402
 
 RATE_HZ = 20.0
 
@@ -71,24 +79,84 @@ def fly(n: int, seconds: float, out: Path, secure: Path | None) -> dict[str, flo
     }
 
 
+def ping(count: int, out: Path, secure: Path | None) -> dict[str, float]:
+    import subprocess
+
+    port = free_port()
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
+    argv = [sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint]
+    argv += ["--secure", str(secure)] if secure else []
+    log = out / f"router-{port}.log"
+    with open(log, "wb") as f:
+        router = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT)
+    sessions: list[zenoh.Session] = []
+    try:
+        wait_listening(router, port, 30.0, log)
+        for name in ("agent-0", "agent-1"):
+            prof = client_profile(secure, name) if secure else None
+            sessions.append(zenoh.open(zenoh_config("client", [endpoint], secure=prof)))
+        a, b = sessions
+        keys = Keys("bench")
+        ping_key, pong_key = keys.peer((0, 0, 0), 0), keys.peer((0, 0, 0), 1)
+        pong = b.declare_publisher(pong_key)
+        back = zenoh.handlers.FifoChannel(16)  # type: ignore[var-annotated]
+        _echo = b.declare_subscriber(ping_key, lambda s: pong.put(s.payload))
+        sub = a.declare_subscriber(pong_key, back)
+        pub = a.declare_publisher(ping_key)
+        time.sleep(1.0)
+        payload = os.urandom(200)
+        rtt = []
+        c0, t0 = cpu_s(router.pid), time.monotonic()
+        for _ in range(count):
+            start = time.perf_counter()
+            pub.put(payload)
+            if sub.recv() is not None:
+                rtt.append(time.perf_counter() - start)
+        c1, t1 = cpu_s(router.pid), time.monotonic()
+        _echo.undeclare()
+        one_way = 0.5e3 * np.asarray(rtt)
+        return {
+            "p50_ms": float(np.median(one_way)),
+            "p99_ms": float(np.percentile(one_way, 99)),
+            "router_cpu_ms_per_ping": 1e3 * (c1 - c0) / len(rtt),
+            "pings_per_s": len(rtt) / (t1 - t0),
+        }
+    finally:
+        for sess in sessions:
+            sess.close()
+        router.terminate()
+        router.wait(10)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--agents", type=int, nargs="+", default=[10, 30])
+    ap.add_argument("--agents", type=int, nargs="*", default=[10, 30])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--pings", type=int, default=5000, help="ping-pongs per bus (0: none)")
     args = ap.parse_args()
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
         f"{platform.python_version()}, nice {os.nice(0)}; realtime clock, {RATE_HZ:.0f} Hz, "
         f"{args.seconds:.0f} s flights"
     )
-    print(
-        f"{'agents':>6} {'bus':>7} {'age p50 ms':>10} {'age p99 ms':>10} {'in-R loss':>9} "
-        f"{'CPU/agent':>9} {'router CPU':>10} {'world CPU':>9} {'reporting':>9}"
-    )
     with tempfile.TemporaryDirectory() as tmp:
         creds = Path(tmp) / "creds"
-        init_keys(creds, max(args.agents))
+        init_keys(creds, max([2, *args.agents]))
+        if args.pings:
+            print(f"{'bus':>7} {'one-way p50 ms':>14} {'p99 ms':>8} {'router CPU ms/ping':>18}")
+            for _ in range(args.repeats):
+                for label, secure in (("plain", None), ("secure", creds)):
+                    r = ping(args.pings, Path(tmp), secure)
+                    print(
+                        f"{label:>7} {r['p50_ms']:>14.3f} {r['p99_ms']:>8.3f} "
+                        f"{r['router_cpu_ms_per_ping']:>18.3f}",
+                        flush=True,
+                    )
+        print(
+            f"{'agents':>6} {'bus':>7} {'age p50 ms':>10} {'age p99 ms':>10} {'in-R loss':>9} "
+            f"{'CPU/agent':>9} {'router CPU':>10} {'world CPU':>9} {'reporting':>9}"
+        )
         for n in args.agents:
             for k in range(args.repeats):
                 for label, secure in (("plain", None), ("secure", creds)):
