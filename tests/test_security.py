@@ -382,3 +382,17 @@ def test_routers_each_with_their_certificate_mesh_and_a_foreign_router_cannot(
     finally:
         for proc in procs:
             _stop(proc)
+
+
+def test_a_client_trusts_a_router_only_at_the_addresses_its_certificate_names(
+    tmp_path: Path,
+) -> None:
+    d = tmp_path / "swarm"
+    init_keys(d, 1, ["10.0.0.9"])  # the router's certificate is not for 127.0.0.1
+    proc, endpoint = _router(d, tmp_path)
+    try:
+        conf = zenoh_config("client", connect=[endpoint], secure=client_profile(d, "world"))
+        with pytest.raises(Exception, match="connect"):
+            _open_quickly(conf).close()
+    finally:
+        _stop(proc)
