@@ -396,3 +396,17 @@ def test_a_client_trusts_a_router_only_at_the_addresses_its_certificate_names(
             _open_quickly(conf).close()
     finally:
         _stop(proc)
+
+
+def test_skyflock_mission_secure_speaks_as_the_operator(creds: Path, router: str) -> None:
+    listener = _bus(creds, "agent-0", router)
+    try:
+        sub = listener.subscribe(KEYS.control_all())
+        time.sleep(SETTLE_S)
+        net = ["--secure", str(creds), "--connect", router, "--swarm", "sec"]
+        assert main(["mission", *net, "--land"]) == 0
+        got = _received(sub, set(), timeout_s=0.0)
+        assert [key for key, _ in got] == [KEYS.operator_control()]
+        assert main(["monitor", *net, "--interval", "0.2", "--duration", "0.5"]) == 0
+    finally:
+        listener.close()
