@@ -1,13 +1,12 @@
-"""The cost of a secured bus: the same realtime flight on plain TCP and on `--secure` (TLS with
+"""The cost of a secured bus: the same flight on plain TCP and on `--secure` (TLS with
 client certificates both ways, the router's access control on), at each swarm size.
 
 Run: nice -n 10 python bench/security_cost.py [--agents 10 30] [--seconds 10] [--repeats 1]
 For each N it flies `bench/processes_scale.py`'s scenario (the `formation` scenario spread out,
-the structure holding still, realtime clock, 20 Hz) once plain and once secured, alternating,
-and prints: age at receipt p50/p99 (sender's stamp to receiver's wall clock, which includes
-the wait for the receiver's next tick), in-radius loss, CPU share (of one core) per agent
-process, of the router and of the world, sampled over the middle 80 % of the flight.
-Then the transport alone (`--pings`): two sessions of this process, agent-0 and agent-1, through
+the structure holding still, 20 Hz) once plain and once secured, alternating,
+on the lockstep clock (the same work whatever else loads the host) and prints the CPU time of
+all its processes (router, world, agents), per agent and frame, and the wall time.
+First the transport alone (`--pings`): two sessions of this process, agent-0 and agent-1, through
 a router process, one 200-byte ping answered by a pong at a time; one-way latency is half the
 round trip. Nothing here is a test.
 """
@@ -18,6 +17,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import sys
 import tempfile
 import time
@@ -42,40 +42,31 @@ RATE_HZ = 20.0
 
 
 def fly(n: int, seconds: float, out: Path, secure: Path | None) -> dict[str, float]:
+    """One lockstep flight: the CPU time of every process of it (router, world, agents; their
+    rusage once reaped), which under lockstep is the work itself, whatever else loads the host."""
     s = scale_scenario(n, seconds, RATE_HZ)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "scenario.json"
     path.write_text(json.dumps(scenario_to_dict(s)))
-    with Launcher(path, n, out, clock="realtime", secure=secure) as launcher:
-        while not (out / "progress.json").exists():
-            time.sleep(0.1)
-        pids = {k: p.pid for k, p in launcher.procs.items()}
-        time.sleep(seconds * 0.1)
-        c0 = {k: cpu_s(pid) for k, pid in pids.items()}
-        t0 = time.monotonic()
-        time.sleep(seconds * 0.8)
-        c1 = {k: cpu_s(pid) for k, pid in pids.items() if Path(f"/proc/{pid}").exists()}
-        t1 = time.monotonic()
-        launcher.wait_world(seconds * 10 + 120)
-    rows = []
-    for log in (out / "logs").glob("agent-*.log"):
-        for line in log.read_text().splitlines():
-            if line.startswith("agent summary "):
-                rows.append(json.loads(line.removeprefix("agent summary ")))
-    share = {k: (c1[k] - c0[k]) / (t1 - t0) for k in c1}
-    agents = [v for k, v in share.items() if k.startswith("agent-")]
-    got = sum(r["in_radius_received"] for r in rows)
-    gaps = sum(r["in_radius_gaps"] for r in rows)
-    p50 = [r["age_p50_s"] for r in rows if r["age_p50_s"] is not None]
-    p99 = [r["age_p99_s"] for r in rows if r["age_p99_s"] is not None]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.monotonic()
+    with Launcher(path, n, out, clock="lockstep", secure=secure) as launcher:
+        launcher.wait_world(seconds * 30 + 120)
+    wall = time.monotonic() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    world = json.loads((out / "world_result.json").read_text())
+    rows = sum(
+        line.startswith("agent summary ")
+        for log in (out / "logs").glob("agent-*.log")
+        for line in log.read_text().splitlines()
+    )
     return {
-        "reporting": len(rows),
-        "age_p50_ms": 1e3 * float(np.median(p50)) if p50 else float("nan"),
-        "age_p99_ms": 1e3 * float(np.median(p99)) if p99 else float("nan"),
-        "loss": gaps / max(got + gaps, 1),
-        "cpu_agent": float(np.mean(agents)) if agents else float("nan"),
-        "cpu_router": share.get("router", float("nan")),
-        "cpu_world": share.get("world", float("nan")),
+        "reporting": rows,
+        "frames": world["frames"],
+        "cpu_s": cpu,
+        "cpu_ms_per_agent_frame": 1e3 * cpu / (n * max(world["frames"], 1)),
+        "wall_s": wall,
     }
 
 
@@ -106,19 +97,20 @@ def ping(count: int, out: Path, secure: Path | None) -> dict[str, float]:
         time.sleep(1.0)
         payload = os.urandom(200)
         rtt = []
-        c0, t0 = cpu_s(router.pid), time.monotonic()
+        c0, t0, p0 = cpu_s(router.pid), time.monotonic(), time.process_time()
         for _ in range(count):
             start = time.perf_counter()
             pub.put(payload)
             if sub.recv() is not None:
                 rtt.append(time.perf_counter() - start)
-        c1, t1 = cpu_s(router.pid), time.monotonic()
+        c1, t1, p1 = cpu_s(router.pid), time.monotonic(), time.process_time()
         _echo.undeclare()
         one_way = 0.5e3 * np.asarray(rtt)
         return {
             "p50_ms": float(np.median(one_way)),
             "p99_ms": float(np.percentile(one_way, 99)),
             "router_cpu_ms_per_ping": 1e3 * (c1 - c0) / len(rtt),
+            "clients_cpu_ms_per_ping": 1e3 * (p1 - p0) / len(rtt),
             "pings_per_s": len(rtt) / (t1 - t0),
         }
     finally:
@@ -137,34 +129,38 @@ def main() -> None:
     args = ap.parse_args()
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
-        f"{platform.python_version()}, nice {os.nice(0)}; realtime clock, {RATE_HZ:.0f} Hz, "
-        f"{args.seconds:.0f} s flights"
+        f"{platform.python_version()}, nice {os.nice(0)}, load average "
+        f"{os.getloadavg()[0]:.1f}; lockstep flights of {args.seconds:.0f} s at {RATE_HZ:.0f} Hz"
     )
     with tempfile.TemporaryDirectory() as tmp:
         creds = Path(tmp) / "creds"
         init_keys(creds, max([2, *args.agents]))
         if args.pings:
-            print(f"{'bus':>7} {'one-way p50 ms':>14} {'p99 ms':>8} {'router CPU ms/ping':>18}")
+            print(
+                f"{'bus':>7} {'one-way p50 ms':>14} {'p99 ms':>8} {'router CPU ms/ping':>18} "
+                f"{'clients CPU ms/ping':>19}"
+            )
             for _ in range(args.repeats):
                 for label, secure in (("plain", None), ("secure", creds)):
                     r = ping(args.pings, Path(tmp), secure)
                     print(
                         f"{label:>7} {r['p50_ms']:>14.3f} {r['p99_ms']:>8.3f} "
-                        f"{r['router_cpu_ms_per_ping']:>18.3f}",
+                        f"{r['router_cpu_ms_per_ping']:>18.3f} "
+                        f"{r['clients_cpu_ms_per_ping']:>19.3f}",
                         flush=True,
                     )
         print(
-            f"{'agents':>6} {'bus':>7} {'age p50 ms':>10} {'age p99 ms':>10} {'in-R loss':>9} "
-            f"{'CPU/agent':>9} {'router CPU':>10} {'world CPU':>9} {'reporting':>9}"
+            f"{'agents':>6} {'bus':>7} {'frames':>6} {'CPU s (all processes)':>21} "
+            f"{'CPU ms per agent-frame':>22} {'wall s':>7} {'reporting':>9}"
         )
         for n in args.agents:
             for k in range(args.repeats):
                 for label, secure in (("plain", None), ("secure", creds)):
                     r = fly(n, args.seconds, Path(tmp) / f"{n}-{label}-{k}", secure)
                     print(
-                        f"{n:>6} {label:>7} {r['age_p50_ms']:>10.2f} {r['age_p99_ms']:>10.2f} "
-                        f"{r['loss']:>9.4f} {r['cpu_agent']:>9.1%} {r['cpu_router']:>10.1%} "
-                        f"{r['cpu_world']:>9.1%} {r['reporting']:>9d}",
+                        f"{n:>6} {label:>7} {r['frames']:>6d} {r['cpu_s']:>21.1f} "
+                        f"{r['cpu_ms_per_agent_frame']:>22.3f} {r['wall_s']:>7.1f} "
+                        f"{r['reporting']:>9d}",
                         flush=True,
                     )
 
