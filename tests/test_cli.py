@@ -18,6 +18,7 @@ from typing import Any
 import pytest
 
 from deploy import cli, commands, monitor, nodes
+from deploy.keys import add_router, init_keys
 from deploy.launcher import free_port
 from protocol.errors import ConfigError
 from protocol.keys import Keys
@@ -46,6 +47,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "out": (["--out", "o/x"], "out", Path("o/x")),
         "no_plots": (["--no-plots"], "plots", False),
         "quiet": (["--quiet"], "quiet", True),
+        "secure": (["--secure", "creds"], "secure", Path("creds")),
     },
     "paper": {
         "experiment": (["wind"], 0, "wind"),
@@ -60,6 +62,8 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
     "router": {
         "listen": (["--listen", "tcp/127.0.0.1:9"], 0, ["tcp/127.0.0.1:9"]),
         "connect": (["--connect", "tcp/127.0.0.1:8"], 1, ["tcp/127.0.0.1:8"]),
+        "secure": (["--secure", "creds"], 2, "profile:router-0"),
+        "name": (["--secure", "creds", "--name", "router-1"], 2, "profile:router-1"),
     },
     "world": {
         "scenario": (["formation"], 0, "formation"),
@@ -70,6 +74,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "out": (["--out", "o/w"], "out", Path("o/w")),
         "quiet": (["--quiet"], "quiet", True),
         "mavlink": (["--mavlink", "20000"], "mavlink_base_port", 20000),
+        "secure": (["--secure", "creds"], "secure", "profile:world"),
     },
     "autopilots": {
         "scenario": (["formation"], 0, "formation"),
@@ -91,6 +96,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         ),
         "system": (["--system", "9"], "system", 9),
         "takeoff_alt": (["--takeoff-alt", "12"], "takeoff_alt_m", 12.0),
+        "secure": (["--secure", "creds"], "secure", "profile:agent-3"),
     },
     "monitor": {
         "connect": (["--connect", "tcp/127.0.0.1:9"], "connect", ["tcp/127.0.0.1:9"]),
@@ -98,6 +104,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "zenoh_config": (["--zenoh-config", CFG], "zenoh_config", CFG),
         "interval": (["--interval", "0.5"], "interval_s", 0.5),
         "duration": (["--duration", "2"], "duration_s", 2.0),
+        "secure": (["--secure", "creds"], "secure", "profile:monitor"),
     },
     "mission": {
         "connect": (["--connect", "tcp/127.0.0.1:9"], "connect", ["tcp/127.0.0.1:9"]),
@@ -110,6 +117,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "hold": (["--hold"], "run_state", "hold"),
         "resume": (["--resume"], "run_state", "running"),
         "land": (["--land"], "run_state", "land"),
+        "secure": (["--secure", "creds"], "secure", "profile:operator"),
     },
 }
 # Which function each command calls: (module, name).
@@ -126,7 +134,7 @@ TARGETS = {
 # Arguments a command cannot do without, added unless they are the option under test.
 REQUIRED = {
     "world": {"scenario": ["formation"]},
-    "agent": {"id": ["--id", "0"], "scenario": ["formation"]},
+    "agent": {"id": ["--id", "3"], "scenario": ["formation"]},
     "paper": {"experiment": ["wind"]},
 }
 
@@ -155,6 +163,9 @@ def test_every_option_reaches_the_function(
 ) -> None:
     (tmp_path / CFG).write_text("{}")
     monkeypatch.chdir(tmp_path)
+    if dest in ("secure", "name"):
+        init_keys(tmp_path / "creds", 4)
+        add_router(tmp_path / "creds", ["127.0.0.1"])
     calls: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
 
     def record(*args: Any, **kwargs: Any) -> int:
@@ -173,6 +184,10 @@ def test_every_option_reaches_the_function(
     got = args[where] if isinstance(where, int) else kwargs[where]
     if dest == "zenoh_config":
         expected = Path(CFG)
+    if isinstance(expected, str) and expected.startswith("profile:"):  # built from creds/
+        assert got.name == expected.removeprefix("profile:")
+        assert got.tls["root_ca_certificate"] == str(tmp_path / "creds" / "ca.pem")
+        return
     assert got == expected
 
 
@@ -189,7 +204,12 @@ def test_zenoh_config_reaches_the_session(
     class OpenedError(Exception):
         pass
 
-    def bus(connect: list[str], mode: str = "client", config_file: Path | None = None) -> None:
+    def bus(
+        connect: list[str],
+        mode: str = "client",
+        config_file: Path | None = None,
+        secure: object = None,
+    ) -> None:
         opened.append((list(connect), config_file))
         raise OpenedError
 
@@ -404,7 +424,14 @@ def test_the_readme_lists_every_command_and_option() -> None:
     subs = _subparsers(cli.build_parser())
     assert set(shown) == set(subs)
     for command, parser in subs.items():
-        options = {s for a in parser._actions for s in a.option_strings if s.startswith("--")} - {
-            "--help"
+        nested = [
+            p
+            for a in parser._actions
+            if isinstance(a, argparse._SubParsersAction)
+            for p in a.choices.values()
+        ]  # `keys init|add-agent|...`: their options too
+        options = {s for q in [parser, *nested] for a in q._actions for s in a.option_strings} - {
+            "--help",
+            "-h",
         }
         assert shown[command] == options, command
