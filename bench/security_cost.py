@@ -1,11 +1,12 @@
 """The cost of a secured bus: the same flight on plain TCP and on `--secure` (TLS with
 client certificates both ways, the router's access control on), at each swarm size.
 
-Run: nice -n 10 python bench/security_cost.py [--agents 10 30] [--seconds 10] [--repeats 1]
+Run: nice -n 10 python bench/security_cost.py [--agents 10 30] [--seconds 20] [--repeats 1]
 For each N it flies `bench/processes_scale.py`'s scenario (the `formation` scenario spread out,
 the structure holding still, 20 Hz) once plain and once secured, alternating,
 on the lockstep clock (the same work whatever else loads the host) and prints the CPU time of
-all its processes (router, world, agents), per agent and frame, and the wall time.
+all its processes (router, world, agents) over the frames from a quarter of the flight to nine
+tenths (start-up left out), per agent and frame, and the wall time of those frames.
 First the transport alone (`--pings`): two sessions of this process, agent-0 and agent-1, through
 a router process, one 200-byte ping answered by a pong at a time; one-way latency is half the
 round trip. Nothing here is a test.
@@ -17,7 +18,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import sys
 import tempfile
 import time
@@ -41,21 +41,36 @@ from protocol.zenoh_bus import zenoh_config  # noqa: E402
 RATE_HZ = 20.0
 
 
+def _frame(out: Path) -> int:
+    try:
+        return int(json.loads((out / "progress.json").read_text())["frame"])
+    except (OSError, ValueError, KeyError):
+        return -1
+
+
+def _cpu_at(out: Path, frame: int, pids: dict[str, int]) -> tuple[int, float]:
+    """The frame reached and the CPU seconds of every process, once the world passes `frame`."""
+    while (f := _frame(out)) < frame:
+        time.sleep(0.05)
+    return f, sum(cpu_s(pid) for pid in pids.values())
+
+
 def fly(n: int, seconds: float, out: Path, secure: Path | None) -> dict[str, float]:
-    """One lockstep flight: the CPU time of every process of it (router, world, agents; their
-    rusage once reaped), which under lockstep is the work itself, whatever else loads the host."""
+    """One lockstep flight: the CPU time of every process of it (router, world, agents) from
+    the first quarter of the flight to the last tenth, which under lockstep is the work itself,
+    whatever else loads the host (start-up is left out)."""
     s = scale_scenario(n, seconds, RATE_HZ)
+    frames = s.frames
     out.mkdir(parents=True, exist_ok=True)
     path = out / "scenario.json"
     path.write_text(json.dumps(scenario_to_dict(s)))
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.monotonic()
     with Launcher(path, n, out, clock="lockstep", secure=secure) as launcher:
+        pids = {k: p.pid for k, p in launcher.procs.items()}
+        f0, c0 = _cpu_at(out, frames // 4, pids)
+        t0 = time.monotonic()
+        f1, c1 = _cpu_at(out, frames * 9 // 10, pids)
+        wall = time.monotonic() - t0
         launcher.wait_world(seconds * 30 + 120)
-    wall = time.monotonic() - t0
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    world = json.loads((out / "world_result.json").read_text())
     rows = sum(
         line.startswith("agent summary ")
         for log in (out / "logs").glob("agent-*.log")
@@ -63,9 +78,9 @@ def fly(n: int, seconds: float, out: Path, secure: Path | None) -> dict[str, flo
     )
     return {
         "reporting": rows,
-        "frames": world["frames"],
-        "cpu_s": cpu,
-        "cpu_ms_per_agent_frame": 1e3 * cpu / (n * max(world["frames"], 1)),
+        "frames": f1 - f0,
+        "cpu_s": c1 - c0,
+        "cpu_ms_per_agent_frame": 1e3 * (c1 - c0) / (n * max(f1 - f0, 1)),
         "wall_s": wall,
     }
 
@@ -123,7 +138,7 @@ def ping(count: int, out: Path, secure: Path | None) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--agents", type=int, nargs="*", default=[10, 30])
-    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--pings", type=int, default=5000, help="ping-pongs per bus (0: none)")
     args = ap.parse_args()
