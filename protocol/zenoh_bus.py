@@ -12,6 +12,10 @@ up, and `ZenohBus.up()` tells whether it has a router now. On reconnection Zenoh
 session's subscriptions and liveliness tokens again, so the owner keeps its handles. A router
 can join other routers (`open_router(connect=...)`: a router-to-router mesh), and a client
 given several endpoints connects to the first it reaches.
+
+A secured swarm (`protocol.security`): the same configs with TLS on `tls/` endpoints only,
+certificates both ways (mTLS, checked against the swarm's authority only) and, on a router, the
+access control built from the credentials directory.
 """
 
 from __future__ import annotations
