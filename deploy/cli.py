@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from deploy.keys_cli import add_keys_parser, run_keys
 from protocol.clock import Pacing
 from protocol.errors import ConfigError, SkyflockError
 from protocol.impairment import IMPAIRMENT_FIELDS
@@ -94,6 +95,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         help="skip DIR/flight.mcap (the run for Foxglove/Lichtblick and `skyflock replay`)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--secure",
+        type=Path,
+        metavar="DIR",
+        help="processes backend: a credentials directory (skyflock keys init); every process "
+        "on TLS with its own certificate, the router with the swarm's access control",
+    )
 
 
 def _add_preset(p: argparse.ArgumentParser) -> None:
@@ -201,6 +209,13 @@ def _add_net(p: argparse.ArgumentParser) -> None:
         help="a Zenoh JSON5 config (e.g. deploy/companion/zenoh-client.json5); its endpoints "
         "are used unless --connect is given; multicast and gossip scouting stay off",
     )
+    p.add_argument(
+        "--secure",
+        type=Path,
+        metavar="DIR",
+        help="a credentials directory (skyflock keys init): TLS with this node's certificate, "
+        "the router checks it and applies the swarm's access control",
+    )
 
 
 def _add_processes(sub: argparse._SubParsersAction) -> None:
@@ -227,6 +242,20 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="a Zenoh JSON5 config for the rest (e.g. deploy/companion/zenoh-router.json5: "
         "the lease that tells a lost radio link); multicast and gossip scouting stay off",
+    )
+    p.add_argument(
+        "--secure",
+        type=Path,
+        metavar="DIR",
+        help="a credentials directory (skyflock keys init): serve TLS (default "
+        "tls/127.0.0.1:7447), require client certificates from the swarm's authority and "
+        "apply its access control",
+    )
+    p.add_argument(
+        "--name",
+        default="router-0",
+        help="with --secure: this router's certificate (router-0 default; router-K from "
+        "skyflock keys add-router)",
     )
     p = sub.add_parser("world", help="the simulated vehicles, obstacles and wind, on the bus")
     p.add_argument("scenario", help="name or path")
@@ -362,19 +391,30 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sweep(sub)
     _add_drill(sub)
     _add_processes(sub)
+    add_keys_parser(sub)
     return parser
 
 
 def _run_process(args: argparse.Namespace) -> int:
     from deploy import nodes
+    from protocol.security import (
+        DEFAULT_SECURE_ENDPOINT,
+        agent_name,
+        client_profile,
+        router_profile,
+    )
     from protocol.zenoh_bus import DEFAULT_ENDPOINT
 
     if args.command == "router":
         if args.zenoh_config is not None and not args.zenoh_config.is_file():
             raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
+        profile = None if args.secure is None else router_profile(args.secure, args.name)
         # A config file names its own endpoints unless --listen is given.
-        listen = args.listen or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
-        return nodes.run_router(listen, args.connect or [], args.zenoh_config)
+        default = DEFAULT_ENDPOINT if profile is None else DEFAULT_SECURE_ENDPOINT
+        listen = args.listen or ([] if args.zenoh_config else [default])
+        return nodes.run_router(
+            listen, args.connect or [], zenoh_config=args.zenoh_config, secure=profile
+        )
     if args.command == "autopilots":
         return nodes.run_autopilots(
             args.scenario,
@@ -385,7 +425,11 @@ def _run_process(args: argparse.Namespace) -> int:
         )
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
-    connect = args.connect or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
+    default = DEFAULT_SECURE_ENDPOINT if args.secure is not None else DEFAULT_ENDPOINT
+    connect = args.connect or ([] if args.zenoh_config else [default])
+    identity = {"world": "world", "monitor": "monitor", "mission": "operator"}
+    name = agent_name(args.id) if args.command == "agent" else identity[args.command]
+    secure = client_profile(args.secure, name) if args.secure is not None else None
     if args.command == "world":
         return nodes.run_world(
             args.scenario,
@@ -397,6 +441,7 @@ def _run_process(args: argparse.Namespace) -> int:
             mavlink_base_port=args.mavlink,
             zenoh_config=args.zenoh_config,
             mavlink_key=args.mavlink_key,
+            secure=secure,
         )
     if args.command == "agent":
         return nodes.run_agent(
@@ -408,6 +453,7 @@ def _run_process(args: argparse.Namespace) -> int:
             vehicle=args.vehicle,
             system=args.system,
             zenoh_config=args.zenoh_config,
+            secure=secure,
             takeoff_alt_m=args.takeoff_alt,
             mavlink_key=args.mavlink_key,
         )
@@ -426,6 +472,7 @@ def _run_process(args: argparse.Namespace) -> int:
             interval_s=args.interval,
             duration_s=args.duration,
             zenoh_config=args.zenoh_config,
+            secure=secure,
         )
     if args.spacing is not None and not (math.isfinite(args.spacing) and args.spacing > 0):
         raise ConfigError("--spacing", "a number > 0", args.spacing)
@@ -438,6 +485,7 @@ def _run_process(args: argparse.Namespace) -> int:
         destination_m=_destination(args.destination),
         run_state={"start": "running", "resume": "running"}.get(run_state or "", run_state),
         zenoh_config=args.zenoh_config,
+        secure=secure,
     )
 
 
@@ -470,7 +518,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 vehicles=args.vehicles,
                 mavlink_key=args.mavlink_key,
                 mcap=not args.no_mcap,
+                secure=args.secure,
             )
+        if args.command == "keys":
+            return run_keys(args)
         if args.command in ("router", "world", "agent", "mission", "monitor", "autopilots"):
             return _run_process(args)
         if args.command in ("record", "replay"):

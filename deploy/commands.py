@@ -78,6 +78,7 @@ def run_run(
     clock: str = "lockstep",
     impairment: Mapping[str, float] | None = None,
     vehicles: str = "bus",
+    secure: Path | None = None,
     algorithm_preset: str | None = None,
     mavlink_key: Path | None = None,
     mcap: bool = True,
@@ -99,14 +100,24 @@ def run_run(
         comms = replace(scenario.comms, **impairment)  # type: ignore[arg-type]
         scenario = validate_scenario(replace(scenario, comms=comms))
     if backend == "inproc":  # fly() refuses these too; here before anything is written
-        refuse_for_inproc(clock=clock, vehicles=vehicles)
+        refuse_for_inproc(clock=clock, vehicles=vehicles, secure=secure)
     if mavlink_key is not None:
-        from protocol.errors import ConfigError
         from protocol.mavlink_signing import load_key
 
         if vehicles != "mavlink":
             raise ConfigError("--mavlink-key", "a key for --vehicles mavlink", vehicles)
         load_key(mavlink_key)  # a bad key file: an error before anything flies
+    if secure is not None:
+        from protocol.security import Manifest
+
+        # A clear error now rather than a process that does not start.
+        missing = sorted(set(range(scenario.agents.count)) - set(Manifest.load(secure).agents))
+        if missing:
+            raise ConfigError(
+                "--secure",
+                f"credentials for agents 0..{scenario.agents.count - 1}",
+                f"{secure} without agent {missing[0]} (skyflock keys add-agent)",
+            )
     out_dir = out if out is not None else Path("out") / scenario.name
     metrics = fly_and_report(
         scenario,
@@ -118,6 +129,7 @@ def run_run(
         vehicles=vehicles,
         mavlink_key=mavlink_key,
         mcap=mcap,
+        secure=secure,
     )
     summary = {k: metrics[k] for k in SUMMARY_KEYS}
     summary["collisions"] = metrics["collisions"]["total"]

@@ -37,6 +37,7 @@ from protocol.errors import PeerMessageError
 from protocol.keys import Keys
 from protocol.messages import AgentBroadcast, AgentStatus, decode
 from protocol.obstacles import ObstacleField
+from protocol.security import SecureProfile
 
 __all__ = ["STALE_S", "FoxgloveLive", "LiveSwarm", "Snapshot", "run_foxglove_monitor", "serve"]
 
@@ -220,8 +221,10 @@ def run_foxglove_monitor(
     duration_s: float | None,
     scenario_ref: str | None = None,
     zenoh_config: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> int:
-    """Serve swarm `swarm` live until Ctrl-C, SIGTERM or `duration_s`."""
+    """Serve swarm `swarm` live until Ctrl-C, SIGTERM or `duration_s` (on a secured swarm as
+    the read-only identity `secure`, if given)."""
     from protocol.scenario import Scenario
     from protocol.scenario_file import load_scenario
     from protocol.zenoh_bus import ZenohBus
@@ -235,7 +238,7 @@ def run_foxglove_monitor(
     previous: dict[int, Any] = {
         sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)
     }
-    bus = ZenohBus(connect, config_file=zenoh_config)
+    bus = ZenohBus(connect, config_file=zenoh_config, secure=secure)
     live: FoxgloveLive | None = None
     swarm_view: LiveSwarm | None = None
     try:

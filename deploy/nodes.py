@@ -22,6 +22,7 @@ from protocol.keys import Keys
 from protocol.mavlink_signing import load_key
 from protocol.messages import Mission, RunControl, encode
 from protocol.scenario_file import load_scenario
+from protocol.security import SecureProfile
 from protocol.zenoh_bus import ZenohBus, open_router
 
 __all__ = ["run_agent", "run_autopilots", "run_mission", "run_router", "run_world"]
@@ -44,16 +45,21 @@ def _mavlink_ports(flag: str, base_port: int, n: int) -> list[int]:
 
 
 def run_router(
-    listen: Sequence[str], connect: Sequence[str] = (), zenoh_config: Path | None = None
+    listen: Sequence[str],
+    connect: Sequence[str] = (),
+    zenoh_config: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> int:
     """A Zenoh router (no zenohd binary needed) until SIGTERM or Ctrl-C; joined to the routers
-    at `connect`, if any (a mesh); its other settings from the file `zenoh_config`, if given."""
+    at `connect`, if any (a mesh); its other settings from the file `zenoh_config`, if given;
+    with `secure`, TLS, client certificates and access control."""
     stop = _stop_event()
-    session = open_router(listen, connect, zenoh_config)
+    session = open_router(listen, connect, config_file=zenoh_config, secure=secure)
     joined = f"; joining {', '.join(connect)}" if connect else ""
+    how = f"; mTLS as {secure.name}, access control on" if secure is not None else ""
     print(
         f"skyflock router listening on {', '.join(listen) or zenoh_config}{joined} "
-        "(multicast scouting off)",
+        f"(multicast scouting off{how})",
         flush=True,
     )
     try:
@@ -76,6 +82,7 @@ def run_world(
     zenoh_config: Path | None = None,
     mavlink_key: Path | None = None,
     bus: Bus | None = None,
+    secure: SecureProfile | None = None,
 ) -> int:
     """The simulated world; writes OUT/trajectories.npz and OUT/world_result.json. With
     `mavlink_base_port` the vehicles are MAVLink autopilots (vehicle i sends to BASE + i);
@@ -92,7 +99,7 @@ def run_world(
     key = load_key(mavlink_key) if mavlink_key is not None else None
     out.mkdir(parents=True, exist_ok=True)
     if bus is None:
-        bus = ZenohBus(connect, config_file=zenoh_config)
+        bus = ZenohBus(connect, config_file=zenoh_config, secure=secure)
     progress_file = out / "progress.json"
     last = [0.0]
 
@@ -140,6 +147,7 @@ def run_agent(
     takeoff_alt_m: float | None = None,
     zenoh_config: Path | None = None,
     mavlink_key: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> int:
     """One UAV: its own tables, fed only by what it receives; until the world says done.
     `vehicle` is "bus" (the world's simulated vehicle) or "mavlink:URL" (an autopilot);
@@ -160,7 +168,7 @@ def run_agent(
         if not vehicle.startswith("mavlink:"):
             raise ConfigError("--mavlink-key", "a key for a --vehicle mavlink:URL", vehicle)
         key = load_key(mavlink_key)
-    bus = ZenohBus(connect, config_file=zenoh_config)
+    bus = ZenohBus(connect, config_file=zenoh_config, secure=secure)
     mav = None
     node_clock = system_clock(clock)  # one clock for the node and its vehicle
     try:
@@ -229,6 +237,7 @@ def run_mission(
     destination_m: tuple[float, float, float] | None,
     run_state: str | None = None,
     zenoh_config: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> int:
     """Publish one mission message (and, with `run_state`, a run control) to a swarm."""
     if (formation, spacing_m, destination_m, run_state) == (None, None, None, None):
@@ -238,7 +247,7 @@ def run_mission(
             "--resume, --land",
             "none",
         )
-    bus = ZenohBus(connect, config_file=zenoh_config)
+    bus = ZenohBus(connect, config_file=zenoh_config, secure=secure)
     seq = int(time.time() * 1000)
     sent: list[object] = []
     try:
@@ -251,7 +260,7 @@ def run_mission(
             sent.append(msg)
         if run_state is not None:
             ctl = RunControl(seq=seq, state=run_state, tick=0, stamp_s=0.0)
-            bus.put(Keys(swarm).control(), encode(ctl))
+            bus.put(Keys(swarm).operator_control(), encode(ctl))
             sent.append(ctl)
         time.sleep(0.3)
     finally:

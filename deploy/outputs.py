@@ -46,18 +46,20 @@ def fly(
     clock: str = "lockstep",
     vehicles: str = "bus",
     mavlink_key: Path | None = None,
+    secure: Path | None = None,
 ) -> RunResult:
     """Fly `scenario` on `backend` and return the run (recording, obstacles, outcome).
 
     The mission is first fitted to the fence (`agent.fence.fit_mission`): the run's scenario is
     the fitted one and `RunResult.fence_fit` says how. `processes` needs `out_dir` (logs, the
-    resolved scenario, the world's recording)."""
+    resolved scenario, the world's recording); `secure`, a credentials directory
+    (`skyflock keys init`), secures its bus (TLS, certificates, access control)."""
     fit = fit_mission(scenario)  # the route and formation every agent and the world use
     scenario = fit.apply(scenario)
     frames = scenario.frames
     label = f"{scenario.name} ({scenario.agents.count} agents, {backend})"
     if backend == "inproc":
-        refuse_for_inproc(clock=clock, vehicles=vehicles)
+        refuse_for_inproc(clock=clock, vehicles=vehicles, secure=secure)
         with progress_bar(frames, label, quiet) as bar:
             run = run_inproc(scenario, progress=bar)
     elif backend != "processes":
@@ -65,14 +67,16 @@ def fly(
     elif out_dir is None:
         raise ConfigError("--out", "an output folder for the processes backend", None)
     else:
-        run = _fly_processes(scenario, out_dir, label, frames, quiet, clock, vehicles, mavlink_key)
+        run = _fly_processes(
+            scenario, out_dir, label, frames, quiet, clock, vehicles, mavlink_key, secure
+        )
     run.fence_fit = fit.summary()
     return run
 
 
-def refuse_for_inproc(*, clock: str, vehicles: str) -> None:
+def refuse_for_inproc(*, clock: str, vehicles: str, secure: Path | None = None) -> None:
     """Raise a ConfigError for what the in-process runner cannot honour: it steps in lockstep
-    (simulated time) and flies the world's own vehicles."""
+    (simulated time), flies the world's own vehicles and has no bus to secure."""
     if clock not in set(Pacing):
         raise ConfigError("--clock", " or ".join(Pacing), clock)
     if clock != Pacing.LOCKSTEP:
@@ -86,6 +90,13 @@ def refuse_for_inproc(*, clock: str, vehicles: str) -> None:
         raise ConfigError(
             "--vehicles", "bus with --backend inproc (mavlink needs processes)", vehicles
         )
+    if secure is not None:
+        raise ConfigError(
+            "--secure",
+            "no credentials with --backend inproc (it has no bus to secure; "
+            "--secure needs --backend processes)",
+            str(secure),
+        )
 
 
 def _fly_processes(
@@ -97,6 +108,7 @@ def _fly_processes(
     clock: str,
     vehicles: str = "bus",
     mavlink_key: Path | None = None,
+    secure: Path | None = None,
 ) -> RunResult:
     from deploy.launcher import Launcher
     from world.recording import Recording
@@ -116,6 +128,7 @@ def _fly_processes(
             clock=clock,
             vehicles=vehicles,
             mavlink_key=mavlink_key,
+            secure=secure,
         ) as launcher,
     ):
         launcher.wait_world(timeout, progress=bar)
@@ -214,6 +227,7 @@ def fly_and_report(
     vehicles: str = "bus",
     mavlink_key: Path | None = None,
     mcap: bool = True,
+    secure: Path | None = None,
 ) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(scenario), indent=2))
@@ -225,6 +239,7 @@ def fly_and_report(
         clock=clock,
         vehicles=vehicles,
         mavlink_key=mavlink_key,
+        secure=secure,
     )
     # The scenario flown: the mission fitted to the fence (the same when it fits).
     (out_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(run.scenario), indent=2))

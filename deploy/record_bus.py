@@ -39,6 +39,7 @@ from protocol.keys import Keys
 from protocol.messages import RunControl, decode_any
 from protocol.scenario import Scenario
 from protocol.scenario_file import scenario_to_dict
+from protocol.security import SecureProfile
 
 __all__ = ["BUS_TOPICS", "BusRecorder", "run_record"]
 
@@ -188,9 +189,11 @@ def run_record(
     scenario_ref: str | None = None,
     zenoh_config: Path | None = None,
     poll_s: float = 0.01,
+    secure: SecureProfile | None = None,
 ) -> int:
     """Record swarm `swarm` into `out` until a signal, `duration_s` or (with `until_done`) the
-    world's `done`; print what was written."""
+    world's `done`; print what was written. On a secured swarm as the read-only identity
+    `secure`, if given."""
     from protocol.scenario_file import load_scenario
     from protocol.zenoh_bus import ZenohBus
 
@@ -202,7 +205,7 @@ def run_record(
         stop.append(signum)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    bus = ZenohBus(connect, config_file=zenoh_config)
+    bus = ZenohBus(connect, config_file=zenoh_config, secure=secure)
     try:
         rec = BusRecorder(bus, keys, out, scenario=scenario, info={"connect": list(connect)})
         start = time.monotonic()

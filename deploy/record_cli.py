@@ -10,8 +10,12 @@ import argparse
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from protocol.errors import ConfigError
+
+if TYPE_CHECKING:
+    from protocol.security import SecureProfile
 
 __all__ = ["COMMANDS", "add_foxglove_args", "add_parsers", "dispatch", "run_live"]
 
@@ -90,7 +94,17 @@ def run_live(args: argparse.Namespace, connect: list[str]) -> int:
         duration_s=args.duration,
         scenario_ref=args.scenario,
         zenoh_config=args.zenoh_config,
+        secure=_monitor_profile(args),
     )
+
+
+def _monitor_profile(args: argparse.Namespace) -> SecureProfile | None:
+    """With --secure DIR, the swarm's read-only `monitor` identity: it receives, never sends."""
+    if args.secure is None:
+        return None
+    from protocol.security import client_profile
+
+    return client_profile(args.secure, "monitor")
 
 
 def dispatch(args: argparse.Namespace) -> int:
@@ -101,12 +115,14 @@ def dispatch(args: argparse.Namespace) -> int:
             args.file, out=args.out, plots=not args.no_plots, scenario_ref=args.scenario
         )
     from deploy.record_bus import run_record
+    from protocol.security import DEFAULT_SECURE_ENDPOINT
     from protocol.zenoh_bus import DEFAULT_ENDPOINT
 
     _positive("--duration", args.duration)
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
-    connect = args.connect or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
+    default = DEFAULT_SECURE_ENDPOINT if args.secure is not None else DEFAULT_ENDPOINT
+    connect = args.connect or ([] if args.zenoh_config else [default])
     return run_record(
         connect=connect,
         swarm=args.swarm,
@@ -115,4 +131,5 @@ def dispatch(args: argparse.Namespace) -> int:
         until_done=args.until_done,
         scenario_ref=args.scenario,
         zenoh_config=args.zenoh_config,
+        secure=_monitor_profile(args),
     )

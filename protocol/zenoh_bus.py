@@ -12,6 +12,10 @@ up, and `ZenohBus.up()` tells whether it has a router now. On reconnection Zenoh
 session's subscriptions and liveliness tokens again, so the owner keeps its handles. A router
 can join other routers (`open_router(connect=...)`: a router-to-router mesh), and a client
 given several endpoints connects to the first it reaches.
+
+A secured swarm (`protocol.security`): the same configs with TLS on `tls/` endpoints only,
+certificates both ways (mTLS, checked against the swarm's authority only) and, on a router, the
+access control built from the credentials directory.
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ from typing import Generic, TypeVar
 import zenoh
 
 from protocol.bus import LivelinessWatch, Publisher, Subscription, Token
-from protocol.errors import SkyflockError
+from protocol.errors import ConfigError, SkyflockError
+from protocol.security import SecureProfile
 
 __all__ = ["DEFAULT_ENDPOINT", "BusError", "ZenohBus", "open_router", "zenoh_config"]
 
@@ -49,8 +54,16 @@ def zenoh_config(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     config_file: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config: `mode` client, peer or router; scouting off; explicit endpoints."""
+    """A Zenoh config: `mode` client, peer or router; scouting off; explicit endpoints. With
+    `secure`, TLS with certificates both ways (mTLS) and, on a router, access control; every
+    endpoint must then be a `tls/` one, so that nothing bypasses the certificates."""
+    if secure is not None:
+        for flag, endpoints in (("--connect", connect), ("--listen", listen)):
+            plain = [e for e in endpoints if not e.startswith("tls/")]
+            if plain:
+                raise ConfigError(flag, "tls/HOST:PORT endpoints with --secure", plain[0])
     try:
         conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
@@ -58,12 +71,17 @@ def zenoh_config(
         conf.insert_json5("scouting/gossip/enabled", "false")
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if secure is not None:
+            conf.insert_json5("transport/link/tls", json.dumps(secure.tls))
+            if secure.acl is not None:
+                conf.insert_json5("access_control", json.dumps(secure.acl))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         elif mode != "client" and config_file is None:
             # Zenoh's default would listen on every interface: loopback unless asked otherwise
             # (a config file says where itself).
-            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+            here = "tls/127.0.0.1:0" if secure is not None else "tcp/127.0.0.1:0"
+            conf.insert_json5("listen/endpoints", json.dumps([here]))
         if config_file is None and (mode == "client" or connect):
             # Keep trying the router instead of failing when it starts a moment later, and
             # come back to it (or another endpoint) soon after it is lost.
@@ -74,6 +92,11 @@ def zenoh_config(
             conf.insert_json5("connect/retry", json.dumps({**retry, "period_increase_factor": 2}))
     except Exception as exc:  # zenoh raises its own ZError for any bad value
         raise BusError(f"bad Zenoh configuration: {exc}") from exc
+    if secure is not None and config_file is not None:
+        endpoints = json.loads(conf.get_json("connect/endpoints"))  # a list, or a map per mode
+        for e in endpoints if isinstance(endpoints, list) else []:
+            if not str(e).startswith("tls/"):
+                raise ConfigError(str(config_file), "connect: tls/ endpoints with --secure", e)
     return conf
 
 
@@ -81,12 +104,16 @@ def open_router(
     listen: Sequence[str] = (DEFAULT_ENDPOINT,),
     connect: Sequence[str] = (),
     config_file: Path | None = None,
+    secure: SecureProfile | None = None,
 ) -> zenoh.Session:
     """A Zenoh session in router mode listening on `listen` (the embedded router), joined to the
     routers at `connect` (a mesh; they may start later or restart: the router retries); the
-    rest of its settings (e.g. the transport's lease) from `config_file`, if given."""
+    rest of its settings (e.g. the transport's lease) from `config_file`, if given; with
+    `secure`, TLS with client certificates and the swarm's access control."""
+    conf = zenoh_config(
+        "router", connect=connect, listen=listen, config_file=config_file, secure=secure
+    )
     try:
-        conf = zenoh_config("router", connect=connect, listen=listen, config_file=config_file)
         return zenoh.open(conf)
     except Exception as exc:
         raise BusError(f"cannot start a Zenoh router on {list(listen)}: {exc}") from exc
@@ -146,10 +173,12 @@ class ZenohBus:
         connect: Sequence[str] = (DEFAULT_ENDPOINT,),
         mode: str = "client",
         config_file: Path | None = None,
+        secure: SecureProfile | None = None,
     ) -> None:
         self.mode = mode
+        conf = zenoh_config(mode, connect=connect, config_file=config_file, secure=secure)
         try:
-            self.session = zenoh.open(zenoh_config(mode, connect=connect, config_file=config_file))
+            self.session = zenoh.open(conf)
         except BusError:
             raise
         except Exception as exc:

@@ -19,6 +19,7 @@ from protocol.keys import Keys
 from protocol.messages import (
     AgentBroadcast,
     Mission,
+    RunControl,
     VehicleState,
     VelocityCommand,
     decode,
@@ -214,6 +215,20 @@ def test_a_mission_behind_a_keep_out_is_fitted_to_the_fence_and_says_so(
     # Led round the keep-out (10 m either side of the straight line), not through it.
     assert np.abs(node.brains.route.points_m[:, 0] - POS[0]).max() > 10.0
     assert "fence: shifted route led around keep-out volumes" in caplog.text
+
+
+def test_run_control_of_the_previous_schema_version_is_dropped_and_counted() -> None:
+    node, clock, bus = realtime_node()
+    node.step(vehicle_state(1))
+    for key in (KEYS.world_control(), KEYS.operator_control()):
+        old = {**msgspec.msgpack.decode(encode(RunControl(9, "land", 0, 0.0))), "v": 1}
+        bus.put(key, msgspec.msgpack.encode(old))
+    node.step(vehicle_state(2))
+    assert not node.done
+    assert node.stats.drops["schema_version"] == 2
+    bus.put(KEYS.operator_control(), encode(RunControl(9, "land", 0, 0.0)))
+    node.step(vehicle_state(3))
+    assert node.done
     node.close()
 
 

@@ -81,7 +81,7 @@ def test_every_message_lands_on_its_topic_with_both_times(tmp_path: Path) -> Non
         heading_rad=0.0,
     )
     pub.put(keys.vehicle_cmd(1), encode(cmd))
-    pub.put(keys.control(), encode(RunControl(seq=2, state="done", tick=3, stamp_s=0.06)))
+    pub.put(keys.world_control(), encode(RunControl(seq=2, state="done", tick=3, stamp_s=0.06)))
     pub.put(keys.mission(), b"\x93garbage")
     hub.liveliness(keys.alive(1), True)
     assert rec.poll() == 5
@@ -233,7 +233,10 @@ def test_a_signal_stops_the_recorder_with_the_file_finalised(tmp_path: Path, sig
         try:
             keys = Keys("sig")
             for _ in range(40):  # until the recorder has seen it: it is subscribed already
-                bus.put(keys.control(), encode(RunControl(seq=1, state="hold", tick=0, stamp_s=0)))
+                bus.put(
+                    keys.operator_control(),
+                    encode(RunControl(seq=1, state="hold", tick=0, stamp_s=0)),
+                )
                 time.sleep(0.05)
         finally:
             bus.close()
