@@ -25,12 +25,11 @@ each agent's own tables only, with no central assigner and no extra message:
   agents' last slots; a join, or a departure whose slot the row never heard, re-ranks by id. A
   shape or spacing change keeps every slot index; the exchanges then re-optimise.
 
-`bottleneck_assignment`, `min_sum_assignment` and `rest_to_rest_s` are the centralised optima and
-the time bound the benchmarks compare against. Batch-first: B rows, the peer tables (B, C).
+The centralised optima and the time bound the benchmarks compare against are in
+deploy.slot_bound. Batch-first: B rows, the peer tables (B, C).
 
 This module imports numpy, the standard library, agent's pure modules and protocol's pure type
-modules only (scipy, for the centralised optima, inside those functions: an agent process never
-loads it).
+modules only.
 """
 
 from __future__ import annotations
@@ -49,13 +48,10 @@ __all__ = [
     "members_changed",
     "SwapState",
     "SwapTiming",
-    "bottleneck_assignment",
     "exchange_gain",
     "initiators",
-    "min_sum_assignment",
     "peer_slots",
     "reslot",
-    "rest_to_rest_s",
     "swap_tick",
 ]
 
@@ -463,55 +459,3 @@ def reslot(
     below = np.where(guessed, (free & (np.arange(old_members.size) < slot[:, None])).sum(1), below)
     keep = started & ((counted == departed.size) | guessed)
     return np.where(keep, slot - below, by_id), keep
-
-
-def min_sum_assignment(start_m: np.ndarray, slots_m: np.ndarray) -> np.ndarray:
-    """(N,) slot of each agent minimising the sum of squared distances. (N, 3), (N, 3)."""
-    from scipy.optimize import linear_sum_assignment  # benchmarks only: not in an agent process
-
-    cost = ((start_m[:, None, :] - slots_m[None, :, :]) ** 2).sum(-1)
-    rows, cols = linear_sum_assignment(cost)
-    out = np.empty(start_m.shape[0], dtype=np.int64)
-    out[rows] = cols
-    return out
-
-
-def bottleneck_assignment(start_m: np.ndarray, slots_m: np.ndarray) -> tuple[np.ndarray, float]:
-    """(N,) slot of each agent minimising the largest distance (ties: the least sum of squares),
-    and that distance (m). A search over the sorted distances with a perfect matching as the
-    test (scipy's assignment solver on the allowed pairs)."""
-    from scipy.optimize import linear_sum_assignment  # benchmarks only: not in an agent process
-
-    dist = np.linalg.norm(start_m[:, None, :] - slots_m[None, :, :], axis=-1)
-    levels = np.unique(dist)
-    big = 1e9
-
-    def feasible(limit: float) -> np.ndarray | None:
-        cost = np.where(dist <= limit, dist**2, big)
-        rows, cols = linear_sum_assignment(cost)
-        if (cost[rows, cols] >= big).any():
-            return None
-        out = np.empty(dist.shape[0], dtype=np.int64)
-        out[rows] = cols
-        return out
-
-    lo, hi = 0, levels.size - 1
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if feasible(float(levels[mid])) is None:
-            lo = mid + 1
-        else:
-            hi = mid
-    best = feasible(float(levels[lo]))
-    assert best is not None
-    return best, float(levels[lo])
-
-
-def rest_to_rest_s(
-    distance_m: np.ndarray | float, v_max_m_s: float, a_max_m_s2: float, tolerance_m: float
-) -> np.ndarray:
-    """The least time to cover `distance_m` less `tolerance_m` from rest to rest at the speed and
-    acceleration limits (accelerate, cruise, brake; a triangle profile if the distance is short)."""
-    d = np.maximum(np.asarray(distance_m, dtype=np.float64) - tolerance_m, 0.0)
-    short = d <= v_max_m_s**2 / a_max_m_s2
-    return np.where(short, 2.0 * np.sqrt(d / a_max_m_s2), d / v_max_m_s + v_max_m_s / a_max_m_s2)

@@ -157,7 +157,7 @@ def formation_bound(run: Any) -> dict[str, float | None]:
     completes), the assignment of the one to the other that minimises the largest distance, and
     the least time to fly that distance less the formation tolerance, rest to rest at the
     vehicle's limits (`algorithm.v_max_m_s`, `vehicle.max_accel_m_s2`). None if it never formed."""
-    from agent.assignment import bottleneck_assignment, rest_to_rest_s
+    from deploy.slot_bound import bottleneck_assignment, rest_to_rest_s
     from world.metrics import formation_complete_series
 
     s: Scenario = run.scenario

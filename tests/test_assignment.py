@@ -19,17 +19,15 @@ from agent.assignment import (
     SwapState,
     SwapTiming,
     assign_tick,
-    bottleneck_assignment,
     exchange_gain,
-    min_sum_assignment,
     peer_slots,
     reslot,
-    rest_to_rest_s,
 )
 from agent.brain import Brains, TickInput
 from agent.formation import nearest_slot, rotation_z, slot_offsets, to_world
 from agent.tables import PeerState, PeerTable
 from deploy.outputs import fly, scenario_metrics
+from deploy.slot_bound import bottleneck_assignment, min_sum_assignment, rest_to_rest_s
 from protocol.scenario import AgentsConfig, FormationConfig, RunConfig, Shape, SlotObjective
 from protocol.scenario_file import load_scenario, with_overrides
 from world.kinematics import VehicleLimits, step_vehicles
