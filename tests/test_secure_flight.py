@@ -51,8 +51,11 @@ def test_a_secured_flight_flooded_by_strangers_flies_like_the_clean_one(tmp_path
         bus = ZenohBus([launcher.endpoint], secure=client_profile(creds, "monitor"))
         try:
             tap = bus.subscribe(f"{keys.prefix}/**")
-            time.sleep(1.0)
-            recorded = tap.drain()
+            recorded: list[tuple[str, bytes]] = []
+            deadline = time.monotonic() + 20.0  # the subscription reaches the router, then traffic
+            while len(recorded) < 50 and time.monotonic() < deadline:
+                time.sleep(0.25)
+                recorded += tap.drain()
             assert recorded  # the monitor sees the swarm: its replay is the real traffic
             junk = _junk(keys, np.asarray(s.agents.start_centre_m), s.comms.broadcast_radius_m)
             for _ in range(3):
