@@ -395,6 +395,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _client_endpoints(args: argparse.Namespace) -> list[str]:
+    """A client's routers: --connect, else none when --zenoh-config names them, else the local
+    router (its TLS endpoint with --secure); a missing config file is a ConfigError."""
+    from protocol.security import DEFAULT_SECURE_ENDPOINT
+    from protocol.zenoh_bus import DEFAULT_ENDPOINT
+
+    if args.zenoh_config is not None and not args.zenoh_config.is_file():
+        raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
+    default = DEFAULT_SECURE_ENDPOINT if args.secure is not None else DEFAULT_ENDPOINT
+    return list(args.connect or ([] if args.zenoh_config else [default]))
+
+
 def _run_process(args: argparse.Namespace) -> int:
     from deploy import nodes
     from protocol.security import (
@@ -423,10 +435,7 @@ def _run_process(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             mavlink_key=args.mavlink_key,
         )
-    if args.zenoh_config is not None and not args.zenoh_config.is_file():
-        raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
-    default = DEFAULT_SECURE_ENDPOINT if args.secure is not None else DEFAULT_ENDPOINT
-    connect = args.connect or ([] if args.zenoh_config else [default])
+    connect = _client_endpoints(args)
     identity = {"world": "world", "monitor": "monitor", "mission": "operator"}
     name = agent_name(args.id) if args.command == "agent" else identity[args.command]
     secure = client_profile(args.secure, name) if args.secure is not None else None
@@ -527,7 +536,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command in ("record", "replay"):
             from deploy.record_cli import dispatch
 
-            return dispatch(args)
+            return dispatch(args, None if args.command == "replay" else _client_endpoints(args))
         if args.command == "paper":
             return commands.run_paper(
                 args.experiment,

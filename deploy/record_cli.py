@@ -107,7 +107,8 @@ def _monitor_profile(args: argparse.Namespace) -> SecureProfile | None:
     return client_profile(args.secure, "monitor")
 
 
-def dispatch(args: argparse.Namespace) -> int:
+def dispatch(args: argparse.Namespace, connect: list[str] | None) -> int:
+    """`replay`, or `record` from the routers at `connect` (deploy.cli resolves them)."""
     if args.command == "replay":
         from deploy.replay import run_replay
 
@@ -115,14 +116,9 @@ def dispatch(args: argparse.Namespace) -> int:
             args.file, out=args.out, plots=not args.no_plots, scenario_ref=args.scenario
         )
     from deploy.record_bus import run_record
-    from protocol.security import DEFAULT_SECURE_ENDPOINT
-    from protocol.zenoh_bus import DEFAULT_ENDPOINT
 
+    assert connect is not None
     _positive("--duration", args.duration)
-    if args.zenoh_config is not None and not args.zenoh_config.is_file():
-        raise ConfigError("--zenoh-config", "a Zenoh JSON5 config file", str(args.zenoh_config))
-    default = DEFAULT_SECURE_ENDPOINT if args.secure is not None else DEFAULT_ENDPOINT
-    connect = args.connect or ([] if args.zenoh_config else [default])
     return run_record(
         connect=connect,
         swarm=args.swarm,
