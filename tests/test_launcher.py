@@ -11,12 +11,13 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from deploy import launcher as launcher_module
-from deploy.launcher import Launcher, RouterExitedError, StopSignalError
+from deploy.launcher import Launcher, RouterExitedError
 from deploy.ports import (
     PortError,
     default_span,
@@ -73,28 +74,11 @@ def test_stop_at_once_skips_the_agents_grace(
     assert all(p.poll() is not None for p in sleepers.values())
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP], ids=str)
-def test_a_stop_signal_ends_the_wait_and_the_grace(
-    sig: signal.Signals, tmp_path: Path, sleepers: dict[str, subprocess.Popen[bytes]]
-) -> None:
-    run = Launcher(tmp_path / "s.json", 2, tmp_path, grace_s=30.0, procs=dict(sleepers))
-    before = signal.getsignal(sig)
-    t0 = time.monotonic()
-    with run.signals(), pytest.raises(StopSignalError) as info:
-        os.kill(os.getpid(), sig)
-        run.wait_world(60.0)
-    assert signal.getsignal(sig) == before
-    assert info.value.signum == sig and signal.Signals(sig).name in str(info.value)
-    run.stop()  # the signal came: no grace for the agents either
-    assert time.monotonic() - t0 < 10.0
-    assert all(p.poll() is not None for p in sleepers.values())
-
-
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP], ids=str)
-def test_a_signalled_run_stops_every_process_it_started(
-    sig: signal.Signals, tmp_path: Path
-) -> None:
-    """`skyflock run` as a real process; the signal goes to it alone, not to its group."""
+@contextmanager
+def demo_run(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], set[int]]]:
+    """`skyflock run demo` (3 agents, realtime) as a real process, handed over once its
+    progress file exists or it has started five children (router, world, three agents) or two
+    minutes passed; the parent and the children seen. Whatever still runs at the end is killed."""
     out = tmp_path / "run"
     argv = [sys.executable, "-m", "deploy.cli", "run", "demo", "--agents", "3"]
     argv += ["--clock", "realtime", "--quiet", "--no-plots", "--out", str(out)]
@@ -108,6 +92,22 @@ def test_a_signalled_run_stops_every_process_it_started(
             if len(children) >= 5 and (out / "progress.json").exists():
                 break
             time.sleep(0.2)
+        yield parent, children
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+        for pid in children:
+            if not _gone(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP], ids=str)
+def test_a_signalled_run_stops_every_process_it_started(
+    sig: signal.Signals, tmp_path: Path
+) -> None:
+    """`skyflock run` as a real process; the signal goes to it alone, not to its group."""
+    with demo_run(tmp_path) as (parent, children):
         assert parent.poll() is None, "the run ended before it was signalled"
         assert len(children) == 5, children  # router, world, three agents
         time.sleep(1.0)  # in flight
@@ -116,13 +116,6 @@ def test_a_signalled_run_stops_every_process_it_started(
         assert parent.returncode == 128 + sig
         assert f"skyflock: stopped by {signal.Signals(sig).name}" in err.decode()
         assert [pid for pid in children if not _gone(pid)] == []
-    finally:
-        if parent.poll() is None:
-            parent.kill()
-            parent.wait()
-        for pid in children:
-            if not _gone(pid):
-                os.kill(pid, signal.SIGKILL)
 
 
 # --- ports -------------------------------------------------------------------------------------

@@ -8,8 +8,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -20,6 +18,7 @@ import pytest
 from deploy.launcher import Launcher
 from protocol.scenario import AgentsConfig, RouteConfig, RunConfig, Scenario
 from protocol.scenario_file import load_scenario, scenario_to_dict
+from tests.test_launcher import _gone, demo_run
 from world.metrics import formation_complete_series
 from world.recording import Recording
 
@@ -122,38 +121,10 @@ def test_an_agent_restarted_with_the_same_id_rejoins_its_slot(tmp_path: Path) ->
     assert _min_separation(rec) > s.metrics.collision_distance_m
 
 
-def _children(pid: int) -> set[int]:
-    out: set[int] = set()
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        if (task / "children").exists():
-            out |= {int(c) for c in (task / "children").read_text().split()}
-    return out
-
-
-def _gone(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        return True
-    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
-
-
 def test_a_killed_world_ends_the_run_with_an_error_and_stops_everything(
     tmp_path: Path,
 ) -> None:
-    out = tmp_path / "run"
-    argv = [sys.executable, "-m", "deploy.cli", "run", "demo", "--agents", "3"]
-    argv += ["--clock", "realtime", "--quiet", "--no-plots", "--out", str(out)]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    parent = subprocess.Popen(argv, cwd=tmp_path, env=env, stderr=subprocess.PIPE)
-    children: set[int] = set()
-    try:
-        deadline = time.monotonic() + 120.0
-        while time.monotonic() < deadline and parent.poll() is None:
-            children |= _children(parent.pid)
-            if len(children) >= 5 and (out / "progress.json").exists():
-                break
-            time.sleep(0.2)
+    with demo_run(tmp_path) as (parent, children):
         assert parent.poll() is None and len(children) == 5, children
         world = [p for p in children if b"\0world\0" in Path(f"/proc/{p}/cmdline").read_bytes()]
         assert len(world) == 1
@@ -163,10 +134,3 @@ def test_a_killed_world_ends_the_run_with_an_error_and_stops_everything(
         assert parent.returncode == 1
         assert "the world exited with -9" in err.decode()
         assert [pid for pid in children if not _gone(pid)] == []  # agents and router stopped
-    finally:
-        if parent.poll() is None:
-            parent.kill()
-            parent.wait()
-        for pid in children:
-            if not _gone(pid):
-                os.kill(pid, signal.SIGKILL)
