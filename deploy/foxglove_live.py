@@ -1,13 +1,15 @@
 """`skyflock monitor --foxglove`: the flying swarm, live, over the Foxglove WebSocket protocol.
 
 `LiveSwarm` keeps the latest broadcast and status of every agent from the bus (a Zenoh client
-like every skyflock process); `FoxgloveLive` serves foxglove-sdk's WebSocket server (protocol
-`foxglove.sdk.v1`, on 127.0.0.1:8765 by default; nothing here talks to a cloud service) and, at
-`rate_hz`, publishes the scene of deploy.foxglove_scene: agents coloured by mode, each agent's
-slot and structure estimate, the obstacles (of `--scenario`, again every second so that a client
-connecting later sees them), the links between agents within the broadcast radius R, the poses,
-and `/agents/status` (JSON, each agent's latest `AgentStatus`). Open it in the Foxglove app or
-Lichtblick: "Open connection", Foxglove WebSocket, `ws://127.0.0.1:8765`.
+like every skyflock process); `FoxgloveLive` serves foxglove-sdk's WebSocket server (on
+127.0.0.1:8765 by default, under both names of the protocol, `foxglove.sdk.v1` and the older
+`foxglove.websocket.v1`, through deploy.foxglove_bridge; nothing here talks to a cloud
+service) and, at `rate_hz`, publishes the scene of deploy.foxglove_scene: agents coloured by
+mode, each agent's slot and structure estimate, the obstacles (of `--scenario`, again every
+second so that a client connecting later sees them), the links between agents within the
+broadcast radius R, the poses, and `/agents/status` (JSON, each agent's latest `AgentStatus`).
+Open it in the Foxglove app or Lichtblick: "Open connection", Foxglove WebSocket,
+`ws://127.0.0.1:8765`.
 
 What the agents broadcast is what is drawn: a position is the agent's own (with MAVLink
 vehicles, its autopilot's estimate), the slot is position + the broadcast's formation error.
@@ -31,6 +33,7 @@ import numpy as np
 from foxglove.channels import PosesInFrameChannel, SceneUpdateChannel
 
 from deploy import foxglove_scene as scene
+from deploy.foxglove_bridge import SubprotocolBridge
 from deploy.record_mcap import json_channel
 from protocol.bus import Bus
 from protocol.errors import PeerMessageError
@@ -144,7 +147,14 @@ class FoxgloveLive:
         self.ctx = foxglove.Context()
         self.field = field if field is not None else ObstacleField()
         self.radius_m = radius_m
-        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.ctx)
+        # The sdk's server on a loopback port of its own, the bridge on the public address: it
+        # accepts both names of the protocol (deploy.foxglove_bridge says why).
+        self.server = foxglove.start_server(name=name, host="127.0.0.1", port=0, context=self.ctx)
+        try:
+            self.bridge = SubprotocolBridge(host=host, port=port, upstream_port=self.server.port)
+        except BaseException:
+            self.server.stop()
+            raise
         self.channels = {
             key: SceneUpdateChannel(topic, context=self.ctx)
             for key, topic in scene.TOPICS.items()
@@ -156,7 +166,7 @@ class FoxgloveLive:
 
     @property
     def port(self) -> int:
-        return int(self.server.port)
+        return self.bridge.port
 
     def publish(self, now_s: float, snap: Snapshot, statuses: dict[int, AgentStatus]) -> None:
         t = round(now_s * 1e9)
@@ -186,6 +196,7 @@ class FoxgloveLive:
                 self.status.log(msgspec.to_builtins(st), log_time=t)
 
     def close(self) -> None:
+        self.bridge.close()
         self.server.stop()
 
 

@@ -1,9 +1,10 @@
 """`skyflock monitor --foxglove` (deploy.foxglove_live): the live view over the Foxglove
 WebSocket protocol, fed by three agents' broadcasts on an in-memory bus.
 
-A `websockets` client is the viewer: the server accepts subprotocol `foxglove.sdk.v1` and
-refuses the older `foxglove.websocket.v1`, advertises the scene's channels with Foxglove's
-schemas, and streams scene updates at the configured rate, agents coloured by mode.
+A `websockets` client is the viewer: the server accepts subprotocol `foxglove.sdk.v1` and the
+older `foxglove.websocket.v1` (deploy.foxglove_bridge), refuses any other, advertises the
+scene's channels with Foxglove's schemas, and streams scene updates at the configured rate,
+agents coloured by mode.
 """
 
 from __future__ import annotations
@@ -80,10 +81,35 @@ def live() -> Iterator[tuple[int, list[int]]]:
         view.close()
 
 
-def test_the_old_subprotocol_is_refused(live: tuple[int, list[int]]) -> None:
+@pytest.mark.parametrize("name", ["foxglove.websocket.v1", "foxglove.sdk.v1"])
+def test_both_names_of_the_protocol_are_served(live: tuple[int, list[int]], name: str) -> None:
+    """Viewers on @foxglove/ws-protocol 0.7 (Lichtblick before its December 2025 releases,
+    Foxglove Studio 1.x) ask for the old name only; the sdk's own server refuses it."""
+    port, _ = live
+    with connect(f"ws://127.0.0.1:{port}", subprotocols=[name], open_timeout=10) as ws:  # type: ignore[list-item]
+        assert ws.subprotocol == name
+        info = json.loads(ws.recv(timeout=10))
+        assert info["op"] == "serverInfo" and info["name"] == "skyflock"
+        channels: dict[str, int] = {}
+        deadline = time.monotonic() + 10.0
+        while "/scene/agents" not in channels and time.monotonic() < deadline:
+            msg = ws.recv(timeout=10)
+            if isinstance(msg, str) and json.loads(msg)["op"] == "advertise":
+                channels.update({c["topic"]: c["id"] for c in json.loads(msg)["channels"]})
+        sub = [{"id": 7, "channelId": channels["/scene/agents"]}]
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": sub}))
+        while True:
+            msg = ws.recv(timeout=10)
+            if isinstance(msg, bytes) and msg[0] == 0x01:  # message data, relayed as binary
+                break
+    assert struct.unpack_from("<I", msg, 1) == (7,)
+    assert [e[3][0] for e in scene_entities(msg[13:])] == [b"agent/0", b"agent/1", b"agent/2"]
+
+
+def test_another_subprotocol_is_refused(live: tuple[int, list[int]]) -> None:
     port, _ = live
     with pytest.raises(InvalidStatus) as err:
-        connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"], open_timeout=10)
+        connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.v2"], open_timeout=10)  # type: ignore[list-item]
     assert err.value.response.status_code == 400
 
 
