@@ -114,9 +114,11 @@ def fly(n: int, duration_s: float, clock: str, tmp: Path) -> None:
     expected_states = int(rec.alive.sum())
     table = losses(launcher.recording)
     total = sum(r for r, _, _ in table.values())
+    flight_s = rec.alive.shape[0] * s.dt_s
     print(
-        f"N = {n}: {rec.alive.shape[0]} frames in {wall:.0f} s wall, {total} messages "
-        f"({total / wall:.0f}/s); recorder: {said.decode().strip()}"
+        f"N = {n}: {rec.alive.shape[0]} frames ({flight_s:.0f} s of flight, {wall:.0f} s wall), "
+        f"{total / flight_s:.0f} numbered messages per flight second; "
+        f"recorder: {said.decode().strip()}"
     )
     print(f"  {'topic':<20} {'recorded':>9} {'missing':>8} {'dup':>5}")
     for topic, (r, m, d) in table.items():

@@ -9,6 +9,8 @@ type, ...every field of the message}`, so each message keeps the sender's own `s
 its receive time; the MCAP log time is the receive time. Membership changes are
 `{"recv_s", "key", "agent", "alive"}` on `/bus/membership`. A payload that does not decode is
 counted by reason (`/bus/stats` at the end) and logged at a limited rate, never written.
+The subscription is a ring of `RING_CAPACITY` samples drained every `poll_s`; `/bus/stats` also
+says the most one drain returned (a full ring would have pushed its oldest samples out unseen).
 
 With MAVLink vehicles the vehicle states and commands never cross the bus (each agent talks to
 its own autopilot): the file then has the agents' broadcasts, statuses, missions, run control and
@@ -41,7 +43,7 @@ from protocol.scenario import Scenario
 from protocol.scenario_file import scenario_to_dict
 from protocol.security import SecureProfile
 
-__all__ = ["BUS_TOPICS", "BusRecorder", "run_record"]
+__all__ = ["BUS_TOPICS", "RING_CAPACITY", "BusRecorder", "run_record"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +57,7 @@ BUS_TOPICS: Final = {
     "membership": "/bus/membership",
     "stats": "/bus/stats",
 }
+RING_CAPACITY: Final = 1 << 16  # samples the subscription holds between two drains
 _DONE_GRACE_S: Final = 1.0
 _LOG_EVERY_S: Final = 5.0
 
@@ -88,7 +91,7 @@ class BusRecorder:
     ) -> None:
         self.keys, self.path, self.clock = keys, path, wall_clock
         # Subscribed before the file exists: a file on disk means nothing from now on is missed.
-        self.sub = bus.subscribe(keys.swarm_all(), capacity=1 << 16)
+        self.sub = bus.subscribe(keys.swarm_all(), capacity=RING_CAPACITY)
         self.watch = bus.watch(keys.alive_all())
         self.ctx = foxglove.Context()
         self.writer = open_writer(path, self.ctx)
@@ -101,6 +104,9 @@ class BusRecorder:
         self.counts: Counter[str] = Counter()
         self.drops: Counter[str] = Counter()
         self.done_at: float | None = None
+        # The most samples one drain returned: a full ring (RING_CAPACITY) pushes the oldest
+        # out unseen; below it, anything missing was lost before it reached this process.
+        self.largest_drain = 0
         self._logged_s = -1e9
         now = self.clock()
         json_channel(self.ctx, "/run/meta", "skyflock.RunMeta").log(
@@ -139,7 +145,9 @@ class BusRecorder:
             )
             self.counts["membership"] += 1
             n += 1
-        for key, data in self.sub.drain():
+        batch = self.sub.drain()
+        self.largest_drain = max(self.largest_drain, len(batch))
+        for key, data in batch:
             try:
                 msg = decode_any(data)
             except PeerMessageError as exc:
@@ -172,7 +180,13 @@ class BusRecorder:
             self.watch.close()
             now = self.clock()
             json_channel(self.ctx, BUS_TOPICS["stats"], "skyflock.RecordStats").log(
-                {"stopped_s": now, "messages": dict(self.counts), "dropped": dict(self.drops)},
+                {
+                    "stopped_s": now,
+                    "messages": dict(self.counts),
+                    "dropped": dict(self.drops),
+                    "largest_drain": self.largest_drain,
+                    "ring_capacity": RING_CAPACITY,
+                },
                 log_time=self._ns(now),
             )
         finally:
@@ -231,5 +245,8 @@ def run_record(
     total = sum(rec.counts.values())
     detail = ", ".join(f"{k} {v}" for k, v in sorted(rec.counts.items()))
     dropped = sum(rec.drops.values())
-    print(f"wrote {out}: {total} messages ({detail}); {dropped} dropped")
+    print(
+        f"wrote {out}: {total} messages ({detail}); {dropped} dropped; largest drain "
+        f"{rec.largest_drain} of {RING_CAPACITY}"
+    )
     return 0

@@ -102,6 +102,8 @@ def test_every_message_lands_on_its_topic_with_both_times(tmp_path: Path) -> Non
     assert BUS_TOPICS["Mission"] not in got  # the garbage was not written ...
     stats = got[BUS_TOPICS["stats"]][1]
     assert sum(stats["dropped"].values()) == 1  # ... but counted
+    # one drain took the five bus samples (the garbage too); the ring never filled
+    assert stats["largest_drain"] == 5 and stats["ring_capacity"] == 1 << 16
     assert "/run/scenario" in got
 
 
