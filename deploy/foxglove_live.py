@@ -42,11 +42,22 @@ from protocol.messages import AgentBroadcast, AgentStatus, decode
 from protocol.obstacles import ObstacleField
 from protocol.security import SecureProfile
 
-__all__ = ["STALE_S", "FoxgloveLive", "LiveSwarm", "Snapshot", "run_foxglove_monitor", "serve"]
+__all__ = [
+    "LAYOUT",
+    "STALE_S",
+    "FoxgloveLive",
+    "LiveSwarm",
+    "Snapshot",
+    "run_foxglove_monitor",
+    "serve",
+]
 
 log = logging.getLogger(__name__)
 
 STALE_S: Final = 2.0
+# A Foxglove/Lichtblick layout (import it from file): a 3D panel with the scene's topics shown,
+# following frame `world`, the camera on the demo's cross, and the agents' status beside it.
+LAYOUT: Final = Path(__file__).with_name("foxglove_layout.json")
 OBSTACLES_EVERY_S: Final = 1.0
 
 
@@ -262,7 +273,8 @@ def run_foxglove_monitor(
         )
         print(
             f"serving swarm {swarm!r} on ws://{host}:{live.port} (Foxglove or Lichtblick: "
-            "Open connection, Foxglove WebSocket); Ctrl-C stops",
+            f"Open connection, Foxglove WebSocket; a layout with the 3D scene: {LAYOUT}); "
+            "Ctrl-C stops",
             flush=True,
         )
         serve(swarm_view, live, rate_hz, duration_s, lambda: bool(stop))

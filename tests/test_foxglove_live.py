@@ -206,3 +206,16 @@ def test_a_silent_agent_turns_grey_and_a_departed_one_leaves() -> None:
     assert snap.ids == [0] and snap.gone == [1]
     assert view.snapshot(103.0).gone == []  # deleted from the scene once
     view.close()
+
+
+def test_the_shipped_layout_shows_every_scene_topic_in_frame_world() -> None:
+    from deploy.foxglove_live import LAYOUT
+    from deploy.foxglove_scene import FRAME_ID, TOPICS
+
+    layout = json.loads(LAYOUT.read_text())
+    (panel,) = [c for key, c in layout["configById"].items() if key.startswith("3D!")]
+    scene_topics = {t for key, t in TOPICS.items() if key != "poses"}
+    shown = {t for t, c in panel["topics"].items() if c["visible"]}
+    assert shown == scene_topics
+    assert panel["followTf"] == FRAME_ID
+    assert layout["configById"].keys() >= {layout["layout"]["first"], layout["layout"]["second"]}
