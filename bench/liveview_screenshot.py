@@ -42,10 +42,12 @@ import tempfile
 import threading
 import time
 import urllib.request
+from contextlib import ExitStack
 from functools import partial
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from websockets.sync.client import ClientConnection, connect
 
@@ -74,16 +76,46 @@ CHROMIUM_FLAGS = [
 ]
 
 
-class Quiet(SimpleHTTPRequestHandler):
+# Lichtblick's web build leaves this in its index.html for a default layout; its own web image
+# puts a mounted default-layout.json there (the repository's Dockerfile). So does ViewerFiles.
+LAYOUT_PLACEHOLDER = "/*LICHTBLICK_SUITE_DEFAULT_LAYOUT_PLACEHOLDER*/"
+
+
+CLOSED_SIDEBAR = """try {
+  localStorage.setItem("fox.workspace", JSON.stringify({version: 1, state: {sidebars: {
+    left: {item: "panel-settings", open: false}, right: {item: undefined, open: false}}}}));
+} catch (e) {}"""
+
+
+class ViewerFiles(SimpleHTTPRequestHandler):
+    """The built viewer's files, its index.html with `layout_json` as the default layout."""
+
+    def __init__(self, *args: Any, layout_json: str, **kwargs: Any) -> None:
+        self.layout_json = layout_json
+        super().__init__(*args, **kwargs)
+
+    def do_GET(self) -> None:
+        if urlsplit(self.path).path not in ("/", "/index.html"):
+            super().do_GET()
+            return
+        index = Path(self.directory) / "index.html"
+        body = index.read_text().replace(LAYOUT_PLACEHOLDER, self.layout_json).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "text/html; charset=utf-8")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
     def log_message(self, format: str, *args: Any) -> None:
         pass
 
 
 class DevTools:
-    """One page of a Chromium, over the DevTools protocol: commands, and the events seen."""
+    """One page of a Chromium over the DevTools protocol (an open `websockets` connection):
+    commands, and the events seen meanwhile."""
 
-    def __init__(self, ws_url: str) -> None:
-        self.ws: ClientConnection = connect(ws_url, max_size=None, open_timeout=30)
+    def __init__(self, ws: ClientConnection) -> None:
+        self.ws = ws
         self.ids = itertools.count(1)
         self.events: list[dict[str, Any]] = []
 
@@ -98,16 +130,17 @@ class DevTools:
                 return dict(msg.get("result", {}))
             self.events.append(msg)
 
-    def pump(self) -> None:
-        """Take in the events that came meanwhile."""
-        while True:
-            try:
-                self.events.append(json.loads(self.ws.recv(timeout=0.01)))
-            except TimeoutError:
-                return
-
-    def close(self) -> None:
-        self.ws.close()
+    def problems(self) -> list[str]:
+        """The page's uncaught exceptions and console errors so far."""
+        out = []
+        for e in self.events:
+            if e.get("method") == "Runtime.exceptionThrown":
+                d = e["params"]["exceptionDetails"]
+                out.append(f"exception: {d.get('exception', {}).get('description', d['text'])}")
+            elif e.get("method") == "Runtime.consoleAPICalled" and e["params"]["type"] == "error":
+                words = (str(a.get("value", a.get("description", ""))) for a in e["params"]["args"])
+                out.append(f"console error: {' '.join(words)}")
+        return out
 
 
 def _page_ws(user_data: Path, chromium: subprocess.Popen[bytes], timeout_s: float) -> str:
@@ -137,6 +170,14 @@ def _stop(p: subprocess.Popen[bytes] | None, sig: int = signal.SIGTERM) -> None:
         p.wait()
 
 
+def _wait_for_line(log: Path, text: str, p: subprocess.Popen[bytes], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while text not in log.read_text(errors="replace"):
+        if p.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"no {text!r} in {log}: {log.read_text(errors='replace')[-2000:]}")
+        time.sleep(0.1)
+
+
 def _wait_for_x(view: LiveSwarm, at_x_m: float, timeout_s: float) -> float:
     """Poll the swarm on the bus until its agents' mean east position passes `at_x_m`."""
     deadline = time.monotonic() + timeout_s
@@ -150,97 +191,108 @@ def _wait_for_x(view: LiveSwarm, at_x_m: float, timeout_s: float) -> float:
     raise TimeoutError(f"the swarm did not pass x = {at_x_m} m within {timeout_s:.0f} s")
 
 
+def _chromium(
+    exe: str, user_data: Path, args: argparse.Namespace, log: Path
+) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [
+            exe,
+            *CHROMIUM_FLAGS,
+            f"--user-data-dir={user_data}",
+            f"--window-size={args.width},{args.height}",
+            "about:blank",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=log.open("wb"),
+    )
+
+
+def _monitor(launcher: Launcher, scenario: Path, port: int, log: Path) -> subprocess.Popen[bytes]:
+    """`skyflock monitor --foxglove` on the launcher's swarm, as a user starts it."""
+    argv = ["monitor", "--foxglove", "--connect", launcher.endpoint, "--swarm", launcher.swarm]
+    argv += ["--scenario", str(scenario), "--port", str(port)]
+    return subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *argv],
+        stdout=log.open("wb"),
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+
+
+def _open_viewer(page: DevTools, url: str, args: argparse.Namespace) -> None:
+    page.call("Page.enable")
+    page.call("Runtime.enable")
+    page.call(
+        "Emulation.setDeviceMetricsOverride",
+        width=args.width,
+        height=args.height,
+        deviceScaleFactor=1,
+        mobile=False,
+    )
+    # As a user who closed the left sidebar before (Lichtblick keeps that in localStorage):
+    # the 3D panel gets the width.
+    page.call("Page.addScriptToEvaluateOnNewDocument", source=CLOSED_SIDEBAR)
+    print(f"opening {url}", flush=True)
+    page.call("Page.navigate", url=url)
+
+
 def screenshot(args: argparse.Namespace, viewer: Path, chromium_exe: str) -> int:
     scenario = load_scenario(args.scenario)
     work = Path(tempfile.mkdtemp(prefix="skyflock-liveview-"))
     path = work / "scenario.json"
     path.write_text(json.dumps(scenario_to_dict(scenario), indent=2))
-    layout = json.loads(Path(args.layout).read_text())
+    layout_json = json.dumps(json.loads(Path(args.layout).read_text()))
+    if LAYOUT_PLACEHOLDER not in (viewer / "index.html").read_text():
+        print(f"warning: {viewer}/index.html has no default-layout placeholder: layout not applied")
     ws_port = free_port()
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), partial(Quiet, directory=str(viewer)))
-    http_thread = threading.Thread(target=httpd.serve_forever, daemon=True)
-    http_thread.start()
-    monitor: subprocess.Popen[bytes] | None = None
-    chromium: subprocess.Popen[bytes] | None = None
-    devtools: DevTools | None = None
-    launcher = Launcher(path, scenario.agents.count, work / "run", clock="realtime")
-    try:
-        with launcher:
-            argv = ["monitor", "--foxglove", "--connect", launcher.endpoint]
-            argv += ["--swarm", launcher.swarm, "--scenario", str(path), "--port", str(ws_port)]
-            monitor = subprocess.Popen(
-                [sys.executable, "-m", "deploy.cli", *argv],
-                stdout=open(work / "monitor.log", "wb"),  # noqa: SIM115
-                stderr=subprocess.STDOUT,
-                env={**os.environ, "PYTHONPATH": str(ROOT)},
+    out = Path(args.out)
+    with ExitStack() as stack:
+        stack.callback(
+            lambda: print(f"kept {work}") if args.keep else shutil.rmtree(work, ignore_errors=True)
+        )
+        httpd = ThreadingHTTPServer(
+            ("127.0.0.1", 0), partial(ViewerFiles, directory=str(viewer), layout_json=layout_json)
+        )
+        threading.Thread(target=httpd.serve_forever, daemon=True).start()
+        stack.callback(httpd.server_close)
+        stack.callback(httpd.shutdown)
+        launcher = stack.enter_context(
+            Launcher(path, scenario.agents.count, work / "run", clock="realtime")
+        )
+        stack.callback(launcher.stop, at_once=True)
+        monitor = _monitor(launcher, path, ws_port, work / "monitor.log")
+        stack.callback(_stop, monitor)
+        user_data = work / "chromium"
+        chromium = _chromium(chromium_exe, user_data, args, work / "chromium.log")
+        stack.callback(_stop, chromium)
+        ws = stack.enter_context(
+            connect(
+                _page_ws(user_data, chromium, 60.0),
+                max_size=None,
+                open_timeout=30,
+                ping_interval=None,  # a busy page answers late; nothing here needs keepalive
             )
-            user_data = work / "chromium"
-            chromium = subprocess.Popen(
-                [
-                    chromium_exe,
-                    *CHROMIUM_FLAGS,
-                    f"--user-data-dir={user_data}",
-                    f"--window-size={args.width},{args.height}",
-                    "about:blank",
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=open(work / "chromium.log", "wb"),  # noqa: SIM115
-            )
-            devtools = DevTools(_page_ws(user_data, chromium, 60.0))
-            devtools.call("Page.enable")
-            devtools.call("Runtime.enable")
-            devtools.call(
-                "Emulation.setDeviceMetricsOverride",
-                width=args.width,
-                height=args.height,
-                deviceScaleFactor=1,
-                mobile=False,
-            )
-            devtools.call(
-                "Page.addScriptToEvaluateOnNewDocument",
-                source=f"globalThis.LICHTBLICK_SUITE_DEFAULT_LAYOUT = {json.dumps(layout)};",
-            )
-            url = f"http://127.0.0.1:{httpd.server_address[1]}/"
-            url += f"?ds=foxglove-websocket&ds.url=ws://127.0.0.1:{ws_port}"
-            print(f"opening {url}", flush=True)
-            devtools.call("Page.navigate", url=url)
-            bus = ZenohBus([launcher.endpoint])
-            view = LiveSwarm(bus, Keys(launcher.swarm))
-            try:
-                x = _wait_for_x(view, args.at_x, args.timeout_s)
-            finally:
-                view.close()
-                bus.close()
-            print(f"the swarm's mean east position is {x:.1f} m", flush=True)
-            time.sleep(args.settle_s)
-            devtools.pump()
-            shot = devtools.call("Page.captureScreenshot", format="png")
-            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.out).write_bytes(base64.b64decode(shot["data"]))
-            errors = [
-                e
-                for e in devtools.events
-                if e.get("method") == "Runtime.consoleAPICalled"
-                and e["params"].get("type") == "error"
-            ]
-            for e in errors[:5]:
-                args_text = " ".join(
-                    str(a.get("value", a.get("description", ""))) for a in e["params"]["args"]
-                )
-                print(f"  console error: {args_text[:200]}")
-            print(f"wrote {args.out} ({len(errors)} console errors)")
-            launcher.stop(at_once=True)
-    finally:
-        if devtools is not None:
-            devtools.close()
-        _stop(chromium)
-        _stop(monitor)
-        httpd.shutdown()
-        httpd.server_close()
-        if not args.keep:
-            shutil.rmtree(work, ignore_errors=True)
-        else:
-            print(f"kept {work}")
+        )
+        page = DevTools(ws)
+        url = f"http://127.0.0.1:{httpd.server_address[1]}/"
+        _wait_for_line(work / "monitor.log", "serving swarm", monitor, 60.0)
+        _open_viewer(page, url + f"?ds=foxglove-websocket&ds.url=ws://127.0.0.1:{ws_port}", args)
+        bus = ZenohBus([launcher.endpoint])
+        view = LiveSwarm(bus, Keys(launcher.swarm))
+        try:
+            x = _wait_for_x(view, args.at_x, args.timeout_s)
+        finally:
+            view.close()
+            bus.close()
+        print(f"the swarm's mean east position is {x:.1f} m", flush=True)
+        time.sleep(args.settle_s)
+        shot = page.call("Page.captureScreenshot", format="png")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(base64.b64decode(shot["data"]))
+        problems = page.problems()
+        for p in problems[:10]:
+            print(f"  {p[:300]}")
+        print(f"wrote {out} ({len(problems)} exceptions and console errors on the page)")
     return 0
 
 
