@@ -7,6 +7,8 @@ arrows = 7, cubes = 8, spheres = 9, cylinders = 10, lines = 11; a primitive's po
 (cubes, spheres, cylinders) = 2 and colour = 3 (an arrow's colour = 6); Pose.position = 1;
 Vector3 x, y, z = 1, 2, 3; Color r, g, b, a = 1, 2, 3, 4; PosesInFrame.frame_id = 2, poses = 3.
 proto3 leaves zero numbers out: a missing number reads as 0.
+
+`viewer_schema_problem` restates what the viewers' JSON channel reader accepts of a JSON schema.
 """
 
 from __future__ import annotations
@@ -14,7 +16,15 @@ from __future__ import annotations
 import struct
 from typing import Any
 
-__all__ = ["colour", "fields", "pose_position", "poses_in_frame", "scene_entities", "vector3"]
+__all__ = [
+    "colour",
+    "fields",
+    "pose_position",
+    "poses_in_frame",
+    "scene_entities",
+    "vector3",
+    "viewer_schema_problem",
+]
 
 
 def _varint(data: bytes, at: int) -> tuple[int, int]:
@@ -80,3 +90,46 @@ def colour(data: bytes) -> tuple[float, float, float, float]:
 def scene_entities(data: bytes) -> list[dict[int, list[Any]]]:
     """The entities (field 2) of a foxglove.SceneUpdate, each as its fields."""
     return [fields(e) for e in fields(data).get(2, [])]
+
+
+def viewer_schema_problem(schema: dict[str, Any], where: str = "") -> str | None:
+    """What Foxglove's and Lichtblick's JSON channel reader (`parseJsonSchema` of their
+    mcap-support) would refuse in the JSON schema of a channel, or None: the same checks, in the
+    same order, for checking what skyflock writes (deploy.record_mcap.viewer_schema)."""
+    if schema.get("type") != "object":
+        return f'Expected "type": "object" for schema {where or "root"}, got {schema.get("type")!r}'
+    for name, field in schema.get("properties", {}).items():
+        path = f"{where}.{name}" if where else name
+        if isinstance(field.get("oneOf"), list):
+            if all(isinstance(a.get("const"), int | float) for a in field["oneOf"]):
+                continue
+            return f"Unsupported type for {path}: oneOf alternatives must have number values"
+        kind = field.get("type")
+        if kind in ("boolean", "number", "integer"):
+            continue
+        if kind == "string":
+            if field.get("contentEncoding") not in (None, "base64"):
+                return f"Unsupported contentEncoding {field['contentEncoding']!r} in {path}"
+            continue
+        if kind == "object":
+            problem = viewer_schema_problem(field, path)
+            if problem is not None:
+                return problem
+            continue
+        if kind != "array":
+            return f"Unsupported type {kind!r} for {path}"
+        items = field.get("items")
+        if not isinstance(items, dict):  # the reader fails on it (it reads items.type)
+            return f"no items for array {path}"
+        item = items.get("type")
+        if item in ("boolean", "number", "integer"):
+            continue
+        if item == "string" and items.get("contentEncoding") is None:
+            continue
+        if item == "object":
+            problem = viewer_schema_problem(items, path)
+            if problem is not None:
+                return problem
+            continue
+        return f"Unsupported type {item!r} for array item {path}"
+    return None

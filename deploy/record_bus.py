@@ -66,14 +66,20 @@ def _schema_of(type_name: str) -> dict[str, Any]:
     from protocol.messages import MESSAGE_TYPES
 
     schema = msgspec.json.schema(MESSAGE_TYPES[type_name])
-    body = schema.get("$defs", {}).get(type_name, schema)
+    defs = schema.get("$defs", {})
+    body = defs.get(type_name, schema)
     props = {
         "recv_s": {"type": "number", "description": "receive time, Unix seconds"},
         "key": {"type": "string"},
         "type": {"type": "string"},
         **body.get("properties", {}),
     }
-    return {"type": "object", "description": body.get("description", ""), "properties": props}
+    return {
+        "type": "object",
+        "description": body.get("description", ""),
+        "properties": props,
+        "$defs": defs,  # the message's enums and nested structs (resolved by json_channel)
+    }
 
 
 class BusRecorder:

@@ -103,12 +103,72 @@ def ns(t_s: float) -> int:
     return max(0, round(t_s * 1e9))
 
 
+_VIEWER_TYPES: Final = ("boolean", "string", "number", "integer", "object", "array")
+
+
+def viewer_schema(schema: dict[str, Any]) -> dict[str, Any]:
+    """`schema` (an object's JSON schema) in the part of JSON Schema that Foxglove's and
+    Lichtblick's JSON channel reader can type; a schema outside it fails the whole topic there
+    ("Unsupported type ... for array item ..."). That reader wants, for every property, a `type`
+    among `_VIEWER_TYPES` (or a `oneOf` of numeric `const`s), and for an array, `items` that are
+    not arrays. So `$ref`s are resolved from `$defs`; an optional (`anyOf` with null) becomes its
+    other type; an `enum` of strings or of integers becomes that type; a tuple (`prefixItems`)
+    of one item type becomes an array of it. A property still outside (an array of arrays, a
+    union) is left out of the schema: the messages keep it, the viewers show it untyped."""
+    defs = schema.get("$defs", {})
+
+    def resolve(p: dict[str, Any]) -> dict[str, Any]:
+        while "$ref" in p:
+            p = defs[p["$ref"].rsplit("/", 1)[-1]]
+        return p
+
+    def typed(p: dict[str, Any]) -> dict[str, Any] | None:
+        p = resolve(p)
+        alternatives = p.get("anyOf", p.get("oneOf"))
+        if alternatives is not None:
+            others = [a for a in map(resolve, alternatives) if a.get("type") != "null"]
+            if all(isinstance(a.get("const"), int) for a in others) and "oneOf" in p:
+                return p
+            return typed(others[0]) if len(others) == 1 else None
+        if "enum" in p and "type" not in p:
+            values = p["enum"]
+            if all(isinstance(v, str) for v in values):
+                return {**p, "type": "string"}
+            ints = all(isinstance(v, int) and not isinstance(v, bool) for v in values)
+            return {**p, "type": "integer"} if ints else None
+        if isinstance(p.get("type"), list):
+            named = [k for k in p["type"] if k != "null"]
+            return typed({**p, "type": named[0]}) if len(named) == 1 else None
+        if p.get("type") == "object":
+            return obj(p)
+        if p.get("type") == "array":
+            items = p.get("items")
+            if not isinstance(items, dict):  # a tuple: `prefixItems`, and `items: false`
+                parts = [typed(i) for i in p.get("prefixItems", [])]
+                same = {json.dumps(i, sort_keys=True) for i in parts if i is not None}
+                items = parts[0] if len(same) == 1 and None not in parts else None
+            else:
+                items = typed(items)
+            if items is None or items.get("type") == "array":
+                return None
+            return {k: v for k, v in p.items() if k != "prefixItems"} | {"items": items}
+        return p if p.get("type") in _VIEWER_TYPES else None
+
+    def obj(p: dict[str, Any]) -> dict[str, Any]:
+        props = {k: typed(v) for k, v in p.get("properties", {}).items()}
+        out = {k: v for k, v in p.items() if k not in ("properties", "$defs")}
+        return out | {"properties": {k: v for k, v in props.items() if v is not None}}
+
+    return obj(resolve(schema))
+
+
 def json_channel(
     ctx: foxglove.Context, topic: str, title: str, schema: dict[str, Any] | None = None
 ) -> foxglove.Channel:
-    """A JSON channel with a JSON schema named `title` (default: any object)."""
+    """A JSON channel with a JSON schema named `title` (default: any object), in the part of
+    JSON Schema the viewers read (`viewer_schema`)."""
     return foxglove.Channel(
-        topic, schema={**(schema or OBJECT_SCHEMA), "title": title}, context=ctx
+        topic, schema={**viewer_schema(schema or OBJECT_SCHEMA), "title": title}, context=ctx
     )
 
 

@@ -18,9 +18,9 @@ import pytest
 from mcap.reader import make_reader
 
 from deploy.cli import build_parser, main
-from deploy.foxglove_wire import poses_in_frame, scene_entities
+from deploy.foxglove_wire import poses_in_frame, scene_entities, viewer_schema_problem
 from deploy.outputs import fly_and_report
-from deploy.record_mcap import scene_every
+from deploy.record_mcap import WIND_SCHEMA, scene_every, viewer_schema
 from deploy.replay import ReplayError, read_flight, replay_metrics
 from protocol.scenario import (
     AgentsConfig,
@@ -162,3 +162,58 @@ def test_the_picture_is_drawn_from_the_scene_messages(flown: Path, tmp_path: Pat
     assert [kind for kind, *_ in scene["obstacles"]] == ["cube", "cylinder"]
     out = draw(scene, tmp_path / "flight.png")
     assert out.stat().st_size > 10_000
+
+
+def test_every_json_channel_is_one_the_viewers_can_type(flown: Path) -> None:
+    """Foxglove's and Lichtblick's JSON reader refuses a topic whose schema it cannot type
+    (the per-vehicle wind, an array of arrays, failed `/world/wind` in Lichtblick)."""
+    with (flown / "flight.mcap").open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    channels = [c for c in summary.channels.values() if c.message_encoding == "json"]
+    assert {c.topic for c in channels} >= {"/agents/state", "/world/wind", "/run/scenario"}
+    for c in channels:
+        schema = json.loads(summary.schemas[c.schema_id].data)
+        assert viewer_schema_problem(schema) is None, c.topic
+    assert viewer_schema_problem(WIND_SCHEMA) == (
+        "Unsupported type 'array' for array item wind_m_s"
+    )
+    # what the schema cannot type stays in the messages
+    with (flown / "flight.mcap").open("rb") as f:
+        _, _, first = next(make_reader(f).iter_messages(topics=["/world/wind"]))
+    assert len(json.loads(first.data)["wind_m_s"]) == 3  # one per agent
+
+
+def test_viewer_schema_types_refs_optionals_enums_and_tuples() -> None:
+    schema = {
+        "type": "object",
+        "properties": {
+            "mode": {"$ref": "#/$defs/Mode"},
+            "spacing_m": {"anyOf": [{"type": "number"}, {"type": "null"}], "default": None},
+            "state": {"enum": ["done", "hold"]},
+            "pos_m": {
+                "type": "array",
+                "prefixItems": [{"type": "number"}] * 3,
+                "items": False,
+                "minItems": 3,
+            },
+            "points": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+            "either": {"anyOf": [{"type": "number"}, {"type": "string"}]},
+        },
+        "$defs": {"Mode": {"enum": [0, 1]}},
+    }
+    assert viewer_schema_problem(schema) is not None
+    assert viewer_schema(schema) == {
+        "type": "object",
+        "properties": {
+            "mode": {"enum": [0, 1], "type": "integer"},
+            "spacing_m": {"type": "number"},
+            "state": {"enum": ["done", "hold"], "type": "string"},
+            "pos_m": {
+                "type": "array",
+                "items": {"type": "number"},
+                "minItems": 3,
+            },
+        },
+    }
+    assert viewer_schema_problem(viewer_schema(schema)) is None

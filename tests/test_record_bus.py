@@ -19,13 +19,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deploy.foxglove_wire import viewer_schema_problem
 from deploy.launcher import Launcher
 from deploy.outputs import scenario_metrics
-from deploy.record_bus import BUS_TOPICS, BusRecorder
+from deploy.record_bus import BUS_TOPICS, BusRecorder, _schema_of
+from deploy.record_mcap import viewer_schema
 from deploy.replay import iter_json, read_flight, replay_metrics
 from protocol.bus import MemoryHub
 from protocol.keys import Keys
-from protocol.messages import AgentBroadcast, RunControl, VehicleState, VelocityCommand, encode
+from protocol.messages import (
+    MESSAGE_TYPES,
+    AgentBroadcast,
+    RunControl,
+    VehicleState,
+    VelocityCommand,
+    encode,
+)
 from protocol.scenario import (
     AgentsConfig,
     ObstacleConfig,
@@ -253,3 +262,16 @@ def test_a_signal_stops_the_recorder_with_the_file_finalised(tmp_path: Path, sig
     assert b"RunControl 40" in out
     controls = [m for topic, _, m in iter_json(path) if topic == BUS_TOPICS["RunControl"]]
     assert len(controls) == 40 and controls[0]["state"] == "hold"
+
+
+@pytest.mark.parametrize("name", sorted(MESSAGE_TYPES))
+def test_every_bus_topic_is_one_the_viewers_can_type(name: str) -> None:
+    """The wire schemas (msgspec's: tuples, enums, optionals, `$ref`s) fail the viewers' JSON
+    reader as they are; the recorder writes them in the part it reads, leaving out only what it
+    cannot type (the obstacle points, arrays of arrays)."""
+    raw = _schema_of(name)
+    assert viewer_schema_problem(raw) is not None
+    schema = viewer_schema(raw)
+    assert viewer_schema_problem(schema) is None
+    dropped = set(raw["properties"]) - set(schema["properties"])
+    assert dropped == ({"obstacles"} if name in ("AgentBroadcast", "VehicleState") else set())
