@@ -3,9 +3,9 @@
 foxglove-sdk's server (0.30) speaks the protocol under the name `foxglove.sdk.v1` only and answers
 a client that asks for `foxglove.websocket.v1` with HTTP 400 ("Missing expected
 sec-websocket-protocol header"). The two names are one protocol (the same messages, framing and
-operations); viewers built on `@foxglove/ws-protocol` 0.7 ask for the older name only: Lichtblick
-releases before its December 2025 ones and Foxglove Studio 1.x. A user who opens the live view in
-one of them gets "Check that the WebSocket server ... supports protocol version
+operations); viewers built on `@foxglove/ws-protocol` 0.7 ask for the older name only, such as
+Lichtblick before its December 2025 releases (measured with Lichtblick 1.10.8). A user who opens
+the live view in one of them gets "Check that the WebSocket server ... supports protocol version
 foxglove.websocket.v1" and nothing else.
 
 `SubprotocolBridge` listens on the public address, accepts a client asking for either name and

@@ -83,8 +83,8 @@ def live() -> Iterator[tuple[int, list[int]]]:
 
 @pytest.mark.parametrize("name", ["foxglove.websocket.v1", "foxglove.sdk.v1"])
 def test_both_names_of_the_protocol_are_served(live: tuple[int, list[int]], name: str) -> None:
-    """Viewers on @foxglove/ws-protocol 0.7 (Lichtblick before its December 2025 releases,
-    Foxglove Studio 1.x) ask for the old name only; the sdk's own server refuses it."""
+    """Viewers on @foxglove/ws-protocol 0.7 (such as Lichtblick before its December 2025
+    releases) ask for the old name only; the sdk's own server refuses it."""
     port, _ = live
     with connect(f"ws://127.0.0.1:{port}", subprotocols=[name], open_timeout=10) as ws:  # type: ignore[list-item]
         assert ws.subprotocol == name
