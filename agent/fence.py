@@ -55,7 +55,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 
+from agent.chart import Chart
 from agent.formation import slot_offsets
+from agent.plan import PlanResult, plan_path
 from protocol.geofence import Geofence, Prism, inside_polygon
 from protocol.scenario import FormationConfig, RouteConfig, RouteKind, Scenario, Shape
 
@@ -408,6 +410,8 @@ def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, 
     given = [r.destination_m] if r.kind is RouteKind.POINT else list(r.waypoints_m)
     pts = [_shift_point(np.asarray(p, dtype=np.float64), fence, reach_m, inflated) for p in given]
     path = [np.asarray(s.agents.start_centre_m, dtype=np.float64), *pts]
+    planned = _plan_charted(s, fence, path, reach_m)
+    path, kept_out = planned.path, False
     for _ in range(3):
         out = [path[0]]
         for q in path[1:]:
@@ -416,7 +420,7 @@ def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, 
             out.append(q)
         if len(out) == len(path):
             break
-        path = out
+        path, kept_out = out, True
     points = tuple((float(p[0]), float(p[1]), float(p[2])) for p in path[1:])
     if points == tuple(tuple(map(float, p)) for p in given):
         return r, ""
@@ -424,5 +428,27 @@ def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, 
         if r.kind is RouteKind.POINT:
             return replace(r, destination_m=points[0]), "route moved inside the fence"
         return replace(r, waypoints_m=points), "route moved inside the fence"
-    why = "route led around keep-out volumes"
+    reasons = [planned.reason] if planned.reason else []
+    reasons += ["route led around keep-out volumes"] if kept_out else []
+    why = "; ".join(reasons) or "route moved inside the fence"
     return replace(r, kind=RouteKind.WAYPOINTS, waypoints_m=points), why
+
+
+def _plan_charted(s: Scenario, fence: Fence, path: list[Array], reach_m: float) -> PlanResult:
+    """The route's legs led round the charted obstacles that block them for the structure
+    (`agent.plan`): the same rule on every agent, from the mission and its map."""
+    chart = Chart.from_scenario(s)
+    if not (s.algorithm.chart_route and len(chart)) or s.route.kind is RouteKind.FIGURE_EIGHT:
+        return PlanResult(list(path), "")
+    _, vreach = _reach_m(s.formation, s.agents.count, s.formation.spacing_m)
+    geo, keep = fence.geo, 2.0 * fence.margin_m
+    ground = min(float(geo.ground.height_m(p)) for p in path)
+    return plan_path(
+        chart.field,
+        path,
+        reach_m=reach_m,
+        vreach_m=vreach,
+        radius_m=float(s.algorithm.obstacle_radius_m),
+        ceiling_m=ground + geo.max_altitude_m - keep,
+        margin_m=keep,
+    )

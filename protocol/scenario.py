@@ -545,6 +545,7 @@ class AlgorithmConfig:
     escape_speed_m_s: Positive = 5.0
     escape_standoff_m: Positive = 5.0
     rally_point: bool = True
+    chart_route: bool = True  # agent.plan: legs led round the charted obstacles that block them
     # Slot assignment (agent.assignment, docs/algorithm.md "Slot assignment").
     slot_assignment: SlotAssignment = SlotAssignment.SWAP
     slot_objective: SlotObjective = SlotObjective.SUM_SQUARES
@@ -568,6 +569,7 @@ _PRINTED: dict[str, Any] = {
     "bounded_wait": False,  # addition off: the structure waits as long as Eq 18 says
     "stuck_escape": False,  # addition off: no stuck detection, no boundary following
     "rally_point": False,  # addition off: an agent that hears nobody starts its own structure
+    "chart_route": False,  # addition off: the route is flown as given, whatever the map holds
     "slot_assignment": SlotAssignment.ID,  # Eqs 4-13: slot i is the rank of the agent's id
 }
 ALGORITHM_PRESETS: dict[AlgorithmPreset, dict[str, Any]] = {
@@ -577,6 +579,7 @@ ALGORITHM_PRESETS: dict[AlgorithmPreset, dict[str, Any]] = {
         "bounded_wait": False,
         "stuck_escape": False,
         "rally_point": False,
+        "chart_route": False,
     },
     AlgorithmPreset.LEADER_FOLLOWER: {"controller": Controller.LEADER_FOLLOWER},
 }

@@ -58,6 +58,7 @@ PRINTED_CHANGES: dict[str, Any] = {
     "bounded_wait": False,
     "stuck_escape": False,
     "rally_point": False,
+    "chart_route": False,
     "slot_assignment": "id",
 }
 
