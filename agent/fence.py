@@ -35,16 +35,19 @@ API (batch-first: B agent rows; metres, seconds, ENU):
   limit cut (`floor_stopped`) since they last were out of avoidance; `agent.brain` keeps that
   mark, so the preference turns up once and stays up for the rest of the detour, no flicker.
 - `fit_mission(scenario) -> MissionFit`: the formation and route every agent flies: route points
-  moved inside the fence (floor, ceiling and keep-in, with the formation's reach), point and
-  waypoint routes led around keep-out volumes (inflated by the reach), and a formation wider
-  than the keep-in shrunk (its spacing, down to `algorithm.exclusion_radius_m`); `status` says
-  which: `fits`, `shifted`, `reshaped` or `cannot_fit` (the mission is flown anyway, the
-  agents' limits still hold). The same rule on every agent and in the run's report.
+  moved inside the fence (floor, ceiling and keep-in, with the formation's reach), legs that
+  enter a charted pocket led over or around it (`agent.plan.plan_mission`, under the ceiling),
+  point and waypoint routes led around keep-out volumes (inflated by the reach), and a
+  formation wider than the keep-in shrunk (its spacing, down to
+  `algorithm.exclusion_radius_m`); `status` says which: `fits`, `shifted`, `reshaped` or
+  `cannot_fit` (the mission is flown anyway, the agents' limits still hold). The same rule on
+  every agent and in the run's report.
 - `fit_change(scenario, centre_m, shape=, spacing_m=, destination_m=) -> MissionFit`: a mission
   changed in flight, fitted by the same rule from where the structure is now; the agent flies
   the fitted formation and route and logs the status (`agent.node`).
 
-Numpy, the standard library and protocol only; no I/O.
+Numpy, the standard library, protocol and agent's pure geometry only; no I/O. A little over
+400 lines: the command limits and the mission's fit share the fence's geometry.
 """
 
 from __future__ import annotations
@@ -55,9 +58,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 
-from agent.chart import Chart
 from agent.formation import slot_offsets
-from agent.plan import PlanResult, plan_path
+from agent.plan import plan_mission
 from protocol.geofence import Geofence, Prism, inside_polygon
 from protocol.scenario import FormationConfig, RouteConfig, RouteKind, Scenario, Shape
 
@@ -410,7 +412,17 @@ def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, 
     given = [r.destination_m] if r.kind is RouteKind.POINT else list(r.waypoints_m)
     pts = [_shift_point(np.asarray(p, dtype=np.float64), fence, reach_m, inflated) for p in given]
     path = [np.asarray(s.agents.start_centre_m, dtype=np.float64), *pts]
-    planned = _plan_charted(s, fence, path, reach_m)
+    geo = fence.geo
+    planned = plan_mission(
+        s,
+        path,
+        reach_m=reach_m,
+        vreach_m=_reach_m(s.formation, s.agents.count, s.formation.spacing_m)[1],
+        ceiling_m=min(float(geo.ground.height_m(p)) for p in path)
+        + geo.max_altitude_m
+        - 2.0 * fence.margin_m,
+        margin_m=2.0 * fence.margin_m,
+    )
     path, kept_out = planned.path, False
     for _ in range(3):
         out = [path[0]]
@@ -432,23 +444,3 @@ def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, 
     reasons += ["route led around keep-out volumes"] if kept_out else []
     why = "; ".join(reasons) or "route moved inside the fence"
     return replace(r, kind=RouteKind.WAYPOINTS, waypoints_m=points), why
-
-
-def _plan_charted(s: Scenario, fence: Fence, path: list[Array], reach_m: float) -> PlanResult:
-    """The route's legs led round the charted obstacles that block them for the structure
-    (`agent.plan`): the same rule on every agent, from the mission and its map."""
-    chart = Chart.from_scenario(s)
-    if not (s.algorithm.chart_route and len(chart)) or s.route.kind is RouteKind.FIGURE_EIGHT:
-        return PlanResult(list(path), "")
-    _, vreach = _reach_m(s.formation, s.agents.count, s.formation.spacing_m)
-    geo, keep = fence.geo, 2.0 * fence.margin_m
-    ground = min(float(geo.ground.height_m(p)) for p in path)
-    return plan_path(
-        chart.field,
-        path,
-        reach_m=reach_m,
-        vreach_m=vreach,
-        radius_m=float(s.algorithm.obstacle_radius_m),
-        ceiling_m=ground + geo.max_altitude_m - keep,
-        margin_m=keep,
-    )

@@ -28,8 +28,9 @@ structure's consensus is unchanged (its agents agree on one route without a mess
   `charted = "none"`) plans nothing: there liveness rests on the escape and the bounded wait
   (`agent.liveness`).
 
-Numpy, the standard library and protocol only; no I/O. Deterministic: the same scenario gives
-the same route on every agent (the same floating-point operations in the same order).
+Numpy, the standard library, protocol and `agent.chart` only; no I/O. Deterministic: the same
+scenario gives the same route on every agent (the same floating-point operations in the same
+order). A little over 400 lines: the criterion and both ways share one grid of the leg.
 """
 
 from __future__ import annotations
@@ -41,9 +42,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from agent.chart import Chart
 from protocol.obstacles import Obstacle, ObstacleField
+from protocol.scenario import RouteKind, Scenario
 
-__all__ = ["PlanResult", "Pocket", "find_pocket", "plan_path"]
+__all__ = ["PlanResult", "Pocket", "find_pocket", "plan_mission", "plan_path"]
 
 Array = npt.NDArray[np.float64]
 
@@ -386,3 +389,28 @@ def plan_path(
     if not ways:
         return PlanResult(path, "")
     return PlanResult(path, "route led round charted obstacles (" + ", ".join(ways) + ")")
+
+
+def plan_mission(
+    s: Scenario,
+    path: list[Array],
+    *,
+    reach_m: float,
+    vreach_m: float,
+    ceiling_m: float,
+    margin_m: float,
+) -> PlanResult:
+    """`plan_path` on the scenario's chart (`agent.chart.Chart`), with R from its `[algorithm]`;
+    the path as it is with `chart_route = false`, an empty chart or a figure-eight route."""
+    chart = Chart.from_scenario(s)
+    if not (s.algorithm.chart_route and len(chart)) or s.route.kind is RouteKind.FIGURE_EIGHT:
+        return PlanResult(list(path), "")
+    return plan_path(
+        chart.field,
+        path,
+        reach_m=reach_m,
+        vreach_m=vreach_m,
+        radius_m=float(s.algorithm.obstacle_radius_m),
+        ceiling_m=ceiling_m,
+        margin_m=margin_m,
+    )
