@@ -35,16 +35,19 @@ API (batch-first: B agent rows; metres, seconds, ENU):
   limit cut (`floor_stopped`) since they last were out of avoidance; `agent.brain` keeps that
   mark, so the preference turns up once and stays up for the rest of the detour, no flicker.
 - `fit_mission(scenario) -> MissionFit`: the formation and route every agent flies: route points
-  moved inside the fence (floor, ceiling and keep-in, with the formation's reach), point and
-  waypoint routes led around keep-out volumes (inflated by the reach), and a formation wider
-  than the keep-in shrunk (its spacing, down to `algorithm.exclusion_radius_m`); `status` says
-  which: `fits`, `shifted`, `reshaped` or `cannot_fit` (the mission is flown anyway, the
-  agents' limits still hold). The same rule on every agent and in the run's report.
+  moved inside the fence (floor, ceiling and keep-in, with the formation's reach), legs that
+  enter a charted pocket led over or around it (`agent.plan.plan_mission`, under the ceiling),
+  point and waypoint routes led around keep-out volumes (inflated by the reach), and a
+  formation wider than the keep-in shrunk (its spacing, down to
+  `algorithm.exclusion_radius_m`); `status` says which: `fits`, `shifted`, `reshaped` or
+  `cannot_fit` (the mission is flown anyway, the agents' limits still hold). The same rule on
+  every agent and in the run's report.
 - `fit_change(scenario, centre_m, shape=, spacing_m=, destination_m=) -> MissionFit`: a mission
   changed in flight, fitted by the same rule from where the structure is now; the agent flies
   the fitted formation and route and logs the status (`agent.node`).
 
-Numpy, the standard library and protocol only; no I/O.
+Numpy, the standard library, protocol and agent's pure geometry only; no I/O. A little over
+400 lines: the command limits and the mission's fit share the fence's geometry.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ import numpy as np
 import numpy.typing as npt
 
 from agent.formation import slot_offsets
+from agent.plan import plan_mission
 from protocol.geofence import Geofence, Prism, inside_polygon
 from protocol.scenario import FormationConfig, RouteConfig, RouteKind, Scenario, Shape
 
@@ -408,6 +412,18 @@ def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, 
     given = [r.destination_m] if r.kind is RouteKind.POINT else list(r.waypoints_m)
     pts = [_shift_point(np.asarray(p, dtype=np.float64), fence, reach_m, inflated) for p in given]
     path = [np.asarray(s.agents.start_centre_m, dtype=np.float64), *pts]
+    geo = fence.geo
+    planned = plan_mission(
+        s,
+        path,
+        reach_m=reach_m,
+        vreach_m=_reach_m(s.formation, s.agents.count, s.formation.spacing_m)[1],
+        ceiling_m=min(float(geo.ground.height_m(p)) for p in path)
+        + geo.max_altitude_m
+        - 2.0 * fence.margin_m,
+        margin_m=2.0 * fence.margin_m,
+    )
+    path, kept_out = planned.path, False
     for _ in range(3):
         out = [path[0]]
         for q in path[1:]:
@@ -416,7 +432,7 @@ def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, 
             out.append(q)
         if len(out) == len(path):
             break
-        path = out
+        path, kept_out = out, True
     points = tuple((float(p[0]), float(p[1]), float(p[2])) for p in path[1:])
     if points == tuple(tuple(map(float, p)) for p in given):
         return r, ""
@@ -424,5 +440,7 @@ def _fit_route(s: Scenario, fence: Fence, reach_m: float) -> tuple[RouteConfig, 
         if r.kind is RouteKind.POINT:
             return replace(r, destination_m=points[0]), "route moved inside the fence"
         return replace(r, waypoints_m=points), "route moved inside the fence"
-    why = "route led around keep-out volumes"
+    reasons = [planned.reason] if planned.reason else []
+    reasons += ["route led around keep-out volumes"] if kept_out else []
+    why = "; ".join(reasons) or "route moved inside the fence"
     return replace(r, kind=RouteKind.WAYPOINTS, waypoints_m=points), why
