@@ -53,6 +53,7 @@ from agent.liveness import (
     restore_error,
     update_wait,
 )
+from agent.peer_age import late_s, widen
 from agent.records import Structure, TickInput, TickOutput
 from agent.route import Route
 from agent.tables import ObstacleTable, PeerState, PeerTable, classify, compact
@@ -295,16 +296,29 @@ class Brains:
         idx, near = compact(private.neighbours)
         take = np.arange(idx.shape[0])[:, None], idx
         e = self.peers.entries
+        peer_vel = e.vel_m_s[take]
+        # Neighbours heard late: carried forward, margins widened, speed capped (agent.peer_age).
+        late = widen(
+            pos_m,
+            e.pos_m[take],
+            peer_vel,
+            near,
+            private.risk_agents[take] & near,
+            late_s(now_s, e.stamp_s[take], self.dt_s, cfg.late_after_s),
+            cfg.peer_accel_m_s2,
+            cfg.late_reach_m,
+            cfg.exclusion_radius_m,
+        )
         kernel_in = ControlInput(
             pos_m=pos_m,
             vel_m_s=self.vel_state_m_s,
             error_m=error_k,
             structure_vel_m_s=slot_vel,
             dest_error_m=target - pos_m,
-            peer_pos_m=e.pos_m[take],
-            peer_vel_m_s=e.vel_m_s[take],
+            peer_pos_m=late.peer_pos_m,
+            peer_vel_m_s=peer_vel,
             neighbours=near,
-            risk_agents=private.risk_agents[take] & near,
+            risk_agents=late.risk_agents,
             obstacle_points_m=self.obstacles.point_m,
             risk_obstacles=private.risk_obstacles & self._field_columns,
             sensed_obstacles=self.obstacles.valid & self._field_columns,
@@ -313,6 +327,8 @@ class Brains:
             ),
             ids=self.ids,
             peer_ids=e.sender[take],
+            peer_spread_m=late.spread_m,
+            late_speed_cap_m_s=late.speed_cap_m_s,
         )
         cmd, mode = control(kernel_in, self.kernel_cfg)
         if cfg.stuck_escape:

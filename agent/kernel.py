@@ -32,6 +32,7 @@ __all__ = [
     "control",
     "escape",
     "formation_velocity",
+    "late_speed_cap",
     "obstacle_repulsion",
     "select_mode",
     "separation",
@@ -114,14 +115,15 @@ def separation(
     pos_m: np.ndarray,
     peer_pos_m: np.ndarray,
     mask: np.ndarray,
-    radius_m: float,
+    radius_m: float | np.ndarray,
     weight: float,
     ids: np.ndarray | None = None,
     peer_ids: np.ndarray | None = None,
 ) -> np.ndarray:
     """Boids separation from collision-risk agents, as a negative potential field: (B, 3).
 
-    F = sum_j W_sep (r - |P_j - P|) unit(P_j - P) over agents inside the exclusion radius r.
+    F = sum_j W_sep (r - |P_j - P|) unit(P_j - P) over agents inside the exclusion radius r
+    (one for all, or one per peer (B, K): widened for late data, agent.peer_age).
     Coincident agents are parted along fallback directions, never NaN; given the agents' `ids`
     (B,) and `peer_ids` (B, K), the two agents of a coincident pair get opposite pushes.
     """
@@ -181,15 +183,16 @@ def brake(
     mask: np.ndarray,
     points_vel_m_s: np.ndarray | None,
     accel_m_s2: float,
-    margin_m: float,
+    margin_m: float | np.ndarray,
 ) -> np.ndarray:
     """Braking-distance limit (a documented addition, docs/algorithm.md): (B, 3).
 
     Toward each masked point (B, K, 3), the closing speed may not exceed sqrt(2 a (d - margin)),
     the speed from which the vehicle can still stop before `margin_m`; any excess is removed
     along that direction. `points_vel_m_s` (B, K, 3) makes the limit apply to the relative
-    velocity (moving peers). The potential field alone is blind to the vehicle's inertia: an
-    agent entering the obstacle boundary fast cannot turn in time.
+    velocity (moving peers); `margin_m` may be one per point (B, K). The potential field alone
+    is blind to the vehicle's inertia: an agent entering the obstacle boundary fast cannot turn
+    in time.
     """
     # Only points some row masks can bind; the rest never change the result (a column whose
     # mask is all False has zero excess): drop them first, an agent process has few that count.
@@ -199,6 +202,8 @@ def brake(
         return v
     if cols.size < mask.shape[1]:
         points_m, mask = points_m[:, cols], mask[:, cols]
+        if isinstance(margin_m, np.ndarray):
+            margin_m = margin_m[:, cols]
         if points_vel_m_s is not None:
             points_vel_m_s = points_vel_m_s[:, cols]
     diff = points_m - pos_m[:, None, :]
@@ -284,6 +289,20 @@ def clamp_speed(vel_m_s: np.ndarray, v_min_m_s: float, v_max_m_s: float) -> np.n
     return v * scale[:, None]
 
 
+def late_speed_cap(
+    vel_m_s: np.ndarray, slot_vel_m_s: np.ndarray, cap_m_s: np.ndarray
+) -> np.ndarray:
+    """Late peer data (agent.peer_age): each row's velocity relative to its slot's velocity
+    scaled down to at most `cap_m_s` (B,); rows within their cap are returned bit for bit."""
+    rel = vel_m_s - slot_vel_m_s
+    speed = norm(rel)
+    over = speed > cap_m_s
+    if not over.any():
+        return vel_m_s
+    scale = np.where(over, cap_m_s / np.maximum(speed, _EPS), 1.0)
+    return np.where(over[:, None], slot_vel_m_s + rel * scale[:, None], vel_m_s)
+
+
 @dataclass(frozen=True)
 class ControlInput:
     """Everything `control` reads for B agents (see the module docstring for shapes)."""
@@ -303,6 +322,11 @@ class ControlInput:
     escape_preference: np.ndarray  # (B, 3) unit vectors
     ids: np.ndarray | None = None  # (B,) own agent ids (to part coincident pairs)
     peer_ids: np.ndarray | None = None  # (B, K) the peers' ids
+    # (B, K) metres added to the exclusion radius and the braking margin of neighbours whose
+    # data is older than nominal (agent.peer_age); None: every neighbour is on time.
+    peer_spread_m: np.ndarray | None = None
+    # (B,) cap on the speed relative to the slot's velocity while a neighbour is late; None: none.
+    late_speed_cap_m_s: np.ndarray | None = None
 
 
 def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -318,6 +342,7 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
     mode = select_mode(inp.risk_agents, inp.risk_obstacles)
     avoid = mode == Mode.AVOIDANCE
     v_new = v_form
+    spread = inp.peer_spread_m
     if avoid.any():
         f_obs = obstacle_repulsion(
             inp.pos_m,
@@ -331,7 +356,7 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
             inp.pos_m,
             inp.peer_pos_m,
             inp.risk_agents,
-            cfg.exclusion_radius_m,
+            cfg.exclusion_radius_m if spread is None else cfg.exclusion_radius_m + spread,
             cfg.w_separation,
             inp.ids,
             inp.peer_ids,
@@ -344,6 +369,8 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
         )
         v_new = np.where(avoid[:, None], v_avoid, v_form)
     v = clamp_speed(smooth(inp.vel_m_s, v_new, cfg.alpha), cfg.v_min_m_s, cfg.v_max_m_s)
+    if inp.late_speed_cap_m_s is not None:
+        v = late_speed_cap(v, inp.structure_vel_m_s, inp.late_speed_cap_m_s)
     if cfg.brake_accel_m_s2 > 0.0:
         # Peers first, obstacles last: the obstacle limit is the one that must hold.
         v = brake(
@@ -353,7 +380,7 @@ def control(inp: ControlInput, cfg: AlgorithmConfig) -> tuple[np.ndarray, np.nda
             inp.neighbours,
             inp.peer_vel_m_s,
             cfg.brake_accel_m_s2,
-            cfg.brake_margin_agent_m,
+            cfg.brake_margin_agent_m if spread is None else cfg.brake_margin_agent_m + spread,
         )
         v = brake(
             v,

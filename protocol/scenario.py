@@ -532,6 +532,10 @@ class AlgorithmConfig:
     brake_accel_m_s2: Number = 4.0
     brake_margin_m: Number = 1.5
     brake_margin_agent_m: Number = 1.5
+    # Late peer data (agent.peer_age, docs/algorithm.md "Late peer data"); 0 switches it off.
+    peer_accel_m_s2: NonNegative = 10.0
+    late_after_s: NonNegative = 0.2
+    late_reach_m: Positive = 3.0
     init_wait_s: NonNegative = 0.5
     # Liveness (agent.liveness, docs/algorithm.md "Liveness"); preset `no-liveness` turns it off.
     bounded_wait: bool = True
@@ -565,6 +569,7 @@ _PRINTED: dict[str, Any] = {
     "consensus_gain": 0.0,  # addition off: no consensus of the structure estimates
     "w_escape": 0.0,  # addition off: no tangential escape
     "brake_accel_m_s2": 0.0,  # addition off: no braking-distance limit
+    "peer_accel_m_s2": 0.0,  # addition off: old peer data counts as fresh
     "bounded_wait": False,  # addition off: the structure waits as long as Eq 18 says
     "stuck_escape": False,  # addition off: no stuck detection, no boundary following
     "rally_point": False,  # addition off: an agent that hears nobody starts its own structure

@@ -55,6 +55,7 @@ PRINTED_CHANGES: dict[str, Any] = {
     "consensus_gain": 0.0,
     "w_escape": 0.0,
     "brake_accel_m_s2": 0.0,
+    "peer_accel_m_s2": 0.0,
     "bounded_wait": False,
     "stuck_escape": False,
     "rally_point": False,
