@@ -9,9 +9,19 @@ from dataclasses import replace
 
 import numpy as np
 
+from agent.brain import Brains
 from agent.kernel import ControlInput, control, late_speed_cap
 from agent.peer_age import late_s, widen
-from protocol.scenario import ALGORITHM_PRESETS, AlgorithmConfig, AlgorithmPreset
+from agent.records import TickInput
+from agent.tables import PeerState
+from protocol.scenario import (
+    ALGORITHM_PRESETS,
+    AlgorithmConfig,
+    AlgorithmPreset,
+    CommsConfig,
+    FormationConfig,
+    RouteConfig,
+)
 
 DT = 0.02
 CFG = AlgorithmConfig()
@@ -145,3 +155,46 @@ def test_data_on_time_gives_the_same_commands_bit_for_bit() -> None:
     assert on_time[0] > 1.5  # on time the agents keep apart anyway
     # One tick more (one lost broadcast) is still nominal.
     assert _swap_sides(CFG, delay_ticks=2) == _swap_sides(OFF, delay_ticks=2)
+
+
+def _brains_command(cfg: AlgorithmConfig, age_s: float) -> np.ndarray:
+    """Agent 0's first command, hearing agent 1 (5 m off, coming at 3 m/s) `age_s` late."""
+    b = Brains(np.array([0]), cfg, FormationConfig(), RouteConfig(), CommsConfig(), DT, 1, None)
+    b.set_members(np.array([0, 1]))
+    now = 50 * DT
+    one = np.ones(1)
+    inbox = PeerState(
+        sender=np.array([1]),
+        seq=np.array([1]),
+        stamp_s=now - age_s * one,
+        pos_m=np.array([[5.0, 0.0, 20.0]]),
+        vel_m_s=np.array([[-3.0, 0.0, 0.0]]),
+        error_m=np.zeros((1, 3)),
+        centre_m=np.array([[2.5, 0.0, 20.0]]),
+        heading_rad=np.zeros(1),
+        mode=np.zeros(1, dtype=np.int8),
+        structure_ok=np.ones(1, dtype=np.bool_),
+        formed=np.zeros(1, dtype=np.bool_),
+    )
+    out = b.tick(
+        TickInput(
+            now_s=now,
+            pos_m=np.array([[0.0, 0.0, 20.0]]),
+            vel_m_s=np.array([[2.0, 0.0, 0.0]]),
+            sensed_points_m=np.zeros((1, 1, 3)),
+            sensed_mask=np.zeros((1, 1), dtype=np.bool_),
+            inbox_rows=np.zeros(1, dtype=np.int64),
+            inbox=inbox,
+            inbox_points_m=np.zeros((1, 1, 3)),
+            inbox_mask=np.zeros((1, 1), dtype=np.bool_),
+        )
+    )
+    return out.command_m_s
+
+
+def test_brains_apply_the_rule_to_late_neighbours_only() -> None:
+    for age in (DT, 2 * DT, 0.2):  # on time, and within late_after_s
+        assert _brains_command(CFG, age).tobytes() == _brains_command(OFF, age).tobytes()
+    late, as_if_on_time = _brains_command(CFG, 1.0), _brains_command(OFF, 1.0)
+    # Carried forward 0.8 s the neighbour is 2.6 m off: the agent backs away from it.
+    assert as_if_on_time[0, 0] > 0.0 > late[0, 0]
