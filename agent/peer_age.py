@@ -2,8 +2,9 @@
 
 Separation and the braking limit act on where a neighbour *was* when it broadcast. At the
 nominal age (one broadcast period plus one tick: every agent broadcasts each tick and uses what
-it heard at the next) that is as today. Data older than that by `late` seconds (latency, lost
-messages) says less, and the rule makes up for it in two ways:
+it heard at the next) that is as today. Data older than `late_after_s` (latency, lost
+messages) is *late*: it says less, and for its whole age `late` the rule makes up for it in two
+ways:
 - **Where the neighbour may be.** A vehicle with velocity v and acceleration at most A is, `late`
   seconds on, in the ball of radius A late^2 / 2 around p + v late. The neighbour's position is
   carried forward to that centre, and for that neighbour the exclusion radius (which also fills
@@ -43,10 +44,11 @@ class Late:
 
 
 def late_s(now_s: float, stamp_s: np.ndarray, dt_s: float, after_s: float) -> np.ndarray:
-    """(B, K) seconds by which each entry's data is older than nominal (0 when it is not): its
-    age `now_s - stamp_s` beyond `after_s`, and at least beyond one broadcast period and one
-    tick, with half a tick more for the rounding of stamps (2.5 `dt_s`)."""
-    return np.maximum(now_s - stamp_s - max(2.5 * dt_s, after_s), 0.0)
+    """(B, K) the age `now_s - stamp_s` of each entry's data where it is late, 0 elsewhere.
+    Late: older than `after_s`, and than one broadcast period and one tick in any case (with
+    half a tick more for the rounding of stamps: 2.5 `dt_s`)."""
+    age = now_s - stamp_s
+    return np.where(age > max(2.5 * dt_s, after_s), age, 0.0)
 
 
 def widen(

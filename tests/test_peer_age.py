@@ -34,7 +34,9 @@ def test_the_nominal_age_is_not_late() -> None:
     stamps = np.array([[99 * DT, 98 * DT, 97 * DT, 50 * DT]])
     late = late_s(now, stamps, DT, 0.0)
     assert late[0, 0] == 0.0 and late[0, 1] == 0.0
-    np.testing.assert_allclose(late[0, 2:], [0.5 * DT, 47.5 * DT], atol=1e-12)
+    np.testing.assert_allclose(late[0, 2:], [3 * DT, 50 * DT], atol=1e-12)
+    # Within `late_after_s` data is not late; beyond it, late by its whole age.
+    np.testing.assert_allclose(late_s(now, stamps, DT, 0.5), [[0.0, 0.0, 0.0, 50 * DT]])
 
 
 def test_no_late_neighbour_returns_the_inputs_themselves() -> None:
