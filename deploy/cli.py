@@ -149,9 +149,9 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         "minimum separation against each axis that varies). Each run is kept in "
         "DIR/runs/*.json as it ends: run the same command again to resume. With no axis "
         "given the default grid is --latency-ms 0,200,1000 --dropout 0,0.3,0.8 --burst 0,5 "
-        "over 2 seeds: 36 runs of demo; 18 of them took 606 s on one worker of a loaded "
-        "2-core host (34 s a run), so the default grid takes about 20 minutes on one worker "
-        "and 10-15 on two (under 30). An axis not given keeps the scenario's value.",
+        "over 2 seeds: 36 runs of demo; the same grid over 3 seeds (54 runs) took 721 s on "
+        "one worker of a loaded 2-core host (13 s a run), so the default grid takes about 8 "
+        "minutes on one worker (under 30). An axis not given keeps the scenario's value.",
     )
     p.add_argument("scenario", nargs="?", default="demo", help="name or path (default: demo)")
     for flag, what in (
