@@ -17,9 +17,9 @@ ways:
   formation. Every agent applies the same cap, so that bound holds for the late neighbour too,
   and it is what keeps the ball's radius within `reach_m` whatever A is.
 `A` is `[algorithm] peer_accel_m_s2` (0 switches the rule off), `reach_m` is
-`[algorithm] late_reach_m`. Neighbours at the nominal age are returned bit for bit (positions,
-masks), and a tick where no neighbour is late gives None for the spread and the cap: the kernel
-then flies exactly as without the rule.
+`[algorithm] late_reach_m`, the threshold `late_after_s` (`late_s`). Neighbours that are not
+late are returned bit for bit (positions, masks), and a tick where no neighbour is late gives
+None for the spread and the cap: the kernel then flies exactly as without the rule.
 
 Shapes: own positions (B, 3); neighbours (B, K, 3) and (B, K). Numpy only.
 """
