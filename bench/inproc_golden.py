@@ -36,6 +36,10 @@ def _impaired(s: Scenario) -> Scenario:
     return _wind(replace(s, comms=comms))
 
 
+def _as_generated(s: Scenario) -> Scenario:
+    return s
+
+
 def _cut(s: Scenario, seconds: float) -> Scenario:
     return replace(s, run=replace(s.run, max_duration_s=seconds))
 
@@ -45,6 +49,8 @@ CASES: dict[str, tuple[str, Any, float]] = {
     "narrow-gap-wind": ("narrow-gap", _wind, 40.0),
     "recovery-impaired": ("recovery", _impaired, 30.0),
     "wall-37": (str(HERE / "inproc-wall.toml"), _wind, 8.0),
+    # 49 agents among 33 pillars, every pillar charted (bench/environments.py forest-0-4).
+    "forest-49": (str(HERE / "inproc-forest.toml"), _as_generated, 8.0),
 }
 
 
