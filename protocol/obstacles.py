@@ -26,6 +26,10 @@ World frame ENU (x east, y north, z up), metres. Primitives:
 Degenerate queries (a point at a sphere's centre, on a cylinder's axis, at a box's centre) give a
 finite surface point, never NaN: ties are broken toward +z (sphere), +x (cylinder side), and the
 thinnest box axis, positive side.
+
+Over 400 lines: the batched forms of the box and cylinder queries (`_AlignedBoxes`, `_Cylinders`,
+one array operation for every obstacle of a kind, the sensor's per-frame cost) sit beside the
+shapes whose floats they must reproduce, so that the two are read and changed together.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Protocol, cast, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -306,22 +310,30 @@ class ObstacleField:
     """All obstacles of a world; an obstacle's id is its index in `obstacles`.
 
     Queries return one column per obstacle; an empty field gives (M, 0) and (M, 0, 3) arrays.
+    Axis-aligned boxes and cylinders are each queried together, one array operation for all of
+    a kind (`_AlignedBoxes`, `_Cylinders`: the floats of each shape's own query); the rest
+    (unions, spheres, turned boxes) one by one.
     """
 
     obstacles: tuple[Obstacle, ...] = ()
-    _aligned: npt.NDArray[np.int64] = field(init=False, repr=False, compare=False)
-    _boxes: _AlignedBoxes | None = field(init=False, repr=False, compare=False)
+    _groups: tuple[tuple[npt.NDArray[np.int64], _Batch], ...] = field(
+        init=False, repr=False, compare=False
+    )
     _rest: list[int] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
-        # Axis-aligned boxes are queried together (`_AlignedBoxes`); the rest one by one.
-        obstacles = enumerate(self.obstacles)
-        aligned = [(i, ob) for i, ob in obstacles if isinstance(ob, Box) and ob.yaw_deg == 0]
-        boxes = _AlignedBoxes([ob for _, ob in aligned]) if len(aligned) > 1 else None
-        together = {i for i, _ in aligned} if boxes is not None else set()
-        object.__setattr__(self, "_aligned", np.array(sorted(together), dtype=np.int64))
-        object.__setattr__(self, "_boxes", boxes)
+        obs = self.obstacles
+        boxes = [i for i, ob in enumerate(obs) if isinstance(ob, Box) and ob.yaw_deg == 0]
+        cylinders = [i for i, ob in enumerate(obs) if isinstance(ob, Cylinder)]
+        groups: list[tuple[npt.NDArray[np.int64], _Batch]] = []
+        if len(boxes) > 1:
+            groups.append((np.array(boxes), _AlignedBoxes([cast(Box, obs[i]) for i in boxes])))
+        if len(cylinders) > 1:
+            batch = _Cylinders([cast(Cylinder, obs[i]) for i in cylinders])
+            groups.append((np.array(cylinders), batch))
+        together = {int(i) for idx, _ in groups for i in idx}
+        object.__setattr__(self, "_groups", tuple(groups))
         object.__setattr__(self, "_rest", [i for i in range(len(self)) if i not in together])
 
     @classmethod
@@ -349,28 +361,28 @@ class ObstacleField:
     def signed_distance(self, points_m: npt.ArrayLike) -> FloatArray:
         """Signed distance (M, n_obs) in metres from each point to each obstacle."""
         p = as_points(points_m)
-        if not self.obstacles:
-            return np.empty((p.shape[0], 0))
-        if self._boxes is None:
-            return np.stack([obs.signed_distance(p) for obs in self.obstacles], axis=1)
         out = np.empty((p.shape[0], len(self.obstacles)))
-        out[:, self._aligned] = self._boxes.signed_distance(p)
+        for idx, batch in self._groups:
+            out[:, idx] = batch.signed_distance(p)
         for i in self._rest:
             out[:, i] = self.obstacles[i].signed_distance(p)
         return out
 
     def closest_points(self, points_m: npt.ArrayLike) -> FloatArray:
         """Closest surface point (M, n_obs, 3) of each obstacle to each point, metres ENU."""
+        return self.closest_and_distance(points_m)[0]
+
+    def closest_and_distance(self, points_m: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """`closest_points` and `signed_distance` together, sharing their work."""
         p = as_points(points_m)
-        if not self.obstacles:
-            return np.empty((p.shape[0], 0, 3))
-        if self._boxes is None:
-            return np.stack([obs.closest_point(p) for obs in self.obstacles], axis=1)
-        out = np.empty((p.shape[0], len(self.obstacles), 3))
-        out[:, self._aligned] = self._boxes.closest_point(p)
+        closest = np.empty((p.shape[0], len(self.obstacles), 3))
+        distance = np.empty((p.shape[0], len(self.obstacles)))
+        for idx, batch in self._groups:
+            closest[:, idx], distance[:, idx] = batch.closest_and_distance(p)
         for i in self._rest:
-            out[:, i] = self.obstacles[i].closest_point(p)
-        return out
+            closest[:, i] = self.obstacles[i].closest_point(p)
+            distance[:, i] = self.obstacles[i].signed_distance(p)
+        return closest, distance
 
     def min_clearance(self, points_m: npt.ArrayLike) -> FloatArray:
         """Smallest signed distance (M,) to any obstacle; +inf where there are none."""
@@ -384,6 +396,14 @@ class ObstacleField:
             o_lo, o_hi = obs.bounds()
             lo, hi = np.minimum(lo, o_lo), np.maximum(hi, o_hi)
         return lo, hi
+
+
+class _Batch(Protocol):
+    """Obstacles of one kind queried together: (M, n) and (M, n, 3) answers."""
+
+    def signed_distance(self, p: FloatArray) -> FloatArray: ...
+
+    def closest_and_distance(self, p: FloatArray) -> tuple[FloatArray, FloatArray]: ...
 
 
 class _AlignedBoxes:
@@ -412,11 +432,67 @@ class _AlignedBoxes:
             local = np.where(inside, pushed, local)
         return local + self.centre_m
 
+    def closest_and_distance(self, p: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return self.closest_point(p), self.signed_distance(p)
+
     def signed_distance(self, p: FloatArray) -> FloatArray:
         excess = np.abs(self._local(p)) - self.half_m
         outside = np.sqrt(np.add.reduce(np.square(np.maximum(excess, 0.0)), axis=2))
         inside = np.minimum(np.max(excess, axis=2), 0.0)
         return outside + inside
+
+
+class _Cylinders:
+    """Several cylinders queried at once: the floats of each `Cylinder`'s own query, each
+    operation elementwise over (M, n) (its `_unit_rows` on two components, its `_excess`)."""
+
+    def __init__(self, cylinders: Sequence[Cylinder]) -> None:
+        self.centre_m = np.array([c.centre_m for c in cylinders], dtype=np.float64)  # (n, 3)
+        self.radius_m = np.array([c.radius_m for c in cylinders], dtype=np.float64)  # (n,)
+        self.height_m = np.array([c.height_m for c in cylinders], dtype=np.float64)  # (n,)
+        self.half_h_m = self.height_m / 2.0
+
+    def _radial_axial(
+        self, p: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Unit radial direction (x, y), radial distance, height above the base, (M, n) each,
+        and the offset from the centres (M, n, 3)."""
+        d = p[:, None, :] - self.centre_m
+        dx, dy = d[..., 0], d[..., 1]
+        # Cylinder._radial_axial's `_unit_rows` of (dx, dy), fallback (1, 0).
+        scale = np.maximum(np.abs(dx), np.abs(dy))
+        safe = scale > 0.0
+        wx = np.divide(dx, scale, out=np.zeros_like(dx), where=safe)
+        wy = np.divide(dy, scale, out=np.zeros_like(dy), where=safe)
+        n = np.sqrt(wx * wx + wy * wy)
+        ux = np.where(safe, np.divide(wx, n, out=np.zeros_like(wx), where=safe), 1.0)
+        uy = np.where(safe, np.divide(wy, n, out=np.zeros_like(wy), where=safe), 0.0)
+        return ux, uy, np.hypot(dx, dy), d[..., 2], d
+
+    def _signed(self, ex_r: FloatArray, ex_z: FloatArray) -> FloatArray:
+        outside = np.hypot(np.maximum(ex_r, 0.0), np.maximum(ex_z, 0.0))
+        return outside + np.minimum(np.maximum(ex_r, ex_z), 0.0)
+
+    def signed_distance(self, p: FloatArray) -> FloatArray:
+        d = p[:, None, :] - self.centre_m
+        r = np.hypot(d[..., 0], d[..., 1])
+        ex_r, ex_z = r - self.radius_m, np.abs(d[..., 2] - self.half_h_m) - self.half_h_m
+        return self._signed(ex_r, ex_z)
+
+    def closest_and_distance(self, p: FloatArray) -> tuple[FloatArray, FloatArray]:
+        ux, uy, r, z, d = self._radial_axial(p)
+        ex_r, ex_z = r - self.radius_m, np.abs(z - self.half_h_m) - self.half_h_m
+        inside = (ex_r <= 0.0) & (ex_z <= 0.0)
+        to_side = inside & (ex_r >= ex_z)
+        to_cap = inside & ~to_side
+        cap_z = np.where(z >= self.half_h_m, self.height_m, 0.0)
+        r_out = np.where(to_side, self.radius_m, np.minimum(r, self.radius_m))
+        z_out = np.where(to_cap, cap_z, np.clip(z, 0.0, self.height_m))
+        closest = np.empty_like(d)
+        closest[..., 0] = ux * r_out + self.centre_m[:, 0]
+        closest[..., 1] = uy * r_out + self.centre_m[:, 1]
+        closest[..., 2] = z_out + self.centre_m[:, 2]
+        return closest, self._signed(ex_r, ex_z)
 
 
 def sense(
@@ -431,6 +507,6 @@ def sense(
     """
     if math.isnan(range_m) or range_m < 0.0:
         raise ValueError(f"range_m must be >= 0, got {range_m!r}")
-    points_m = field.closest_points(pos_m)
-    mask = field.signed_distance(pos_m) <= range_m
+    points_m, distance_m = field.closest_and_distance(pos_m)
+    mask = distance_m <= range_m
     return np.where(mask[..., None], points_m, 0.0), mask

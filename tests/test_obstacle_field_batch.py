@@ -1,5 +1,6 @@
-"""ObstacleField's batched queries (axis-aligned boxes together) give each obstacle's own
-answers, bit for bit: inside, outside, on faces and at box centres."""
+"""ObstacleField's batched queries (axis-aligned boxes together, cylinders together) give each
+obstacle's own answers, bit for bit: inside, outside, on faces, at box centres and on a
+cylinder's axis."""
 
 from __future__ import annotations
 
@@ -35,6 +36,31 @@ def test_field_queries_equal_per_obstacle_queries(seed: int) -> None:
     assert np.array_equal(field.closest_points(p), want_points)
     assert np.array_equal(field.signed_distance(p), want_dist)
     assert (field.signed_distance(p) < 0).any()  # some points are inside
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_cylinders_together_equal_each_cylinder(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    cylinders = [
+        Cylinder(tuple(rng.uniform(-20.0, 20.0, 3)), rng.uniform(0.5, 6.0), rng.uniform(1.0, 40.0))
+        for _ in range(int(rng.integers(2, 12)))
+    ]
+    obstacles = [*cylinders, Box((0.0, 0.0, 0.0), (3.0, 3.0, 3.0)), Sphere((5.0, 5.0, 5.0), 1.0)]
+    field = ObstacleField(tuple(obstacles))
+    p = rng.uniform(-30.0, 30.0, (400, 3))
+    c = cylinders[0]
+    p[0] = c.centre_m  # on the axis, at the base: the degenerate tie
+    p[1] = np.add(c.centre_m, (0.0, 0.0, c.height_m / 2.0))  # on the axis, half way up
+    p[2] = np.add(c.centre_m, (c.radius_m, 0.0, c.height_m))  # on the rim
+    p[3] = np.add(c.centre_m, (1e-300, 0.0, 1.0))  # a subnormal radial offset
+    p[4:40] = np.asarray(c.centre_m) + rng.uniform(-1.0, 1.0, (36, 3)) * (c.radius_m, c.radius_m, 0)
+    want_points = np.stack([o.closest_point(p) for o in obstacles], axis=1)
+    want_dist = np.stack([o.signed_distance(p) for o in obstacles], axis=1)
+    points, dist = field.closest_and_distance(p)
+    assert np.array_equal(points, want_points) and np.array_equal(dist, want_dist)
+    assert np.array_equal(field.closest_points(p), want_points)
+    assert np.array_equal(field.signed_distance(p), want_dist)
+    assert (dist[:, : len(cylinders)] < 0).any()  # some points are inside a cylinder
 
 
 def test_field_pickles_and_compares_by_its_obstacles() -> None:
