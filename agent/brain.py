@@ -244,7 +244,9 @@ class Brains:
         own_rows = np.arange(self.ids.shape[0])
         obs = self.obstacles.update(pos_m, own_rows, sensed_points_m, sensed_mask, now_s, stale)
         if len(inbox_rows):
-            obs = obs.update(pos_m, inbox_rows, inp.inbox_points_m, inp.inbox_mask, now_s, stale)
+            obs = obs.update(
+                pos_m, inbox_rows, inp.inbox_points_m, inp.inbox_mask, now_s, stale, inp.inbox_index
+            )
         self.obstacles = obs
         if self.swapping:
             st = self.structure

@@ -50,7 +50,8 @@ class TickInput:
 
     B agent rows, O obstacle slots, M delivered messages, K distinct broadcasts. Message m goes to
     row `inbox_rows[m]` and is `inbox[m]`, or `inbox[inbox_index[m]]` when an index is given (one
-    broadcast delivered to many rows); `inbox_points_m` and `inbox_mask` have one row per message.
+    broadcast delivered to many rows); `inbox_points_m` and `inbox_mask` are indexed the same
+    way (one row per message, or one per broadcast with `inbox_index`).
     Positions and velocities in the world frame (x east, y north, z up)."""
 
     now_s: float  # the agents' time: simulated (lockstep) or wall-clock seconds (realtime)
@@ -60,8 +61,8 @@ class TickInput:
     sensed_mask: np.ndarray  # (B, O) which readings are valid
     inbox_rows: np.ndarray  # (M,) int64 receiving row of each message
     inbox: PeerState  # (M,) or (K,) with `inbox_index`
-    inbox_points_m: np.ndarray  # (M, O, 3) the obstacle readings each message carries
-    inbox_mask: np.ndarray  # (M, O)
+    inbox_points_m: np.ndarray  # (M, O, 3) or (K, O, 3): the obstacle readings each carries
+    inbox_mask: np.ndarray  # (M, O) or (K, O)
     inbox_index: np.ndarray | None = None  # (M,) int64 into `inbox`, or None: message m is row m
 
 

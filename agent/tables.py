@@ -239,34 +239,67 @@ class ObstacleTable:
         mask: np.ndarray,
         now_s: float,
         stale_after_s: float,
+        index: np.ndarray | None = None,
     ) -> ObstacleTable:
         """Offer readings `points_m` (M, O, 3) with `mask` (M, O) to `rows` (M,).
 
+        With `index` (M,), reading m is `points_m[index[m]]`, `mask[index[m]]`: one broadcast's
+        readings delivered to many rows are then not copied once per receiver.
+
         Readings come from the owner's own sensor or from peers' broadcasts. Per (row, obstacle),
-        among the fresh entry and the offered points the one closest to the owner wins.
+        among the fresh entry and the offered points the one closest to the owner wins (the
+        first offered among equally close ones; an offer as close as the entry replaces it).
         """
         fresh = self.valid & (now_s - self.received_s <= stale_after_s)
         point = self.point_m.copy()
         received = np.where(fresh, self.received_s, -np.inf)
         best = np.where(fresh, norm(point - owner_pos_m[:, None, :]), np.inf)
         width = min(self.capacity, points_m.shape[1])
-        m, o = np.nonzero(mask[:, :width])  # every offered (reading, obstacle), by reading
+        rows = np.asarray(rows, dtype=np.int64)
+        m, o, src = _offers(mask[:, :width], rows.shape[0], index)  # (reading, obstacle), by m
         if m.shape[0]:
-            r = np.asarray(rows, dtype=np.int64)[m]
-            p = points_m[m, o]
+            r = rows[m]
+            p = points_m[src, o]
             d = norm(p - owner_pos_m[r])
-            # Per (row, obstacle) the closest offered point, the first offered among equals.
+            # Per (row, obstacle): the closest offered point, the first offered among equals
+            # (a stable sort by key keeps the offer order within a key).
             key = r * width + o
-            order = np.lexsort((d, key))
-            key = key[order]
-            first = np.ones(key.shape, dtype=np.bool_)
-            first[1:] = key[1:] != key[:-1]
-            pick = order[first]
+            if (key[1:] > key[:-1]).all():  # one offer per key (an agent's own sensor)
+                pick = np.arange(key.shape[0])
+            else:
+                order = np.argsort(key, kind="stable")
+                key, d_sorted = key[order], d[order]
+                change = key[1:] != key[:-1]
+                least = np.minimum.reduceat(d_sorted, np.flatnonzero(np.append(True, change)))
+                seg = np.cumsum(np.append(False, change))
+                hit = np.flatnonzero(d_sorted == least[seg])
+                pick = order[hit[np.append(True, seg[hit][1:] != seg[hit][:-1])]]
             r, o, d = r[pick], o[pick], d[pick]
             better = d <= best[r, o]
             r, o, pick = r[better], o[better], pick[better]
             point[r, o], best[r, o], received[r, o] = p[pick], d[better], now_s
         return ObstacleTable(point_m=point, valid=np.isfinite(best), received_s=received)
+
+
+def _offers(
+    mask: np.ndarray, messages: int, index: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(message m, obstacle o, row of `mask` read) of every offered reading, by message then
+    obstacle: `np.nonzero` of the per-message mask, built from the mask's own rows when the
+    messages index them."""
+    if index is None:
+        m, o = np.nonzero(mask)
+        return m, o, m
+    index = np.asarray(index, dtype=np.int64)
+    sm, so = np.nonzero(mask)  # each broadcast's offered obstacles, by broadcast
+    count = np.bincount(sm, minlength=mask.shape[0])
+    start = np.cumsum(count) - count
+    per = count[index]  # offers per message
+    total = int(per.sum())
+    m = np.repeat(np.arange(messages), per)
+    within = np.arange(total) - np.repeat(np.cumsum(per) - per, per)
+    at = np.repeat(start[index], per) + within
+    return m, so[at], sm[at]
 
 
 @dataclass(frozen=True)

@@ -209,7 +209,7 @@ def _tick(
         in_pts, in_mask = points[:0], mask[:0]
     else:
         inbox = outbox.broadcast
-        in_pts, in_mask = outbox.obstacle_points_m[cols], outbox.obstacle_mask[cols]
+        in_pts, in_mask = outbox.obstacle_points_m, outbox.obstacle_mask  # indexed by `cols`
     return brains.tick(
         TickInput(
             now_s=now_s,

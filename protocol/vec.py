@@ -1,8 +1,10 @@
 """Row norms of 3-vectors, the arithmetic of `np.linalg.norm(x, axis=-1)` without its overhead.
 
-`norm(x)` is sqrt(x0^2 + x1^2 + x2^2) summed in the same order as numpy's `linalg.norm`, so it
-returns the same floats (tests/test_vec.py); it skips the argument checks and dispatch that cost
-more than the arithmetic on the small arrays of one agent's tick.
+`norm(x)` is sqrt(x0^2 + x1^2 + x2^2) summed in the same order as numpy's `linalg.norm`
+((x0^2 + x1^2) + x2^2, as its `add.reduce` over a last axis of length 3 sums), so it returns the
+same floats (tests/test_vec.py); it skips the argument checks and dispatch that cost more than the
+arithmetic on the small arrays of one agent's tick, and for 3-vectors the reduction over a short
+last axis (several times slower than three elementwise products and two sums).
 
 This module imports numpy only.
 """
@@ -16,4 +18,7 @@ __all__ = ["norm"]
 
 def norm(x: np.ndarray) -> np.ndarray:
     """The Euclidean norm of `x` (..., K) along its last axis, float64."""
+    if x.shape[-1] == 3:
+        a, b, c = x[..., 0], x[..., 1], x[..., 2]
+        return np.sqrt(a * a + b * b + c * c)
     return np.sqrt(np.add.reduce(x * x, axis=-1))

@@ -436,8 +436,8 @@ def _fly_three(rally: bool, seconds: float) -> tuple[list[np.ndarray], list[np.n
                 sensed_mask=np.zeros((3, 1), bool),
                 inbox_rows=rows,
                 inbox=inbox,
-                inbox_points_m=np.zeros((len(cols), 1, 3)),
-                inbox_mask=np.zeros((len(cols), 1), bool),
+                inbox_points_m=np.zeros((len(inbox), 1, 3)),
+                inbox_mask=np.zeros((len(inbox), 1), bool),
                 inbox_index=cols,
             )
         )

@@ -4,8 +4,10 @@ and the three private tables by radius."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from agent.tables import ObstacleTable, PeerState, PeerTable, classify
+from protocol.vec import norm
 
 STALE_S = 1.0
 
@@ -225,6 +227,60 @@ def test_obstacle_rows_are_independent() -> None:
     owners = [(0.0, 0.0, 0.0), (100.0, 0.0, 0.0)]
     t = offer(ObstacleTable.empty(2, 1), owners, [1], [[(101.0, 0, 0)]], [[True]], 0.0)
     np.testing.assert_array_equal(t.valid, [[False], [True]])
+
+
+def _update_reference(
+    t: ObstacleTable,
+    owner: np.ndarray,
+    r: np.ndarray,
+    pts: np.ndarray,
+    mask: np.ndarray,
+    now: float,
+) -> ObstacleTable:
+    """ObstacleTable.update's rule one (row, obstacle) at a time: the closest offer (the first
+    among equals) replaces the fresh entry when it is no farther."""
+    point, received = t.point_m.copy(), t.received_s.copy()
+    valid = t.valid & (now - t.received_s <= STALE_S)
+    for b in range(t.valid.shape[0]):
+        for o in range(min(t.capacity, pts.shape[1])):
+            offers = [(float(norm(pts[m, o] - owner[b])), m) for m in range(r.shape[0])]
+            offers = [(d, m) for d, m in offers if r[m] == b and mask[m, o]]
+            if not offers:
+                continue
+            d, m = min(offers)  # the smallest distance, then the first offered
+            if not valid[b, o] or d <= float(norm(point[b, o] - owner[b])):
+                point[b, o], received[b, o], valid[b, o] = pts[m, o], now, True
+    return ObstacleTable(point_m=point, valid=valid, received_s=np.where(valid, received, -np.inf))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_obstacle_update_equals_one_offer_at_a_time(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    b, cap = int(rng.integers(1, 6)), int(rng.integers(1, 5))
+    t = ObstacleTable.empty(b, cap)
+    for step in range(4):
+        now = 0.4 * step
+        owner = rng.uniform(-5.0, 5.0, (b, 3))
+        m, width = int(rng.integers(0, 12)), int(rng.integers(1, cap + 2))
+        r = rng.integers(0, b, m)
+        if step % 2:
+            r = np.sort(r)
+        # Few distinct points on a coarse grid: equal distances and repeated offers are common.
+        # Message j carries broadcast `index[j]`'s readings (one broadcast, several receivers).
+        k = int(rng.integers(1, 6))
+        index = rng.integers(0, k, m)
+        b_pts = rng.integers(-2, 3, (k, width, 3)).astype(np.float64)
+        b_mask = rng.random((k, width)) < 0.6
+        pts, mask = b_pts[index], b_mask[index]
+        want = _update_reference(t, owner, r, pts, mask, now)
+        by_index = t.update(owner, r, b_pts, b_mask, now, STALE_S, index)
+        t = t.update(owner, r, pts, mask, now, STALE_S)
+        for got in (t, by_index):
+            np.testing.assert_array_equal(got.point_m, t.point_m)
+            np.testing.assert_array_equal(got.received_s, t.received_s)
+        np.testing.assert_array_equal(t.valid, want.valid)
+        np.testing.assert_array_equal(t.point_m[t.valid], want.point_m[want.valid])
+        np.testing.assert_array_equal(t.received_s[t.valid], want.received_s[want.valid])
 
 
 # --------------------------------------------------------------------------- classify

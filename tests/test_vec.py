@@ -17,6 +17,13 @@ def test_norm_is_linalg_norm_bit_for_bit(shape: tuple[int, ...]) -> None:
     assert np.array_equal(norm(sliced), np.linalg.norm(sliced, axis=-1))
 
 
+def test_norm_of_3_vectors_across_magnitudes_is_linalg_norm() -> None:
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(200_000, 3)) * 10.0 ** rng.uniform(-160.0, 140.0, size=(200_000, 1))
+    x[:10] = [[1e-310, 3e-320, 0.0]] * 10  # subnormal components
+    assert np.array_equal(norm(x), np.linalg.norm(x, axis=-1))
+
+
 def test_norm_of_zero_and_inf() -> None:
     x = np.array([[0.0, 0.0, 0.0], [np.inf, 0.0, 1.0]])
     assert norm(x).tolist() == [0.0, np.inf]
