@@ -46,6 +46,7 @@ from protocol.types import Mode
 __all__ = [
     "assign_tick",
     "members_changed",
+    "SlotFrame",
     "SwapState",
     "SwapTiming",
     "exchange_gain",
@@ -128,19 +129,7 @@ def assign_tick(
         return state, slot
     f = formation
     claims = peer_slots(peers, f.shape, offsets_m.shape[0], f.spacing_m, f.line_axis)
-    c, s = np.cos(heading_rad)[:, None], np.sin(heading_rad)[:, None]
-    ox, oy = offsets_m[None, :, 0], offsets_m[None, :, 1]
-    world = (
-        np.stack(
-            [
-                c * ox - s * oy,
-                s * ox + c * oy,
-                np.broadcast_to(offsets_m[None, :, 2], c.shape[:1] + ox.shape[1:]),
-            ],
-            -1,
-        )
-        + centre_m[:, None, :]
-    )
+    world = SlotFrame(centre_m, heading_rad, offsets_m)
     return swap_tick(
         state,
         slot,
@@ -154,6 +143,27 @@ def assign_tick(
         started & formation_mode,
         peers.entries.mode == Mode.FORMATION,
     )
+
+
+@dataclass(frozen=True)
+class SlotFrame:
+    """Each row's structure (centre (B, 3), heading (B,)) and every slot's offset (N, 3): where
+    a row places any slot, computed for the slots asked for only."""
+
+    centre_m: np.ndarray
+    heading_rad: np.ndarray
+    offsets_m: np.ndarray
+
+    def world(self, rows: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """(..., 3) slot `slots` of row `rows` (broadcast together) in the world frame."""
+        c, s = np.cos(self.heading_rad)[rows], np.sin(self.heading_rad)[rows]
+        o, centre = self.offsets_m[slots], self.centre_m[rows]
+        ox, oy = o[..., 0], o[..., 1]
+        out = np.empty(np.broadcast(rows, slots).shape + (3,))
+        out[..., 0] = (c * ox - s * oy) + centre[..., 0]
+        out[..., 1] = (s * ox + c * oy) + centre[..., 1]
+        out[..., 2] = o[..., 2] + centre[..., 2]
+        return out
 
 
 def members_changed(
@@ -259,7 +269,7 @@ def swap_tick(
     timing: SwapTiming,
     ids: np.ndarray,
     pos_m: np.ndarray,
-    slots_world_m: np.ndarray,
+    slots_world_m: SlotFrame,
     peers: PeerTable,
     claims: np.ndarray,
     may_initiate: np.ndarray,
@@ -267,11 +277,11 @@ def swap_tick(
 ) -> tuple[SwapState, np.ndarray]:
     """One tick of the exchange rounds; returns the new state and the (B,) slots.
 
-    `slots_world_m` (B, N, 3): every slot in each row's own structure; `claims` (B, C) the peers'
-    slots (`peer_slots`); `may_initiate` (B,) rows that may start an exchange (structure up, not
-    avoiding); `peer_may_swap` (B, C) peers that may take part (in formation mode). A row acts
-    on its first tick in each phase; a tick late enough to skip a phase is safe: each decision
-    rests on messages stamped after the phase that makes it final (`_settle`)."""
+    `slots_world_m`: every slot in each row's own structure (`SlotFrame`); `claims` (B, C) the
+    peers' slots (`peer_slots`); `may_initiate` (B,) rows that may start an exchange (structure
+    up, not avoiding); `peer_may_swap` (B, C) peers that may take part (in formation mode). A
+    row acts on its first tick in each phase; a tick late enough to skip a phase is safe: each
+    decision rests on messages stamped after the phase that makes it final (`_settle`)."""
     k = int(np.floor(now_s / timing.phase_s + 1e-9))
     act = state.phase != k
     if not act.any():
@@ -343,7 +353,7 @@ def _initiate(
     timing: SwapTiming,
     ids: np.ndarray,
     pos_m: np.ndarray,
-    slots_world_m: np.ndarray,
+    slots_world_m: SlotFrame,
     peers: PeerTable,
     claims: np.ndarray,
     eligible: np.ndarray,
@@ -365,8 +375,8 @@ def _initiate(
         return s, slot
     cand = eligible & ~initiators(sender, rnd) & (claims != slot[:, None])
     rows = np.arange(slot.shape[0])
-    own_slot = slots_world_m[rows, slot]
-    peer_slot = np.take_along_axis(slots_world_m, np.maximum(claims, 0)[..., None], axis=1)
+    own_slot = slots_world_m.world(rows, slot)
+    peer_slot = slots_world_m.world(rows[:, None], np.maximum(claims, 0))
     gain = exchange_gain(
         timing.objective,
         pos_m,
