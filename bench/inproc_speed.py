@@ -10,7 +10,8 @@ of peers within the broadcast radius. `--scenario FILE` adds a row per scenario 
 it is (e.g. an environment of bench/environments.py written with `--write-toml`), cut to
 `--frames` frames. `--against DIR` measures every row twice, in fresh processes taking turns:
 once with this tree and once with the tree at DIR (for instance an unmodified checkout), and
-prints the ratio of the CPU times.
+prints the ratio of the CPU times; `--rounds K` takes K turns each (this tree, DIR, this tree,
+...) and prints the medians, with the machine's load average before and after each row.
 """
 
 from __future__ import annotations
@@ -125,6 +126,7 @@ def main() -> None:
     )
     ap.add_argument("--scenario", nargs="*", default=[], help="scenario files to fly as well")
     ap.add_argument("--against", type=Path, help="a second tree to measure every row with")
+    ap.add_argument("--rounds", type=int, default=1, help="turns per tree with --against")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # one row, as JSON, printed as JSON
     args = ap.parse_args()
     if args.one:
@@ -145,11 +147,28 @@ def main() -> None:
         if args.against is None:
             print(line(label, measure(row, args.frames)), flush=True)
             continue
-        here = in_subprocess(HERE, row, args.frames)
-        there = in_subprocess(args.against, row, args.frames)
+        load = os.getloadavg()[0]
+        turns: dict[str, list[dict[str, Any]]] = {"this": [], "against": []}
+        for _ in range(max(args.rounds, 1)):
+            turns["this"].append(in_subprocess(HERE, row, args.frames))
+            turns["against"].append(in_subprocess(args.against, row, args.frames))
+        here, there = (_median(turns[k]) for k in ("this", "against"))
         print(line(f"{label} this", here), flush=True)
         print(line(f"{label} against", there), flush=True)
-        print(f"{'':>16} CPU per frame: {there['cpu_s'] / here['cpu_s']:.2f} x faster", flush=True)
+        print(
+            f"{'':>16} CPU per frame: {there['cpu_s'] / here['cpu_s']:.2f} x faster, wall "
+            f"{there['wall_s'] / here['wall_s']:.2f} x (median of {len(turns['this'])}; load "
+            f"average {load:.1f} -> {os.getloadavg()[0]:.1f})",
+            flush=True,
+        )
+
+
+def _median(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run of median CPU time, with the median wall time of all runs."""
+    by_cpu = sorted(runs, key=lambda r: float(r["cpu_s"]))
+    mid = dict(by_cpu[len(by_cpu) // 2])
+    mid["wall_s"] = float(np.median([r["wall_s"] for r in runs]))
+    return mid
 
 
 if __name__ == "__main__":
