@@ -210,20 +210,27 @@ def peer_slots(
 ) -> np.ndarray:
     """(B, C) the slot (of `count`) each peer flies to, read off its broadcast; -1 where it has
     no structure or its ideal position is farther than D/2 from every slot (slots are at least
-    D apart, so at most one is that near)."""
+    D apart, so at most one is that near). Entries of one broadcast (a sender's sequence
+    number) hold the same values in every row that heard it: each is read once."""
     e = peers.entries
     ok = peers.valid & e.structure_ok
     out = np.full(ok.shape, -1, dtype=np.int64)
     if not ok.any() or count < 1:
         return out
-    rel = (e.pos_m + e.error_m - e.centre_m)[ok]
-    h = e.heading_rad[ok]
+    at = np.flatnonzero(ok)
+    sender, seq = e.sender.reshape(-1)[at], e.seq.reshape(-1)[at]
+    key = sender * (int(seq.max()) + 1) + seq
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    at = at[first]
+    pos, err, centre = (x.reshape(-1, 3)[at] for x in (e.pos_m, e.error_m, e.centre_m))
+    rel = pos + err - centre
+    h = e.heading_rad.reshape(-1)[at]
     c, s = np.cos(h), np.sin(h)
     local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], -1)
     idx = nearest_slot(shape, local, count, spacing_m, line_axis)
     near = slot_offsets(shape, idx, np.full(idx.shape, count), spacing_m, line_axis)
     hit = ((local - near) ** 2).sum(-1) <= (0.5 * spacing_m) ** 2
-    out[ok] = np.where(hit, idx, -1)
+    out[ok] = np.where(hit, idx, -1)[inverse.reshape(-1)]
     return out
 
 
