@@ -20,7 +20,7 @@ import numpy as np
 
 from protocol.scenario import AlgorithmConfig, AvoidanceLaw, FormationLaw, ObstacleRepulsion
 from protocol.types import Mode
-from protocol.vec import norm
+from protocol.vec import dot, norm
 
 __all__ = [
     "ControlInput",
@@ -164,11 +164,11 @@ def escape(
     at the goal speed. Zero where there is no repulsion.
     """
     n_hat, f = _unit(repulsion)
-    into = np.minimum((goal_vel_m_s * n_hat).sum(-1), 0.0)
+    into = np.minimum(dot(goal_vel_m_s, n_hat), 0.0)
     tangential = goal_vel_m_s - into[:, None] * n_hat
     speed = norm(goal_vel_m_s)
     blocked = np.clip(1.0 - norm(tangential) / np.maximum(speed, _EPS), 0, 1)
-    pref_t = preferred - (preferred * n_hat).sum(-1)[:, None] * n_hat
+    pref_t = preferred - dot(preferred, n_hat)[:, None] * n_hat
     pref_u, _ = _unit(pref_t)
     out = weight * (tangential + (blocked * speed)[:, None] * pref_u)
     return np.where((f > _EPS)[:, None], out, 0.0)
@@ -206,7 +206,7 @@ def brake(
     allowed = np.sqrt(2.0 * accel_m_s2 * np.clip(d - margin_m, 0.0, None))
     other: np.ndarray | float = 0.0
     if points_vel_m_s is not None:
-        other = (points_vel_m_s * n_hat).sum(-1)
+        other = dot(points_vel_m_s, n_hat)
     # Alternating projections onto the half-spaces {v : v.n_k - other_k <= allowed_k}: each
     # pass removes the largest remaining excess of every row; a few passes settle them all.
     # A row with no excess left keeps its velocity in every later pass: it leaves the passes
@@ -215,7 +215,7 @@ def brake(
     act = np.arange(v.shape[0])
     sub_v, sub_n, sub_mask, sub_allowed, sub_other = v, n_hat, mask, allowed, other
     for _ in range(_BRAKE_PASSES):
-        closing = (sub_v[:, None, :] * sub_n).sum(-1)
+        closing = dot(sub_v[:, None, :], sub_n)
         excess = np.where(sub_mask, closing - sub_other - sub_allowed, 0.0)
         worst = np.argmax(excess, axis=1)
         rows = np.arange(act.shape[0])
@@ -231,7 +231,7 @@ def brake(
             if isinstance(sub_other, np.ndarray):
                 sub_other = sub_other[going]
     # Projections converge slowly between nearly opposed faces: scale what is still too fast.
-    closing = (v[:, None, :] * n_hat).sum(-1)
+    closing = dot(v[:, None, :], n_hat)
     over = mask & (closing - other - allowed > 1e-12) & (closing > 0)
     if over.any():
         ratio = np.where(over, (allowed + other) / np.maximum(closing, _EPS), 1.0)
