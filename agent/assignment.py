@@ -57,6 +57,7 @@ __all__ = [
 ]
 
 NONE, INITIATOR, RECEIVER = 0, 1, 2
+_READ_ONCE_FROM = 256  # peer entries above which `peer_slots` reads each broadcast once
 PHASES = 4
 
 
@@ -218,10 +219,12 @@ def peer_slots(
     if not ok.any() or count < 1:
         return out
     at = np.flatnonzero(ok)
-    sender, seq = e.sender.reshape(-1)[at], e.seq.reshape(-1)[at]
-    key = sender * (int(seq.max()) + 1) + seq
-    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-    at = at[first]
+    inverse: np.ndarray | None = None
+    if at.shape[0] > _READ_ONCE_FROM:
+        sender, seq = e.sender.reshape(-1)[at], e.seq.reshape(-1)[at]
+        key = sender * (int(seq.max()) + 1) + seq
+        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        at = at[first]
     pos, err, centre = (x.reshape(-1, 3)[at] for x in (e.pos_m, e.error_m, e.centre_m))
     rel = pos + err - centre
     h = e.heading_rad.reshape(-1)[at]
@@ -230,7 +233,8 @@ def peer_slots(
     idx = nearest_slot(shape, local, count, spacing_m, line_axis)
     near = slot_offsets(shape, idx, np.full(idx.shape, count), spacing_m, line_axis)
     hit = ((local - near) ** 2).sum(-1) <= (0.5 * spacing_m) ** 2
-    out[ok] = np.where(hit, idx, -1)[inverse.reshape(-1)]
+    slots = np.where(hit, idx, -1)
+    out[ok] = slots if inverse is None else slots[inverse.reshape(-1)]
     return out
 
 
