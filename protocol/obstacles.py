@@ -305,6 +305,10 @@ def _build(cfg: ObstacleConfig) -> Obstacle:
     return Union(tuple(_build(part) for part in cfg.parts))
 
 
+# The last `ObstacleField.closest_and_distance` query: (obstacles, points' bytes, answers).
+_LAST: list[tuple[tuple[Obstacle, ...], bytes, FloatArray, FloatArray]] = []
+
+
 @dataclass(frozen=True)
 class ObstacleField:
     """All obstacles of a world; an obstacle's id is its index in `obstacles`.
@@ -373,8 +377,16 @@ class ObstacleField:
         return self.closest_and_distance(points_m)[0]
 
     def closest_and_distance(self, points_m: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """`closest_points` and `signed_distance` together, sharing their work."""
+        """`closest_points` and `signed_distance` together, sharing their work (read-only
+        arrays). The last answer is kept for the next query of equal obstacles from the same
+        points: in one in-process frame the world's sensor and the agents' obstacle map read
+        the same parts from the same positions."""
         p = as_points(points_m)
+        key = p.tobytes()
+        if _LAST and _LAST[0][1] == key:
+            obstacles, _, closest, distance = _LAST[0]
+            if obstacles is self.obstacles or obstacles == self.obstacles:
+                return closest, distance
         closest = np.empty((p.shape[0], len(self.obstacles), 3))
         distance = np.empty((p.shape[0], len(self.obstacles)))
         for idx, batch in self._groups:
@@ -382,6 +394,8 @@ class ObstacleField:
         for i in self._rest:
             closest[:, i] = self.obstacles[i].closest_point(p)
             distance[:, i] = self.obstacles[i].signed_distance(p)
+        closest.flags.writeable = distance.flags.writeable = False
+        _LAST[:] = [(self.obstacles, key, closest, distance)]
         return closest, distance
 
     def min_clearance(self, points_m: npt.ArrayLike) -> FloatArray:

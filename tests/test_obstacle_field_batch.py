@@ -71,3 +71,16 @@ def test_field_pickles_and_compares_by_its_obstacles() -> None:
     assert back == field and repr(back) == repr(field)
     p = np.array([[0.2, 0.1, 0.0], [9.0, 1.0, 1.0]])
     assert np.array_equal(back.closest_points(p), field.closest_points(p))
+
+
+def test_the_last_answer_serves_equal_obstacles_only() -> None:
+    make = lambda r: ObstacleField((Cylinder((0.0, 0.0, 0.0), r, 9.0), Box((9.0, 0, 0), (2, 2, 2))))  # noqa: E731
+    p = np.array([[5.0, 1.0, 2.0], [0.5, 0.0, 3.0]])
+    first, again, other = make(2.0), make(2.0), make(3.0)
+    c1, d1 = first.closest_and_distance(p)
+    c2, d2 = again.closest_and_distance(p)  # equal obstacles, another field: the same answer
+    assert c2 is c1 and d2 is d1 and not c1.flags.writeable
+    c3, d3 = other.closest_and_distance(p)  # other obstacles, the same points: computed
+    assert d3[0, 0] == pytest.approx(d1[0, 0] - 1.0)
+    assert np.array_equal(other.closest_and_distance(p + 1.0)[1], other.signed_distance(p + 1.0))
+    assert np.array_equal(make(2.0).closest_and_distance(p)[0], first.closest_points(p))
