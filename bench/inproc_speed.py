@@ -12,6 +12,8 @@ it is (e.g. an environment of bench/environments.py written with `--write-toml`)
 once with this tree and once with the tree at DIR (for instance an unmodified checkout), and
 prints the ratio of the CPU times; `--rounds K` takes K turns each (this tree, DIR, this tree,
 ...) and prints the medians, with the machine's load average before and after each row.
+`--one '{"scenario": FILE}'` (or `'{"agents": N, "radius_m": R}'`) flies one row in this process
+and prints it as JSON: under `valgrind --tool=callgrind` it gives a load-independent count.
 """
 
 from __future__ import annotations
