@@ -46,6 +46,7 @@ from protocol.types import Mode
 __all__ = [
     "assign_tick",
     "members_changed",
+    "SlotFrame",
     "SwapState",
     "SwapTiming",
     "exchange_gain",
@@ -56,6 +57,7 @@ __all__ = [
 ]
 
 NONE, INITIATOR, RECEIVER = 0, 1, 2
+_READ_ONCE_FROM = 256  # peer entries above which `peer_slots` reads each broadcast once
 PHASES = 4
 
 
@@ -128,19 +130,7 @@ def assign_tick(
         return state, slot
     f = formation
     claims = peer_slots(peers, f.shape, offsets_m.shape[0], f.spacing_m, f.line_axis)
-    c, s = np.cos(heading_rad)[:, None], np.sin(heading_rad)[:, None]
-    ox, oy = offsets_m[None, :, 0], offsets_m[None, :, 1]
-    world = (
-        np.stack(
-            [
-                c * ox - s * oy,
-                s * ox + c * oy,
-                np.broadcast_to(offsets_m[None, :, 2], c.shape[:1] + ox.shape[1:]),
-            ],
-            -1,
-        )
-        + centre_m[:, None, :]
-    )
+    world = SlotFrame(centre_m, heading_rad, offsets_m)
     return swap_tick(
         state,
         slot,
@@ -154,6 +144,27 @@ def assign_tick(
         started & formation_mode,
         peers.entries.mode == Mode.FORMATION,
     )
+
+
+@dataclass(frozen=True)
+class SlotFrame:
+    """Each row's structure (centre (B, 3), heading (B,)) and every slot's offset (N, 3): where
+    a row places any slot, computed for the slots asked for only."""
+
+    centre_m: np.ndarray
+    heading_rad: np.ndarray
+    offsets_m: np.ndarray
+
+    def world(self, rows: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """(..., 3) slot `slots` of row `rows` (broadcast together) in the world frame."""
+        c, s = np.cos(self.heading_rad)[rows], np.sin(self.heading_rad)[rows]
+        o, centre = self.offsets_m[slots], self.centre_m[rows]
+        ox, oy = o[..., 0], o[..., 1]
+        out = np.empty(np.broadcast(rows, slots).shape + (3,))
+        out[..., 0] = (c * ox - s * oy) + centre[..., 0]
+        out[..., 1] = (s * ox + c * oy) + centre[..., 1]
+        out[..., 2] = o[..., 2] + centre[..., 2]
+        return out
 
 
 def members_changed(
@@ -200,20 +211,30 @@ def peer_slots(
 ) -> np.ndarray:
     """(B, C) the slot (of `count`) each peer flies to, read off its broadcast; -1 where it has
     no structure or its ideal position is farther than D/2 from every slot (slots are at least
-    D apart, so at most one is that near)."""
+    D apart, so at most one is that near). Entries of one broadcast (a sender's sequence
+    number) hold the same values in every row that heard it: each is read once."""
     e = peers.entries
     ok = peers.valid & e.structure_ok
     out = np.full(ok.shape, -1, dtype=np.int64)
     if not ok.any() or count < 1:
         return out
-    rel = (e.pos_m + e.error_m - e.centre_m)[ok]
-    h = e.heading_rad[ok]
+    at = np.flatnonzero(ok)
+    inverse: np.ndarray | None = None
+    if at.shape[0] > _READ_ONCE_FROM:
+        sender, seq = e.sender.reshape(-1)[at], e.seq.reshape(-1)[at]
+        key = sender * (int(seq.max()) + 1) + seq
+        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        at = at[first]
+    pos, err, centre = (x.reshape(-1, 3)[at] for x in (e.pos_m, e.error_m, e.centre_m))
+    rel = pos + err - centre
+    h = e.heading_rad.reshape(-1)[at]
     c, s = np.cos(h), np.sin(h)
     local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], -1)
     idx = nearest_slot(shape, local, count, spacing_m, line_axis)
     near = slot_offsets(shape, idx, np.full(idx.shape, count), spacing_m, line_axis)
     hit = ((local - near) ** 2).sum(-1) <= (0.5 * spacing_m) ** 2
-    out[ok] = np.where(hit, idx, -1)
+    slots = np.where(hit, idx, -1)
+    out[ok] = slots if inverse is None else slots[inverse.reshape(-1)]
     return out
 
 
@@ -259,7 +280,7 @@ def swap_tick(
     timing: SwapTiming,
     ids: np.ndarray,
     pos_m: np.ndarray,
-    slots_world_m: np.ndarray,
+    slots_world_m: SlotFrame,
     peers: PeerTable,
     claims: np.ndarray,
     may_initiate: np.ndarray,
@@ -267,11 +288,11 @@ def swap_tick(
 ) -> tuple[SwapState, np.ndarray]:
     """One tick of the exchange rounds; returns the new state and the (B,) slots.
 
-    `slots_world_m` (B, N, 3): every slot in each row's own structure; `claims` (B, C) the peers'
-    slots (`peer_slots`); `may_initiate` (B,) rows that may start an exchange (structure up, not
-    avoiding); `peer_may_swap` (B, C) peers that may take part (in formation mode). A row acts
-    on its first tick in each phase; a tick late enough to skip a phase is safe: each decision
-    rests on messages stamped after the phase that makes it final (`_settle`)."""
+    `slots_world_m`: every slot in each row's own structure (`SlotFrame`); `claims` (B, C) the
+    peers' slots (`peer_slots`); `may_initiate` (B,) rows that may start an exchange (structure
+    up, not avoiding); `peer_may_swap` (B, C) peers that may take part (in formation mode). A
+    row acts on its first tick in each phase; a tick late enough to skip a phase is safe: each
+    decision rests on messages stamped after the phase that makes it final (`_settle`)."""
     k = int(np.floor(now_s / timing.phase_s + 1e-9))
     act = state.phase != k
     if not act.any():
@@ -343,7 +364,7 @@ def _initiate(
     timing: SwapTiming,
     ids: np.ndarray,
     pos_m: np.ndarray,
-    slots_world_m: np.ndarray,
+    slots_world_m: SlotFrame,
     peers: PeerTable,
     claims: np.ndarray,
     eligible: np.ndarray,
@@ -365,8 +386,8 @@ def _initiate(
         return s, slot
     cand = eligible & ~initiators(sender, rnd) & (claims != slot[:, None])
     rows = np.arange(slot.shape[0])
-    own_slot = slots_world_m[rows, slot]
-    peer_slot = np.take_along_axis(slots_world_m, np.maximum(claims, 0)[..., None], axis=1)
+    own_slot = slots_world_m.world(rows, slot)
+    peer_slot = slots_world_m.world(rows[:, None], np.maximum(claims, 0))
     gain = exchange_gain(
         timing.objective,
         pos_m,
