@@ -55,7 +55,13 @@ def add_parsers(
     p.add_argument("file", type=Path, metavar="FILE.mcap")
     p.add_argument("--out", type=Path, help="output folder (default: FILE's folder/replay)")
     p.add_argument("--scenario", help="the scenario flown (overrides the file's)")
-    p.add_argument("--no-plots", action="store_true", help="only metrics.json")
+    p.add_argument("--no-plots", action="store_true", help="no plots")
+    p.add_argument(
+        "--no-mcap",
+        action="store_true",
+        help="a bus recording: skip OUT/flight.mcap (the flight in a run's format, with its 3D "
+        "scene for Foxglove or Lichtblick)",
+    )
 
 
 def add_foxglove_args(p: argparse.ArgumentParser) -> None:
@@ -113,7 +119,11 @@ def dispatch(args: argparse.Namespace, connect: list[str] | None) -> int:
         from deploy.replay import run_replay
 
         return run_replay(
-            args.file, out=args.out, plots=not args.no_plots, scenario_ref=args.scenario
+            args.file,
+            out=args.out,
+            plots=not args.no_plots,
+            scenario_ref=args.scenario,
+            mcap=not args.no_mcap,
         )
     from deploy.record_bus import run_record
 

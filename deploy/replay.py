@@ -147,6 +147,11 @@ def _read_run(path: Path, override: Scenario | None) -> Flight:
 def replay_metrics(flight: Flight) -> dict[str, Any]:
     """metrics.json for `flight`: deploy.outputs.scenario_metrics over its recording, with the
     world's verdict when the file has it and else the arrival rule at its last frame."""
+    return _replay(flight)[1]
+
+
+def _replay(flight: Flight) -> tuple[RunResult, dict[str, Any]]:
+    """The run `flight` records (its verdict as above) and its metrics.json."""
     from deploy.outputs import scenario_metrics
     from world.metrics import compute_metrics
 
@@ -182,21 +187,31 @@ def replay_metrics(flight: Flight) -> dict[str, Any]:
         "estimates": list(flight.estimates),
         "notes": list(flight.notes),
     }
-    return metrics
+    return run, metrics
 
 
-def run_replay(path: Path, *, out: Path | None, plots: bool, scenario_ref: str | None) -> int:
-    """Score `path` into `out` (default: beside it, `replay/`); print the summary."""
+def run_replay(
+    path: Path, *, out: Path | None, plots: bool, scenario_ref: str | None, mcap: bool = True
+) -> int:
+    """Score `path` into `out` (default: beside it, `replay/`); print the summary. A bus
+    recording also gives `flight.mcap` there (unless not `mcap`): the flight in a run's format,
+    with the 3D scene (agents, slots, structure, obstacles) that a bus recording does not carry,
+    so a recorded field flight opens in Foxglove or Lichtblick like a simulated one."""
     from deploy.commands import SUMMARY_KEYS, rounded
     from deploy.outputs import outcome_text
 
     scenario = load_scenario(scenario_ref) if scenario_ref is not None else None
     flight = read_flight(path, scenario)
-    metrics = replay_metrics(flight)
+    run, metrics = _replay(flight)
     out_dir = out if out is not None else path.parent / "replay"
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics["replay"]["file"] = str(path)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    scene: Path | None = None
+    if mcap and flight.source != "run" and (out_dir / "flight.mcap").resolve() != path.resolve():
+        from deploy.record_mcap import write_run_mcap
+
+        scene = write_run_mcap(out_dir / "flight.mcap", run, metrics)
     s = flight.scenario
     if plots:
         from deploy.plots import write_run_plots
@@ -217,5 +232,8 @@ def run_replay(path: Path, *, out: Path | None, plots: bool, scenario_ref: str |
         print(f"estimated: {line}", file=sys.stderr)
     for line in flight.notes:
         print(f"note: {line}", file=sys.stderr)
-    print(f"wrote {out_dir}/metrics.json" + (" and plots" if plots else ""), file=sys.stderr)
+    wrote = [f"{out_dir}/metrics.json"] + (["plots"] if plots else [])
+    if scene is not None:
+        wrote.append(f"{scene} (the flight with its 3D scene, for Foxglove or Lichtblick)")
+    print("wrote " + ", ".join(wrote), file=sys.stderr)
     return 0

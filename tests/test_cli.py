@@ -66,6 +66,7 @@ OPTIONS: dict[str, dict[str, tuple[list[str], str | int, object]]] = {
         "out": (["--out", "o/r"], "out", Path("o/r")),
         "scenario": (["--scenario", "formation"], "scenario_ref", "formation"),
         "no_plots": (["--no-plots"], "plots", False),
+        "no_mcap": (["--no-mcap"], "mcap", False),
     },
     "paper": {
         "experiment": (["wind"], 0, "wind"),

@@ -24,7 +24,7 @@ from deploy.launcher import Launcher
 from deploy.outputs import scenario_metrics
 from deploy.record_bus import BUS_TOPICS, BusRecorder, _schema_of
 from deploy.record_mcap import viewer_schema
-from deploy.replay import iter_json, read_flight, replay_metrics
+from deploy.replay import iter_json, read_flight, replay_metrics, run_replay
 from protocol.bus import MemoryHub
 from protocol.keys import Keys
 from protocol.messages import (
@@ -140,6 +140,42 @@ def test_broadcasts_alone_replay_on_the_agents_own_estimates(tmp_path: Path) -> 
     assert metrics["replay"]["verdict"] == "recomputed"
     assert any("agents' own" in e for e in metrics["replay"]["estimates"])
     assert metrics["frames"] == 5
+
+
+def test_a_bus_recording_replays_to_a_flight_with_its_3d_scene(tmp_path: Path) -> None:
+    """`skyflock replay` of a bus recording writes OUT/flight.mcap in a run's format: the scene
+    topics a viewer draws, and the same frames read back as from the bus file."""
+    from mcap.reader import make_reader
+
+    from deploy.foxglove_scene import TOPICS
+
+    hub = MemoryHub()
+    keys = Keys("t3")
+    path = tmp_path / "bus.mcap"
+    rec = BusRecorder(
+        hub.client(), keys, path, scenario=replace(Scenario(), agents=AgentsConfig(count=2))
+    )
+    pub = hub.client()
+    for tick in range(6):
+        for agent in (0, 1):
+            pub.put(keys.peer((0, 0, 0), agent), encode(_broadcast(agent, tick, float(tick))))
+    rec.poll()
+    rec.close()
+    out = tmp_path / "replay"
+    assert run_replay(path, out=out, plots=False, scenario_ref=None) == 0
+    with (out / "flight.mcap").open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    schemas = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert schemas[TOPICS["agents"]] == "foxglove.SceneUpdate"
+    assert schemas[TOPICS["obstacles"]] == "foxglove.SceneUpdate"
+    again = read_flight(out / "flight.mcap")
+    assert again.source == "run"
+    np.testing.assert_array_equal(
+        again.recording.positions_m, read_flight(path).recording.positions_m
+    )
+    assert run_replay(path, out=tmp_path / "bare", plots=False, scenario_ref=None, mcap=False) == 0
+    assert not (tmp_path / "bare" / "flight.mcap").exists()
 
 
 def recovery() -> Scenario:
