@@ -125,7 +125,6 @@ class AgentNode:
         self.inbox = self.link.inbox
         self._mission_sub = bus.subscribe(self.keys.mission(), capacity=16)
         self._control_sub = bus.subscribe(self.keys.control_all(), capacity=16)
-        self._token = bus.token(self.keys.alive(agent_id))
         self._reporter = StatusReporter(
             agent_id,
             bus,
@@ -141,6 +140,9 @@ class AgentNode:
         self._cmd_seq = 0
         self._tick = -1
         self._last_answered = -1
+        # Last: the world starts ticking when it sees every token, so by then every
+        # subscription above (peers, vehicle state, control) must be declared.
+        self._token = bus.token(self.keys.alive(agent_id))
 
     @property
     def lockstep(self) -> bool:

@@ -2,7 +2,15 @@
 
 `PeerLink` owns, for one agent node:
 - the spatial-cell subscriptions and the broadcast publisher (`follow_cell`): the node subscribes
-  to the 27 cells (size R) around its own and publishes on its own cell's key;
+  to the 27 cells (size R) around its own and publishes on its own cell's key. Near a cell's
+  border it also subscribes to the cells around the neighbouring one, within `move_margin_m`
+  (two ticks of the fastest ground speed): a subscription declared at tick k is in place for
+  the broadcasts of tick k + 1 only, and those must reach every receiver within R of its
+  position at tick k + 2, so a border crossing never costs an in-radius broadcast;
+- the first broadcasts: before its position is known the node listens to every broadcast of
+  the swarm (`peer_all`), declared before its liveliness token, so that the world, which waits
+  for every token before its first tick, finds every agent listening; after `FIRST_TICKS`
+  ticks, the cells alone. A broadcast heard on both is used once;
 - the members of the formation, from the liveliness watch (`membership`): a member whose token
   vanished leaves only after `grace_s` seconds of bus-up time without it coming back
   (`protocol.bus.Departures`), so a router loss, which takes every token at once and gives them
@@ -26,7 +34,7 @@ import numpy as np
 from agent.report import NodeStats
 from agent.tables import PeerState
 from protocol.bus import Bus, Departures, LivelinessWatch, Publisher, Subscription
-from protocol.cells import cell_of, cell_size_for, neighbour_cells
+from protocol.cells import cell_of, cell_size_for
 from protocol.clock import Clock, Pacing
 from protocol.errors import PeerMessageError
 from protocol.impairment import ImpairedInbox, LinkImpairment
@@ -34,13 +42,15 @@ from protocol.keys import Keys
 from protocol.messages import AgentBroadcast, decode
 from protocol.scenario import Scenario
 
-__all__ = ["KEY_IDS_MAX", "MEMBERSHIP_GRACE_S", "PeerLink", "peer_state", "readings"]
+__all__ = ["FIRST_TICKS", "KEY_IDS_MAX", "MEMBERSHIP_GRACE_S", "PeerLink", "peer_state", "readings"]
 
 # A departure counts after this long without the token (bus up); a Zenoh client finds a restarted
 # router within protocol.zenoh_bus.RETRY_MAX_MS and its tokens are declared again at once.
 MEMBERSHIP_GRACE_S = 1.0
 KEY_IDS_MAX = 4096  # peer keys remembered (keys of departed or moving peers are forgotten)
 AGES_MAX = 50_000  # receive-age samples kept for the summary
+FIRST_TICKS = 3  # ticks the node listens to every broadcast (its cells are declared by then)
+MOVE_TICKS = 2  # a cell subscription must cover where the node is this many ticks later
 
 
 def peer_state(msgs: list[AgentBroadcast]) -> PeerState:
@@ -111,25 +121,45 @@ class PeerLink:
         self._extent_m = extent_m
         self._drop = drop
         self._cell: tuple[int, int, int] | None = None
+        self._span: tuple[tuple[int, ...], tuple[int, ...]] | None = None
         self._subs: dict[tuple[int, int, int], Subscription] = {}
         self._watch: LivelinessWatch = bus.watch(keys.alive_all())
+        self._everyone: Subscription | None = bus.subscribe(keys.peer_all(), capacity=4096)
+        self._first_heard: set[tuple[int, int]] = set()  # (sender, seq) of the first ticks
+        self._receives = 0  # ticks received so far
+        v = scenario.vehicle.max_speed_m_s
+        if scenario.wind.enabled:
+            v += 2.0 * scenario.wind.intensity_m_s
+        self.move_margin_m = MOVE_TICKS * scenario.dt_s * v
         self._last_seq: dict[int, int] = {}
         self._key_ids: dict[str, int] = {}  # peer key -> sender id (keys repeat every tick)
         self._held: list[AgentBroadcast] = []
 
     # Where to listen and speak ----------------------------------------------------------------
     def follow_cell(self, pos_m: np.ndarray) -> None:
-        """Subscribe to the 27 cells around our own and publish on our own cell's key."""
+        """Subscribe to the cells around our own (and, near a border, around the neighbouring
+        ones within `move_margin_m`) and publish on our own cell's key."""
         cell = tuple(int(c) for c in cell_of(pos_m, self.cell_size_m))
-        if cell == self._cell:
+        d = self.move_margin_m
+        lo = cell_of(np.asarray(pos_m, dtype=np.float64) - d, self.cell_size_m)
+        hi = cell_of(np.asarray(pos_m, dtype=np.float64) + d, self.cell_size_m)
+        span = (tuple(lo), tuple(hi))
+        if span == self._span:
             return
-        wanted = set(neighbour_cells(cell))  # type: ignore[arg-type]
+        wanted: set[tuple[int, int, int]] = set()
+        for cx in range(lo[0] - 1, hi[0] + 2):
+            for cy in range(lo[1] - 1, hi[1] + 2):
+                for cz in range(lo[2] - 1, hi[2] + 2):
+                    wanted.add((cx, cy, cz))
         for c in list(self._subs):
             if c not in wanted:
                 self._subs.pop(c).close()
-        for c in wanted:
+        for c in sorted(wanted):
             if c not in self._subs:
                 self._subs[c] = self.bus.subscribe(self.keys.peer_cell_sub(c))
+        self._span = span  # type: ignore[assignment]
+        if cell == self._cell:
+            return
         if self.publisher is not None:
             self.publisher.close()
         self.publisher = self.bus.publisher(self.keys.peer(cell, self.id))
@@ -171,10 +201,20 @@ class PeerLink:
         then costs the same ticks in every run, as in the in-process runner."""
         lockstep = self.clock.pacing is Pacing.LOCKSTEP
         dt = self.scenario.dt_s
-        for sub in self._subs.values():
+        subs = list(self._subs.values())
+        if self._everyone is not None:
+            subs.insert(0, self._everyone)
+        first = self._first_heard
+        self._receives += 1
+        early = self._receives <= FIRST_TICKS + 2
+        for sub in subs:
             for key, data in sub.drain():
                 msg = self._accept(key, data)
                 if msg is not None:
+                    if early:  # heard on `peer_all` and on a cell: used once
+                        if (msg.sender, msg.seq) in first:
+                            continue
+                        first.add((msg.sender, msg.seq))
                     self.stats.received += 1
                     at = max(now_s, (msg.tick + 1) * dt) if lockstep else now_s
                     self.inbox.offer(msg.sender, msg.seq, msg, at)
@@ -182,6 +222,11 @@ class PeerLink:
         st = self.stats
         own = (float(pos_m[0]), float(pos_m[1]), float(pos_m[2]))
         realtime = self.clock.pacing is Pacing.REALTIME
+        if self._everyone is not None and self._receives >= FIRST_TICKS:
+            self._everyone.close()
+            self._everyone = None
+        if not early:
+            first.clear()
         ready = self._held + self.inbox.drain(now_s)
         self._held = []
         for msg in ready:
@@ -203,6 +248,7 @@ class PeerLink:
             if realtime and len(st.ages_s) < AGES_MAX:
                 st.ages_s.append(self.clock.wall() - msg.stamp_s)
             out.append(msg)
+        out.sort(key=lambda b: (b.sender, b.seq))  # the order of arrival is the transport's
         return out
 
     def _accept(self, key: str, data: bytes) -> AgentBroadcast | None:
@@ -246,6 +292,9 @@ class PeerLink:
     def close(self) -> None:
         """Close the watch, the cell subscriptions and the publisher."""
         self._watch.close()
+        if self._everyone is not None:
+            self._everyone.close()
+            self._everyone = None
         for sub in self._subs.values():
             sub.close()
         self._subs.clear()
@@ -253,3 +302,4 @@ class PeerLink:
             self.publisher.close()
             self.publisher = None
         self._cell = None
+        self._span = None

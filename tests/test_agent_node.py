@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from agent.node import AgentNode
+from agent.peers import FIRST_TICKS
 from protocol.bus import MemoryBus, MemoryHub
 from protocol.cells import cell_of, cell_size_for
 from protocol.clock import FakeClock, Pacing
@@ -242,9 +243,11 @@ def test_close_leaves_nothing_open_on_the_bus() -> None:
     opened = bus.open_handles()
     kinds = {kind for kind, _ in opened}
     assert kinds == {"publisher", "subscription", "token", "watch"}
-    assert (
-        sum(kind == "subscription" for kind, _ in opened) == 27 + 3
-    )  # cells; mission, control, vehicle state
+    # cells; mission, control, vehicle state; every broadcast, for the first ticks only
+    assert sum(kind == "subscription" for kind, _ in opened) == 27 + 3 + 1
+    for k in range(3, 3 + FIRST_TICKS):
+        node.step(vehicle_state(k, far))
+    assert sum(kind == "subscription" for kind, _ in bus.open_handles()) == 27 + 3
     assert KEYS.alive(0) in hub.alive
     node.close()
     assert bus.open_handles() == []

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from agent.node import AgentNode
+from agent.peers import FIRST_TICKS
 from deploy.launcher import free_port
 from protocol.bus import Bus, MemoryHub
 from protocol.clock import Pacing, SystemClock
@@ -52,6 +53,8 @@ def deliver(buses: list[Bus], positions: np.ndarray, settle_s: float) -> list[se
     for node, pos in zip(nodes, positions, strict=True):
         node.link.members = ids
         node.link.follow_cell(pos)
+        for _ in range(FIRST_TICKS):  # past the first ticks, which hear every broadcast
+            node.link.receive(0.0, pos, 0)
     time.sleep(settle_s)  # let subscriptions reach the router
     for i, (node, pos) in enumerate(zip(nodes, positions, strict=True)):
         assert node.link.publisher is not None
