@@ -157,7 +157,7 @@ class PeerLink:
         for c in sorted(wanted):
             if c not in self._subs:
                 self._subs[c] = self.bus.subscribe(self.keys.peer_cell_sub(c))
-        self._span = span  # type: ignore[assignment]
+        self._span = span
         if cell == self._cell:
             return
         if self.publisher is not None:

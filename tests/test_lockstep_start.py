@@ -16,7 +16,7 @@ from protocol.bus import MemoryHub
 from protocol.cells import cell_size_for
 from protocol.clock import FakeClock, Pacing
 from protocol.messages import VehicleState
-from protocol.scenario import AgentsConfig, CommsConfig, Scenario
+from protocol.scenario import AgentsConfig, Scenario
 
 SWARM = "t"
 RADIUS_M = 60.0
