@@ -54,8 +54,12 @@ def _summaries(out: Path) -> list[dict]:
 
 def test_processes_and_inproc_give_the_same_flight(tmp_path: Path) -> None:
     s = small()
-    procs = scenario_metrics(fly(s, backend="processes", out_dir=tmp_path / "p"))
-    inproc = scenario_metrics(fly(s, backend="inproc"))
+    run_p, run_i = fly(s, backend="processes", out_dir=tmp_path / "p"), fly(s, backend="inproc")
+    # Lockstep: frame for frame the same flight (every agent hears every first broadcast).
+    np.testing.assert_allclose(
+        run_p.recording.positions_m, run_i.recording.positions_m, rtol=0, atol=1e-9
+    )
+    procs, inproc = scenario_metrics(run_p), scenario_metrics(run_i)
     assert procs["collisions"]["total"] == inproc["collisions"]["total"] == 0
     assert procs["formation_frames"] is not None and inproc["formation_frames"] is not None
     assert abs(procs["formation_frames"] - inproc["formation_frames"]) <= max(
