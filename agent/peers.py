@@ -139,11 +139,11 @@ class PeerLink:
     def follow_cell(self, pos_m: np.ndarray) -> None:
         """Subscribe to the cells around our own (and, near a border, around the neighbouring
         ones within `move_margin_m`) and publish on our own cell's key."""
-        cell = tuple(int(c) for c in cell_of(pos_m, self.cell_size_m))
-        d = self.move_margin_m
-        lo = cell_of(np.asarray(pos_m, dtype=np.float64) - d, self.cell_size_m)
-        hi = cell_of(np.asarray(pos_m, dtype=np.float64) + d, self.cell_size_m)
-        span = (tuple(lo), tuple(hi))
+        cell = tuple(int(c) for c in cell_of(pos_m, self.cell_size_m))  # checks the position
+        d, size = self.move_margin_m, self.cell_size_m
+        lo = tuple(math.floor((float(p) - d) / size) for p in pos_m)
+        hi = tuple(math.floor((float(p) + d) / size) for p in pos_m)
+        span = (lo, hi)
         if span == self._span:
             return
         wanted: set[tuple[int, int, int]] = set()
