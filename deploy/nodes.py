@@ -1,5 +1,8 @@
 """Entry points of the swarm's processes: `skyflock router`, `skyflock world`, `skyflock agent`,
-and the operator's `skyflock mission`. Each is a typed function returning an exit code."""
+and the operator's `skyflock mission`. Each is a typed function returning an exit code. The world
+and an agent fly the scenario file fitted to its fence and obstacle map (`load_mission`), as
+`skyflock run` hands it to them; the autopilots need no fit (they read the start, the fence and
+the obstacles, which the fit leaves as they are)."""
 
 from __future__ import annotations
 
@@ -15,17 +18,26 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.fence import FitStatus, fit_mission
 from protocol.bus import Bus
 from protocol.clock import Pacing, system_clock
 from protocol.errors import ConfigError
 from protocol.keys import Keys
 from protocol.mavlink_signing import load_key
 from protocol.messages import Mission, RunControl, encode
+from protocol.scenario import Scenario
 from protocol.scenario_file import load_scenario
 from protocol.security import SecureProfile
 from protocol.zenoh_bus import ZenohBus, open_router
 
-__all__ = ["run_agent", "run_autopilots", "run_mission", "run_router", "run_world"]
+__all__ = [
+    "load_mission",
+    "run_agent",
+    "run_autopilots",
+    "run_mission",
+    "run_router",
+    "run_world",
+]
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +47,21 @@ def _stop_event() -> threading.Event:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     return stop
+
+
+def load_mission(scenario_ref: str, who: str) -> Scenario:
+    """The scenario `scenario_ref` fitted to its fence and obstacle map (`agent.fence.fit_mission`:
+    keep-out routing, the route led round charted pockets), as `skyflock run` fits it before
+    handing it to every process. The fit is deterministic, so every agent and the world started
+    on their own from the same file fly the same route; a scenario already fitted (the resolved
+    `scenario.json` of a run) fits as it is. `who` names the process in the one log line saying
+    how it fits: a warning when the route or formation flown differs from the file's."""
+    scenario = load_scenario(scenario_ref)
+    fit = fit_mission(scenario)
+    level = logging.INFO if fit.status is FitStatus.FITS else logging.WARNING
+    reason = f": {fit.reason}" if fit.reason else ""
+    log.log(level, "%s: mission %s, fence fit %s%s", who, scenario.name, fit.status.value, reason)
+    return fit.apply(scenario)
 
 
 def _mavlink_ports(flag: str, base_port: int, n: int) -> list[int]:
@@ -90,7 +117,7 @@ def run_world(
     session of its own, if given (it is closed at the end)."""
     from world.node import WorldNode
 
-    scenario = load_scenario(scenario_ref)
+    scenario = load_mission(scenario_ref, "world")
     ports = None
     if mavlink_base_port is not None:
         ports = _mavlink_ports("--mavlink", mavlink_base_port, scenario.agents.count)
@@ -154,7 +181,7 @@ def run_agent(
     `mavlink_key` a key file: the MAVLink link is signed."""
     from agent.node import AgentNode
 
-    scenario = load_scenario(scenario_ref)
+    scenario = load_mission(scenario_ref, f"agent {agent_id}")
     if not 0 <= agent_id < scenario.agents.count:
         raise ConfigError("--id", f"an agent id in 0..{scenario.agents.count - 1}", agent_id)
     if vehicle != "bus" and not vehicle.startswith("mavlink:"):
