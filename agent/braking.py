@@ -17,12 +17,22 @@ acceleration, goes to braking. Its part along the direction (already braked) is 
 such points, the one closed on fastest beyond its limit counts. Rows where the vehicle keeps to
 the limit are returned bit for bit.
 
+The sideways part so taken from the vehicle is braked in its turn (agent.kernel.brake, towards
+every known point): it is the vehicle's own motion, which may close on a second surface faster
+than that surface's limit. In an inner corner (measured on the paper's cross read upright, the
+line's agent 1 under the junction of its two bars, closing on the upright's face at 5 m/s and on
+the horizontal bar's underside at 4.4 m/s) the rule otherwise alternates between the two points,
+and the one it does not brake keeps the measured closing speed: 0.81-0.82 m of clearance (two
+seeds), 1.29-1.30 m with the second brake (docs/results.md, "Braking first in a corner").
+
 Shapes: (B, 3) rows, obstacle points (B, O, 3) with a (B, O) mask. Numpy only.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from agent.kernel import brake
 
 __all__ = ["brake_first"]
 
@@ -56,4 +66,15 @@ def brake_first(
     n = n_hat[rows, worst]
     along = np.einsum("bi,bi->b", cmd_m_s, n)[:, None] * n
     sideways = vel_m_s - np.einsum("bi,bi->b", vel_m_s, n)[:, None] * n
-    return np.where(over[:, None], along + sideways, cmd_m_s)
+    rule = np.flatnonzero(over)  # only these rows change; the others stay bit for bit
+    out = cmd_m_s.copy()
+    out[rule] = brake(
+        (along + sideways)[rule],
+        pos_m[rule],
+        points_m[rule],
+        mask[rule],
+        None,
+        accel_m_s2,
+        margin_m,
+    )
+    return out

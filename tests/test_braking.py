@@ -61,3 +61,20 @@ def test_over_the_limit_the_sideways_part_is_the_measured_one() -> None:
     # A point the mask leaves out does not count.
     same = brake_first(cmd, vel, pos, _wall_point(pos), np.zeros((1, 1), bool), A, MARGIN)
     assert same is cmd
+
+
+def test_in_a_corner_the_sideways_part_is_braked_towards_the_other_surface() -> None:
+    """Under the junction of two faces (x = 10 ahead, z = 25 above), closing on both faster than
+    their limits: the face closed on fastest is braked first, and the measured motion kept along
+    it must not close on the other face faster than that face's limit either."""
+    pos = np.array([[7.5, 0.0, 22.0]])  # 2.5 m from the face ahead, 3 m below the other
+    vel = np.array([[4.0, 0.0, 4.5]])
+    points = np.array([[[WALL_X, 0.0, 22.0], [7.5, 0.0, 25.0]]])
+    mask = np.ones((1, 2), dtype=np.bool_)
+    cmd = brake(np.array([[6.0, 0.0, 6.0]]), pos, points, mask, None, A, MARGIN)
+    out = brake_first(cmd, vel, pos, points, mask, A, MARGIN)
+    d = np.linalg.norm(points[0] - pos[0], axis=-1)
+    allowed = np.sqrt(2.0 * A * (d - MARGIN))
+    closing = (points[0] - pos[0]) / d[:, None] @ out[0]
+    assert (closing <= allowed + 1e-9).all()
+    assert vel[0, 0] > allowed[0] and vel[0, 2] > allowed[1]  # the case: over both limits
