@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench.record_loss import RecordedLauncher
 from deploy.foxglove_wire import viewer_schema_problem
-from deploy.launcher import Launcher
 from deploy.outputs import scenario_metrics
 from deploy.record_bus import BUS_TOPICS, BusRecorder, _schema_of
 from deploy.record_mcap import viewer_schema
@@ -195,35 +195,12 @@ def recovery() -> Scenario:
     )
 
 
-class _Recorded(Launcher):
-    """A launcher that starts `skyflock record` on its router before the world and agents."""
-
-    recording: Path | None = None
-    recorder: subprocess.Popen[bytes] | None = None
-
-    def _start_router(self) -> None:
-        super()._start_router()
-        assert self.recording is not None
-        argv = ["record", "--connect", self.endpoint, "--swarm", self.swarm, "--until-done"]
-        argv += ["--out", str(self.recording), "--scenario", str(self.scenario_path)]
-        self.recorder = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", *argv],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-        )
-        deadline = time.monotonic() + 60.0
-        while not self.recording.exists():  # the recorder is subscribed once its file exists
-            assert self.recorder.poll() is None, self.recorder.communicate()[0].decode()
-            assert time.monotonic() < deadline, "the recorder did not start"
-            time.sleep(0.05)
-
-
 @pytest.mark.slow
 def test_a_recorded_processes_flight_replays_to_the_worlds_metrics(tmp_path: Path) -> None:
     s = recovery()
     path = tmp_path / "scenario.json"
     path.write_text(json.dumps(scenario_to_dict(s)))
-    launcher = _Recorded(path, s.agents.count, tmp_path)
+    launcher = RecordedLauncher(path, s.agents.count, tmp_path)
     launcher.recording = tmp_path / "bus.mcap"
     try:
         with launcher:
