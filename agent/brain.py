@@ -240,7 +240,10 @@ class Brains:
         if self.first_tick_s is None:
             self.first_tick_s = now_s
         stale = self.comms.stale_after_s
-        self.peers = self.peers.merge(inbox_rows, inp.inbox, now_s, stale, inp.inbox_index)
+        # The tables are this object's own (no other reference): merged in place.
+        self.peers = self.peers.merge(
+            inbox_rows, inp.inbox, now_s, stale, inp.inbox_index, in_place=True
+        )
         self.heard = self.heard | (self.peers.count() > 0)
         own_rows = np.arange(self.ids.shape[0])
         obs = self.obstacles.update(pos_m, own_rows, sensed_points_m, sensed_mask, now_s, stale)

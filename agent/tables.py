@@ -117,6 +117,8 @@ class PeerTable:
         now_s: float,
         stale_after_s: float,
         index: np.ndarray | None = None,
+        *,
+        in_place: bool = False,
     ) -> PeerTable:
         """Add broadcasts `msgs` received by `rows` (M,) at `now_s`; expire old entries.
 
@@ -126,11 +128,19 @@ class PeerTable:
         Per (row, sender) the highest sequence number wins (an equal one refreshes the entry).
         When a row holds more senders than its capacity, the most recently received are kept.
         Known senders are updated in place and new ones take free columns.
+
+        `in_place`: write into this table's own arrays and return a table that shares them,
+        instead of copying every array first (the same values either way). For an owner that
+        keeps no other reference to this table (`agent.brain.Brains`): at 1,000 rows the copies
+        were a third of the merge.
         """
         rows = np.asarray(rows, dtype=np.int64)
         b, c = self.valid.shape
         valid = self.valid & (now_s - self.received_s <= stale_after_s)
         if rows.shape[0] == 0:
+            if in_place:
+                self.valid[...] = valid
+                return self
             return replace(self, valid=valid)
         pick = np.arange(len(msgs)) if index is None else np.asarray(index, dtype=np.int64)
         sender, seq = msgs.sender[pick], msgs.seq[pick]
@@ -143,28 +153,17 @@ class PeerTable:
             first = np.ones(order.shape, dtype=np.bool_)
             first[1:] = key[order][1:] != key[order][:-1]
             inc = order[first]  # one message per (row, sender), the newest; sorted by row
-        er, ec = np.nonzero(valid)
-        ekey = er * span + self.entries.sender[er, ec]
-        eorder = np.argsort(ekey, kind="stable")
-        ekey_sorted = ekey[eorder]
-        pos = np.searchsorted(ekey_sorted, key[inc])
-        if ekey_sorted.shape[0]:
-            pos_c = np.minimum(pos, ekey_sorted.shape[0] - 1)
-            found = (pos < ekey_sorted.shape[0]) & (ekey_sorted[pos_c] == key[inc])
-        else:
-            pos_c, found = pos, np.zeros(pos.shape, dtype=np.bool_)
-        # Known senders: write where the message is at least as new.
+        found, at = _find_entries(valid, self.entries.sender, key[inc], span)
+        # Known senders: write where the message is at least as new (`at`: flat entry index).
         upd = inc[found]
-        at = eorder[pos_c[found]]
-        ur, uc = er[at], ec[at]
-        newer = seq[upd] >= self.entries.seq[ur, uc]
-        upd, ur, uc = upd[newer], ur[newer], uc[newer]
+        newer = seq[upd] >= self.entries.seq.reshape(-1)[at]
+        upd, flat = upd[newer], at[newer]
         # New senders: the q-th new message of a row takes that row's q-th free column. A row
         # without room first evicts its least recently received entries not refreshed now;
         # messages that still do not fit are dropped (capacity keeps the most recently heard).
         new = inc[~found]
-        valid = valid.copy()
         if new.shape[0]:
+            ur, uc = np.divmod(flat, c)
             nr = rows[new]
             q = np.arange(new.shape[0]) - np.searchsorted(nr, np.arange(b))[nr]
             need = np.bincount(nr, minlength=b) - (c - valid.sum(axis=1))
@@ -183,22 +182,26 @@ class PeerTable:
             new, nr, q = new[fits], nr[fits], q[fits]
             ncol = fc[fstart[nr] + q]
             all_msg = pick[np.concatenate([upd, new])]
-            flat = np.concatenate([ur, nr]) * c + np.concatenate([uc, ncol])
+            flat = np.concatenate([flat, nr * c + ncol])
         else:  # every message from a known sender (steady flight)
             all_msg = pick[upd]
-            flat = ur * c + uc
         # One flat index per element written: numpy's 1-D put is several times cheaper than a
         # scatter of rows.
         flat3 = (flat[:, None] * 3 + _XYZ).reshape(-1)
         entries = {}
         for name in _STATE_FIELDS:
-            arr = getattr(self.entries, name).copy()
+            arr = getattr(self.entries, name)
+            if not in_place:
+                arr = arr.copy()
             src = getattr(msgs, name).take(all_msg, axis=0)
             arr.put(flat3 if src.ndim == 2 else flat, src)
             entries[name] = arr
         valid.reshape(-1)[flat] = True
-        received = self.received_s.copy()
+        received = self.received_s if in_place else self.received_s.copy()
         received.reshape(-1)[flat] = now_s
+        if in_place:
+            self.valid[...] = valid
+            return self
         return PeerTable(entries=PeerState(**entries), valid=valid, received_s=received)
 
     def drop_senders(self, senders: np.ndarray) -> PeerTable:
@@ -209,6 +212,22 @@ class PeerTable:
     def count(self) -> np.ndarray:
         """(B,) number of known peers."""
         return self.valid.sum(axis=1)
+
+
+def _find_entries(
+    valid: np.ndarray, sender: np.ndarray, keys: np.ndarray, span: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(found (K,), flat entry index of each found key) of the keys row * span + sender among
+    the valid entries of a (B, C) table."""
+    flat = np.flatnonzero(valid)
+    ekey = (flat // valid.shape[1]) * span + sender.reshape(-1)[flat]
+    order = np.argsort(ekey, kind="stable")  # sorted by row already: nearly sorted
+    ekey = ekey[order]
+    if ekey.shape[0] == 0:
+        return np.zeros(keys.shape, dtype=np.bool_), np.zeros(0, dtype=np.int64)
+    pos = np.minimum(np.searchsorted(ekey, keys), ekey.shape[0] - 1)
+    found = ekey[pos] == keys
+    return found, flat[order[pos[found]]]
 
 
 @dataclass(frozen=True)

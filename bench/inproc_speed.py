@@ -14,11 +14,15 @@ prints the ratio of the CPU times; `--rounds K` takes K turns each (this tree, D
 ...) and prints the medians, with the machine's load average before and after each row.
 `--one '{"scenario": FILE}'` (or `'{"agents": N, "radius_m": R}'`) flies one row in this process
 and prints it as JSON: under `valgrind --tool=callgrind` it gives a load-independent count.
+`--digest` flies every row (and the golden flights of bench/inproc_golden.py) and prints the
+SHA-256 of its whole recording instead: two trees that print the same digests flew the same
+trajectories bit for bit (`--against DIR` compares them).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -32,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from protocol.scenario import AgentsConfig, CommsConfig, RunConfig, Scenario
+from world.recording import ARRAY_KEYS
 
 HERE = Path(__file__).resolve().parent.parent
 
@@ -97,13 +102,52 @@ def measure(row: dict[str, Any], frames: int) -> dict[str, Any]:
     }
 
 
-def in_subprocess(tree: Path, row: dict[str, Any], frames: int) -> dict[str, Any]:
+def digest(row: dict[str, Any], frames: int) -> dict[str, Any]:
+    """The SHA-256 of every array of the row's recording (and the number of frames)."""
+    from deploy import inproc
+
+    if "golden" in row:
+        from bench.inproc_golden import case_scenario
+
+        s = case_scenario(row["golden"])
+    else:
+        s = scenario(row["agents"], frames, row["radius_m"])
+    rec = inproc.run_inproc(s).recording
+    h = hashlib.sha256()
+    for key in ARRAY_KEYS:
+        h.update(np.ascontiguousarray(getattr(rec, key)).tobytes())
+    return {"frames": rec.frames, "sha256": h.hexdigest()}
+
+
+def in_subprocess(
+    tree: Path, row: dict[str, Any], frames: int, mode: str = "--one"
+) -> dict[str, Any]:
     env = dict(os.environ, PYTHONPATH=str(tree))
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--one", json.dumps(row)]
+    cmd = [sys.executable, str(Path(__file__).resolve()), mode, json.dumps(row)]
     out = subprocess.run(
         [*cmd, "--frames", str(frames)], env=env, check=True, capture_output=True, text=True
     )
     return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def digests(args: argparse.Namespace) -> None:
+    """`--digest`: the recordings' digests of this tree (and of `--against`), row by row."""
+    from bench.inproc_golden import CASES
+
+    rows: list[dict[str, Any]] = [{"golden": name} for name in CASES]
+    rows += [{"agents": n, "radius_m": r} for r in args.radius for n in args.agents]
+    same = True
+    for row in rows:
+        here = in_subprocess(HERE, row, args.frames, "--one-digest")
+        line = f"{json.dumps(row):>40} {here['frames']:>6} {here['sha256'][:16]}"
+        if args.against is not None:
+            there = in_subprocess(args.against, row, args.frames, "--one-digest")
+            equal = here == there
+            same &= equal
+            line += f" {there['sha256'][:16]} {'same' if equal else 'DIFFERENT'}"
+        print(line, flush=True)
+    if not same:
+        sys.exit(1)
 
 
 def line(label: str, r: dict[str, Any]) -> str:
@@ -129,10 +173,18 @@ def main() -> None:
     ap.add_argument("--scenario", nargs="*", default=[], help="scenario files to fly as well")
     ap.add_argument("--against", type=Path, help="a second tree to measure every row with")
     ap.add_argument("--rounds", type=int, default=1, help="turns per tree with --against")
+    ap.add_argument("--digest", action="store_true", help="print the recordings' SHA-256")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # one row, as JSON, printed as JSON
+    ap.add_argument("--one-digest", help=argparse.SUPPRESS)  # one row's digest, as JSON
     args = ap.parse_args()
     if args.one:
         print(json.dumps(measure(json.loads(args.one), args.frames)))
+        return
+    if args.one_digest:
+        print(json.dumps(digest(json.loads(args.one_digest), args.frames)))
+        return
+    if args.digest:
+        digests(args)
         return
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
