@@ -137,6 +137,7 @@ class PeerTable:
         rows = np.asarray(rows, dtype=np.int64)
         b, c = self.valid.shape
         valid = self.valid & (now_s - self.received_s <= stale_after_s)
+        in_place = in_place and all(a.flags.c_contiguous for a in self._arrays())
         if rows.shape[0] == 0:
             if in_place:
                 self.valid[...] = valid
@@ -185,8 +186,8 @@ class PeerTable:
             flat = np.concatenate([flat, nr * c + ncol])
         else:  # every message from a known sender (steady flight)
             all_msg = pick[upd]
-        # One flat index per element written: numpy's 1-D put is several times cheaper than a
-        # scatter of rows.
+        # One flat index per element written, into the flat array: numpy's assignment to a 1-D
+        # array at 1-D indices is several times cheaper than `put` or a scatter of rows.
         flat3 = (flat[:, None] * 3 + _XYZ).reshape(-1)
         entries = {}
         for name in _STATE_FIELDS:
@@ -194,7 +195,7 @@ class PeerTable:
             if not in_place:
                 arr = arr.copy()
             src = getattr(msgs, name).take(all_msg, axis=0)
-            arr.put(flat3 if src.ndim == 2 else flat, src)
+            arr.reshape(-1)[flat3 if src.ndim == 2 else flat] = src.reshape(-1)
             entries[name] = arr
         valid.reshape(-1)[flat] = True
         received = self.received_s if in_place else self.received_s.copy()
@@ -203,6 +204,9 @@ class PeerTable:
             self.valid[...] = valid
             return self
         return PeerTable(entries=PeerState(**entries), valid=valid, received_s=received)
+
+    def _arrays(self) -> list[np.ndarray]:
+        return [*(getattr(self.entries, n) for n in _STATE_FIELDS), self.valid, self.received_s]
 
     def drop_senders(self, senders: np.ndarray) -> PeerTable:
         """Forget every entry from `senders` (departed agents), in every row."""

@@ -71,10 +71,11 @@ def radius_pairs(
         keep = rows != cols
         return rows[keep], cols[keep]
     recv_tree, send_tree = cKDTree(receiver_pos_m), cKDTree(sender_pos_m)
-    csr = recv_tree.sparse_distance_matrix(send_tree, radius_m, output_type="coo_matrix").tocsr()
-    csr.sort_indices()
-    rows = np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr))
-    cols = csr.indices.astype(np.int64)
+    pairs = recv_tree.sparse_distance_matrix(send_tree, radius_m, output_type="ndarray")
+    # Sorted by one key (receiver, then sender): cheaper than a sparse matrix's conversions.
+    senders = sender_pos_m.shape[0]
+    key = np.sort(pairs["i"].astype(np.int64) * senders + pairs["j"])
+    rows, cols = np.divmod(key, senders)
     keep = rows != cols
     return rows[keep], cols[keep]
 
