@@ -63,7 +63,6 @@ class PeerState:
 
 
 _STATE_FIELDS = tuple(f.name for f in fields(PeerState))
-_XYZ = np.arange(3)
 
 
 def _empty_like_state(shape: tuple[int, ...]) -> dict[str, np.ndarray]:
@@ -186,16 +185,15 @@ class PeerTable:
             flat = np.concatenate([flat, nr * c + ncol])
         else:  # every message from a known sender (steady flight)
             all_msg = pick[upd]
-        # One flat index per element written, into the flat array: numpy's assignment to a 1-D
-        # array at 1-D indices is several times cheaper than `put` or a scatter of rows.
-        flat3 = (flat[:, None] * 3 + _XYZ).reshape(-1)
+        # One flat index per entry written, into the flat array (a 3-vector as one 24-byte
+        # item): numpy's assignment to a 1-D array at 1-D indices is several times cheaper than
+        # `put` or a scatter of rows.
         entries = {}
         for name in _STATE_FIELDS:
             arr = getattr(self.entries, name)
             if not in_place:
                 arr = arr.copy()
-            src = getattr(msgs, name).take(all_msg, axis=0)
-            arr.reshape(-1)[flat3 if src.ndim == 2 else flat] = src.reshape(-1)
+            _items(arr, 2)[flat] = _items(getattr(msgs, name), 1).take(all_msg)
             entries[name] = arr
         valid.reshape(-1)[flat] = True
         received = self.received_s if in_place else self.received_s.copy()
@@ -216,6 +214,17 @@ class PeerTable:
     def count(self) -> np.ndarray:
         """(B,) number of known peers."""
         return self.valid.sum(axis=1)
+
+
+def _items(a: np.ndarray, lead: int) -> np.ndarray:
+    """A C-contiguous array as a 1-D array over its first `lead` axes, each item the bytes of
+    what the other axes hold (a 3-vector: 24 bytes): a view when `a` is C-contiguous, so that
+    writing an item writes that part of `a`."""
+    a = np.ascontiguousarray(a)
+    if a.ndim == lead:
+        return a.reshape(-1)
+    size = a.itemsize * int(np.prod(a.shape[lead:]))
+    return a.reshape(-1).view(np.dtype((np.void, size)))
 
 
 def _find_entries(
