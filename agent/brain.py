@@ -85,10 +85,17 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def _masked_mean(x: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean over axis 1 of (B, K, ...) where mask (B, K); returns (mean, count)."""
-    n = mask.sum(axis=1)
-    w = mask.astype(np.float64)
+def _weights(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mask as 0/1 floats, count per row) of a (B, K) mask, for `_masked_mean`."""
+    return mask.astype(np.float64), mask.sum(axis=1)
+
+
+def _masked_mean(
+    x: np.ndarray, mask: np.ndarray, weights: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over axis 1 of (B, K, ...) where mask (B, K); returns (mean, count). `weights`:
+    `_weights(mask)`, when several means share the mask."""
+    w, n = _weights(mask) if weights is None else weights
     total = np.einsum("bk,bk...->b...", w, x)
     return total / np.maximum(n, 1).reshape((-1,) + (1,) * (x.ndim - 2)), n
 
@@ -489,8 +496,11 @@ class Brains:
         # A peer's estimate is as old as its broadcast: carry it forward with our own structure
         # velocity (the structure is shared), or latency drags every estimate back.
         age = np.clip(now_s - e.stamp_s, 0.0, self.comms.stale_after_s)
-        peer_centre, n = _masked_mean(e.centre_m + st.vel_m_s[:, None, :] * age[..., None], known)
-        peer_err, _ = _masked_mean(self.peers.entries.error_m, known)
+        weights = _weights(known)
+        peer_centre, n = _masked_mean(
+            e.centre_m + st.vel_m_s[:, None, :] * age[..., None], known, weights
+        )
+        peer_err, _ = _masked_mean(self.peers.entries.error_m, known, weights)
         mean_err = (peer_err * n[:, None] + own_error_m) / (n + 1)[:, None]
         target = self._target(now_s)
         v_dest = _clamp_norm(cfg.w_destination * (target - st.centre_m), cfg.structure_speed_m_s)
@@ -505,7 +515,7 @@ class Brains:
         # Predict our own centre to now, then nudge it toward the peers' (also carried to now).
         centre = st.centre_m + v_c * dt
         centre = centre + np.where(has, cfg.consensus_gain * (peer_centre - centre), 0.0)
-        heading, turn_rate = self._turn(st, v_dest, known)
+        heading, turn_rate = self._turn(st, v_dest, known, weights)
         route_s = np.where(
             st.formed,
             self.route.advance(st.route_s_m, centre, cfg.structure_speed_m_s * dt),
@@ -532,6 +542,8 @@ class Brains:
             self.peers.entries.error_m, known, own_error_m, np.ones_like(held), cfg.lag_m
         )
         self.wait = update_wait(self.wait, held, lagging, self.dt_s, cfg.bounded_wait_s)
+        if not self.wait.released.any():
+            return v_c  # no row released: the released rows' V_c is not needed
         mean_err, _ = restore_error(
             self.peers.entries.error_m, known, own_error_m, self.wait.released, cfg.lag_m
         )
@@ -570,7 +582,11 @@ class Brains:
         return out if out is cmd else clamp_speed(out, 0.0, cfg.v_max_m_s)
 
     def _turn(
-        self, st: Structure, v_dest: np.ndarray, known: np.ndarray
+        self,
+        st: Structure,
+        v_dest: np.ndarray,
+        known: np.ndarray,
+        weights: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(new heading, the turn rate the structure itself commands, consensus excluded).
 
@@ -587,8 +603,9 @@ class Brains:
         turn_rate = _wrap(heading - st.heading_rad) / self.dt_s
         # Consensus on heading: circular mean of the peers' estimates.
         h = self.peers.entries.heading_rad
-        c, n = _masked_mean(np.cos(h), known)
-        s, _ = _masked_mean(np.sin(h), known)
+        weights = _weights(known) if weights is None else weights
+        c, n = _masked_mean(np.cos(h), known, weights)
+        s, _ = _masked_mean(np.sin(h), known, weights)
         delta = np.where(n > 0, _wrap(np.arctan2(s, c) - heading), 0.0)
         return _wrap(heading + self.cfg.consensus_gain * delta), turn_rate
 
