@@ -306,17 +306,23 @@ class Brains:
         target = self._target(now_s)
         # The kernel sees the neighbour table only (risk agents are a subset of it).
         idx, near = compact(private.neighbours)
-        take = np.arange(idx.shape[0])[:, None], idx
+        # Gathered as rows of the flat table (`np.take`): several times cheaper than a
+        # two-index gather, the same values.
+        flat = np.arange(idx.shape[0])[:, None] * self.peers.capacity + idx
         e = self.peers.entries
-        peer_vel = e.vel_m_s[take]
+
+        def take(a: np.ndarray) -> np.ndarray:
+            return a.reshape((-1,) + a.shape[2:]).take(flat, axis=0)
+
+        peer_vel = take(e.vel_m_s)
         # Neighbours heard late: carried forward, margins widened, speed capped (agent.peer_age).
         late = widen(
             pos_m,
-            e.pos_m[take],
+            take(e.pos_m),
             peer_vel,
             near,
-            private.risk_agents[take] & near,
-            late_s(now_s, e.stamp_s[take], self.dt_s, cfg.late_after_s),
+            take(private.risk_agents) & near,
+            late_s(now_s, take(e.stamp_s), self.dt_s, cfg.late_after_s),
             cfg.peer_accel_m_s2,
             cfg.late_reach_m,
             cfg.exclusion_radius_m,
@@ -338,7 +344,7 @@ class Brains:
                 offsets, np.where(st.initialised[:, None], ideal, pos_m)
             ),
             ids=self.ids,
-            peer_ids=e.sender[take],
+            peer_ids=take(e.sender),
             peer_spread_m=late.spread_m,
             late_speed_cap_m_s=late.speed_cap_m_s,
         )
