@@ -176,7 +176,10 @@ class PeerTable:
                 rank = np.arange(vr.shape[0]) - np.searchsorted(vr, np.arange(b))[vr]
                 out = rank < need[vr]
                 valid[vr[out], vc[out]] = False
-            fr, fc = np.nonzero(~valid)
+            # The free columns of the rows that take new senders (`nr` is sorted).
+            takers = nr[np.append(True, nr[1:] != nr[:-1])]
+            fr, fc = np.nonzero(~valid[takers])
+            fr = takers[fr]
             fstart = np.searchsorted(fr, np.arange(b))
             fits = q < np.bincount(fr, minlength=b)[nr]
             new, nr, q = new[fits], nr[fits], q[fits]
