@@ -18,6 +18,7 @@ This module imports numpy, the standard library and protocol's pure type modules
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -223,11 +224,11 @@ def _items(a: np.ndarray, lead: int) -> np.ndarray:
     """A C-contiguous array as a 1-D array over its first `lead` axes, each item the bytes of
     what the other axes hold (a 3-vector: 24 bytes): a view when `a` is C-contiguous, so that
     writing an item writes that part of `a`."""
-    a = np.ascontiguousarray(a)
+    if not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a)
     if a.ndim == lead:
-        return a.reshape(-1)
-    size = a.itemsize * int(np.prod(a.shape[lead:]))
-    return a.reshape(-1).view(np.dtype((np.void, size)))
+        return a if lead == 1 else a.reshape(-1)
+    return a.reshape(-1).view(np.dtype((np.void, a.itemsize * math.prod(a.shape[lead:]))))
 
 
 def _find_entries(
