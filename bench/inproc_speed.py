@@ -110,6 +110,11 @@ def digest(row: dict[str, Any], frames: int) -> dict[str, Any]:
         from bench.inproc_golden import case_scenario
 
         s = case_scenario(row["golden"])
+    elif "scenario" in row:
+        from protocol.scenario_file import load_scenario
+
+        s = load_scenario(row["scenario"])
+        s = replace(s, run=replace(s.run, max_duration_s=frames * s.dt_s))
     else:
         s = scenario(row["agents"], frames, row["radius_m"])
     rec = inproc.run_inproc(s).recording
@@ -135,6 +140,7 @@ def digests(args: argparse.Namespace) -> None:
     from bench.inproc_golden import CASES
 
     rows: list[dict[str, Any]] = [{"golden": name} for name in CASES]
+    rows += [{"scenario": f} for f in args.scenario]  # a shipped name or a file, cut to --frames
     rows += [{"agents": n, "radius_m": r} for r in args.radius for n in args.agents]
     same = True
     for row in rows:
