@@ -553,8 +553,13 @@ class Brains:
 
     def _brake_first(self, k: ControlInput, cmd: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
         """A vehicle closing on a known obstacle faster than its braking limit is asked for no
-        change along the surface (agent.braking), whatever its mode."""
+        change along the surface (agent.braking), whatever its mode; the part it keeps is braked
+        towards the obstacles and the neighbours in one projection."""
         cfg = self.cfg
+        spread = k.peer_spread_m
+        margin_agent = (
+            cfg.brake_margin_agent_m if spread is None else cfg.brake_margin_agent_m + spread
+        )
         out = brake_first(
             cmd,
             np.asarray(vel_m_s, dtype=np.float64),
@@ -563,6 +568,7 @@ class Brains:
             k.sensed_obstacles,
             cfg.brake_accel_m_s2,
             cfg.brake_margin_m,
+            peers=(k.peer_pos_m, k.neighbours, k.peer_vel_m_s, margin_agent),
         )
         return out if out is cmd else clamp_speed(out, 0.0, cfg.v_max_m_s)
 

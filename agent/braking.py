@@ -25,6 +25,16 @@ the horizontal bar's underside at 4.4 m/s) the rule otherwise alternates between
 and the one it does not brake keeps the measured closing speed: 0.81-0.82 m of clearance (two
 seeds), 1.29-1.30 m with the second brake (docs/results.md, "Braking first in a corner").
 
+That second brake is one projection over the obstacle points and the neighbours together
+(`brake_joint`: every half-space {v : v.n_k - u_k <= sqrt(2 a (d_k - margin_k))}, the obstacle
+points with the obstacle margin and u = 0, the peers with the agent margin and their measured
+velocity u), not one after the other: the kept sideways part is the vehicle's own motion, and it
+may point at a peer as well as at a surface (measured on `trap-0-0`, sensor only: two agents
+escaping along one face of the U, the one behind closing on the face above its limit and on the
+stopped one ahead, 0.98 m apart). Braked towards the obstacles and then the peers, the second
+projection undoes the first (the same flight: three obstacle penetrations); in one projection
+each pass removes the largest excess of either kind.
+
 Shapes: (B, 3) rows, obstacle points (B, O, 3) with a (B, O) mask. Numpy only.
 """
 
@@ -34,9 +44,39 @@ import numpy as np
 
 from agent.kernel import brake
 
-__all__ = ["brake_first"]
+__all__ = ["brake_first", "brake_joint"]
 
 _EPS = 1e-9
+
+
+def brake_joint(
+    vel_m_s: np.ndarray,
+    pos_m: np.ndarray,
+    points_m: np.ndarray,
+    mask: np.ndarray,
+    margin_m: float,
+    peer_pos_m: np.ndarray,
+    peer_mask: np.ndarray,
+    peer_vel_m_s: np.ndarray,
+    peer_margin_m: float | np.ndarray,
+    accel_m_s2: float,
+) -> np.ndarray:
+    """(B, 3) `vel_m_s` braked towards the masked obstacle points (B, O, 3) with `margin_m` and
+    the masked peers (B, K, 3), moving at `peer_vel_m_s`, with `peer_margin_m` (one, or (B, K)),
+    in one projection (agent.kernel.brake over both tables at once, each point its margin)."""
+    rows, n_obs = pos_m.shape[0], points_m.shape[1]
+    margins = np.empty((rows, n_obs + peer_pos_m.shape[1]))
+    margins[:, :n_obs] = margin_m
+    margins[:, n_obs:] = peer_margin_m
+    return brake(
+        vel_m_s,
+        pos_m,
+        np.concatenate([points_m, peer_pos_m], axis=1),
+        np.concatenate([mask, peer_mask], axis=1),
+        np.concatenate([np.zeros_like(points_m), peer_vel_m_s], axis=1),
+        accel_m_s2,
+        margins,
+    )
 
 
 def brake_first(
@@ -47,9 +87,12 @@ def brake_first(
     mask: np.ndarray,
     accel_m_s2: float,
     margin_m: float,
+    peers: tuple[np.ndarray, np.ndarray, np.ndarray, float | np.ndarray] | None = None,
 ) -> np.ndarray:
     """(B, 3) commands: `cmd_m_s` where the measured velocity `vel_m_s` keeps within the braking
-    limit of every masked point; elsewhere its sideways part replaced by the measured one's."""
+    limit of every masked point; elsewhere its sideways part replaced by the measured one's,
+    braked again towards every point and, given `peers` (positions (B, K, 3), mask (B, K),
+    velocities (B, K, 3), margin), towards those peers in the same projection."""
     if points_m.shape[1] == 0 or not mask.any():
         return cmd_m_s
     diff = points_m - pos_m[:, None, :]
@@ -68,13 +111,30 @@ def brake_first(
     sideways = vel_m_s - np.einsum("bi,bi->b", vel_m_s, n)[:, None] * n
     rule = np.flatnonzero(over)  # only these rows change; the others stay bit for bit
     out = cmd_m_s.copy()
-    out[rule] = brake(
+    if peers is None:
+        out[rule] = brake(
+            (along + sideways)[rule],
+            pos_m[rule],
+            points_m[rule],
+            mask[rule],
+            None,
+            accel_m_s2,
+            margin_m,
+        )
+        return out
+    peer_pos, peer_mask, peer_vel, peer_margin = peers
+    if isinstance(peer_margin, np.ndarray):
+        peer_margin = peer_margin[rule]
+    out[rule] = brake_joint(
         (along + sideways)[rule],
         pos_m[rule],
         points_m[rule],
         mask[rule],
-        None,
-        accel_m_s2,
         margin_m,
+        peer_pos[rule],
+        peer_mask[rule],
+        peer_vel[rule],
+        peer_margin,
+        accel_m_s2,
     )
     return out

@@ -15,8 +15,11 @@
   An agent whose slot is itself blocked, within the obstacle boundary of a known obstacle point
   while the structure carries it on (the slot moves at over `SLOT_MOVING_M_S`), is not stuck:
   the structure moves the slot out and the paper's modes resolve it. A stuck agent follows the
-  boundary of the nearest known obstacle point (Bug family): horizontally along the surface on
-  one turning side, at `escape_standoff_m` from it, at `escape_speed_m_s`. It leaves when its
+  boundary of one obstacle part (Bug family), first the nearest one's, and keeps it until
+  another part comes nearer and within the exclusion radius (`followed_part`: parts closer
+  together than that are one obstacle; a wider gap leaves the agent on its own part, so it
+  passes the gap instead of circling a ring of parts): horizontally along the surface on one
+  turning side, at `escape_standoff_m` from it, at `escape_speed_m_s`. It leaves when its
   slot lies on the open side of that surface (the direction to the slot points away from the
   obstacle, and into none of the other known surfaces within the obstacle boundary) and the
   face where the episode started no longer stands between the agent and its slot. An
@@ -37,8 +40,8 @@
 Shapes: ego arrays (B,) and (B, 3); peer arrays (B, K, 3) with a (B, K) mask; obstacle points
 (B, O, 3) with a (B, O) mask. No I/O, no clocks, no logging.
 
-This module imports numpy, the standard library and protocol's pure type modules only. It is a
-little over 400 lines: the three rules share their geometry (nearest points, surface frames).
+This module imports numpy, the standard library and protocol's pure type modules only. It is about
+500 lines: the three rules share their geometry (nearest points, surface frames, parts).
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ __all__ = [
     "choose_side",
     "escape_command",
     "escape_tick",
+    "followed_part",
     "nearest_point",
     "open_toward",
     "past_hit",
@@ -97,8 +101,8 @@ class EscapeState:
     """Per row: the stuck detector (best distance to the slot since the last progress, the
     agent's position at the last progress, NaN before the first tick, time without progress
     near an obstacle) and the escape episode (side +1 left / -1 right / 0 none, the time on
-    that side, the bound after which it turns round, and the hit point where it started with
-    that surface's horizontal outward normal)."""
+    that side, the bound after which it turns round, the hit point where it started with
+    that surface's horizontal outward normal, and the obstacle part it follows, -1 none)."""
 
     best_m: np.ndarray
     anchor_m: np.ndarray
@@ -108,6 +112,7 @@ class EscapeState:
     limit_s: np.ndarray
     hit_m: np.ndarray
     hit_normal: np.ndarray
+    part: np.ndarray
 
     @classmethod
     def empty(cls, rows: int) -> EscapeState:
@@ -120,6 +125,7 @@ class EscapeState:
             limit_s=np.zeros(rows),
             hit_m=np.zeros((rows, 3)),
             hit_normal=np.zeros((rows, 3)),
+            part=np.full(rows, -1, dtype=np.int64),
         )
 
 
@@ -188,12 +194,46 @@ def nearest_point(
     pos_m: np.ndarray, points_m: np.ndarray, mask: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(nearest masked point (B, 3), its distance (B,), inf where there is none)."""
+    point, d, _ = _nearest(pos_m, points_m, mask)
+    return point, d
+
+
+def _nearest(
+    pos_m: np.ndarray, points_m: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`nearest_point` and the point's column (B,), -1 where there is none."""
     if points_m.shape[1] == 0:
-        return np.zeros_like(pos_m), np.full(pos_m.shape[0], np.inf)
+        rows = pos_m.shape[0]
+        return np.zeros_like(pos_m), np.full(rows, np.inf), np.full(rows, -1, dtype=np.int64)
     d2 = np.where(mask, ((points_m - pos_m[:, None, :]) ** 2).sum(-1), np.inf)
     k = np.argmin(d2, axis=1)
     rows = np.arange(pos_m.shape[0])
-    return points_m[rows, k], np.sqrt(d2[rows, k])
+    d = np.sqrt(d2[rows, k])
+    return points_m[rows, k], d, np.where(np.isfinite(d), k, -1)
+
+
+def followed_part(
+    part: np.ndarray,
+    pos_m: np.ndarray,
+    points_m: np.ndarray,
+    mask: np.ndarray,
+    nearest: np.ndarray,
+    d_nearest_m: np.ndarray,
+    join_m: float,
+) -> np.ndarray:
+    """(B,) the obstacle part (column) an escaping row follows: the one it followed (`part`)
+    while that part is still known, unless another part comes nearer than it and within
+    `join_m`. Parts between which the followed boundary passes closer than `join_m` are
+    thereby one obstacle, followed as one (Bug family); through a wider gap the agent keeps
+    following its own part round, out of a ring of parts whose gaps it can pass. A row that
+    follows nothing (-1), or whose part is no longer known, takes the nearest (`nearest`, at
+    `d_nearest_m`)."""
+    rows = np.arange(pos_m.shape[0])
+    k = np.clip(part, 0, None)
+    known = (part >= 0) & mask[rows, k] if points_m.shape[1] else np.zeros(len(rows), bool)
+    d_part = np.where(known, np.linalg.norm(points_m[rows, k] - pos_m, axis=-1), np.inf)
+    switch = ~known | ((nearest != part) & (d_nearest_m < np.minimum(d_part, join_m)))
+    return np.where(switch, nearest, part)
 
 
 def _surface_frame(pos_m: np.ndarray, point_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -332,6 +372,7 @@ def update_escape(
         limit_s=np.where(done, 0.0, limit),
         hit_m=state.hit_m,
         hit_normal=state.hit_normal,
+        part=np.where(side == 0, -1, state.part),
     )
 
 
@@ -399,7 +440,7 @@ def escape_tick(
 ) -> tuple[EscapeState, np.ndarray, np.ndarray]:
     """One tick of the rule for the rows of `k` (Algorithm 1's input; `cmd_m_s`, `mode` its
     output): the new state, and the commands and modes with the escaping rows replaced."""
-    point, d_obs = nearest_point(k.pos_m, k.obstacle_points_m, k.sensed_obstacles)
+    point, d_obs, nearest = _nearest(k.pos_m, k.obstacle_points_m, k.sensed_obstacles)
     near = d_obs <= cfg.obstacle_radius_m
     _, d_slot = nearest_point(k.pos_m + k.error_m, k.obstacle_points_m, k.sensed_obstacles)
     moving = np.linalg.norm(k.structure_vel_m_s, axis=-1) > SLOT_MOVING_M_S
@@ -419,14 +460,32 @@ def escape_tick(
             state,
             hit_m=np.where(started, point, state.hit_m),
             hit_normal=np.where(started, normal, state.hit_normal),
+            part=np.where(started[:, 0], nearest, state.part),
         )
+    follow = point
+    escaping = state.side != 0
+    if escaping.any():
+        part = followed_part(
+            state.part,
+            k.pos_m,
+            k.obstacle_points_m,
+            k.sensed_obstacles,
+            nearest,
+            d_obs,
+            cfg.exclusion_radius_m,
+        )
+        part = np.where(escaping, part, -1)
+        state = replace(state, part=part)
+        rows = np.arange(part.shape[0])
+        held = (part >= 0)[:, None]
+        follow = np.where(held, k.obstacle_points_m[rows, np.clip(part, 0, None)], point)
     cmd, out_mode = escape_command(
         cmd_m_s,
         mode,
         state.side,
         k.vel_m_s,
         k.pos_m,
-        point,
+        follow,
         k.error_m,
         k.peer_pos_m,
         k.peer_vel_m_s,

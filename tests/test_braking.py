@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.braking import brake_first
+from agent.braking import brake_first, brake_joint
 from agent.kernel import brake
 from world.kinematics import VehicleLimits, step_vehicles
 
@@ -78,3 +78,55 @@ def test_in_a_corner_the_sideways_part_is_braked_towards_the_other_surface() -> 
     closing = (points[0] - pos[0]) / d[:, None] @ out[0]
     assert (closing <= allowed + 1e-9).all()
     assert vel[0, 0] > allowed[0] and vel[0, 2] > allowed[1]  # the case: over both limits
+
+
+def _closing_excess(v: np.ndarray, pos: np.ndarray, point: np.ndarray, margin: float) -> float:
+    """How much faster than its braking limit `v` closes on a still `point` (<= 0: within)."""
+    diff = point - pos
+    d = float(np.linalg.norm(diff))
+    return float(diff @ v / d - np.sqrt(2.0 * A * max(d - margin, 0.0)))
+
+
+def test_one_projection_keeps_both_the_obstacle_and_the_peer_limit() -> None:
+    """A wall point 3 m ahead (+x, obstacle margin 1.5 m) and a stopped peer 1.6 m away up and
+    back (agent margin 1.5 m), flying (5, 5) m/s: braking towards the wall and then the peer
+    (or the other way round) leaves one limit broken, the second projection undoing the first;
+    one projection over both keeps both."""
+    pos = np.zeros((1, 3))
+    v = np.array([[5.0, 5.0, 0.0]])
+    wall = np.array([[[3.0, 0.0, 0.0]]])
+    peer = np.array([[[-0.6 * 1.6, 0.8 * 1.6, 0.0]]])
+    yes, still = np.ones((1, 1), dtype=np.bool_), np.zeros((1, 1, 3))
+
+    def excesses(out: np.ndarray) -> tuple[float, float]:
+        return (
+            _closing_excess(out[0], pos[0], wall[0, 0], MARGIN),
+            _closing_excess(out[0], pos[0], peer[0, 0], MARGIN),
+        )
+
+    wall_then_peer = brake(
+        brake(v, pos, wall, yes, None, A, MARGIN), pos, peer, yes, still, A, MARGIN
+    )
+    peer_then_wall = brake(
+        brake(v, pos, peer, yes, still, A, MARGIN), pos, wall, yes, None, A, MARGIN
+    )
+    assert excesses(wall_then_peer)[0] > 0.3  # the peer's projection pushed it back at the wall
+    assert excesses(peer_then_wall)[1] > 0.3  # the wall's pushed it back at the peer
+    joint = brake_joint(v, pos, wall, yes, MARGIN, peer, yes, still, MARGIN, A)
+    assert max(excesses(joint)) <= 1e-9
+    assert joint[0, 1] > 0.0  # still moving along the wall, not stopped
+
+
+def test_braking_first_brakes_the_kept_motion_towards_a_peer_ahead() -> None:
+    """Closing on a wall above its limit while moving along it at 5 m/s towards a stopped peer
+    2.5 m ahead: the measured motion braking first keeps is braked towards the peer as well."""
+    pos, vel = np.array([[8.0, 0.0, 20.0]]), np.array([[3.5, 5.0, 0.0]])
+    cmd = np.array([[0.0, 5.0, 0.0]])
+    points = _wall_point(pos)
+    peer = np.array([[[8.0, 2.5, 20.0]]])
+    yes, still = np.ones((1, 1), dtype=np.bool_), np.zeros((1, 1, 3))
+    alone = brake_first(cmd, vel, pos, points, yes, A, MARGIN)
+    both = brake_first(cmd, vel, pos, points, yes, A, MARGIN, peers=(peer, yes, still, MARGIN))
+    assert _closing_excess(alone[0], pos[0], peer[0, 0], MARGIN) > 1.0
+    assert _closing_excess(both[0], pos[0], peer[0, 0], MARGIN) <= 1e-9
+    assert _closing_excess(both[0], pos[0], points[0, 0], MARGIN) <= 1e-9

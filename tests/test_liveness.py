@@ -17,6 +17,7 @@ from agent.liveness import (
     boundary_velocity,
     choose_side,
     escape_command,
+    followed_part,
     never_heard,
     open_toward,
     past_hit,
@@ -179,6 +180,7 @@ def test_a_timed_out_escape_turns_round_at_once_for_twice_as_long() -> None:
         limit_s=np.array([3.0]),
         hit_m=np.zeros((1, 3)),
         hit_normal=np.zeros((1, 3)),
+        part=np.array([-1]),
     )
     done = _step(st, 12.0, open_side=True)
     assert done.side[0] == 0 and done.limit_s[0] == 0.0
@@ -512,3 +514,20 @@ def test_a_structure_held_by_a_lagging_agent_advances_after_the_bounded_wait() -
     bounded = _structure_speeds(bounded=True, seconds=6.0)
     assert max(bounded[8:16]) < 0.5  # held for the first 2 s ...
     assert min(bounded[-8:]) > 3.9  # ... then it advances at the structure's speed (4 m/s)
+
+
+def test_an_escape_keeps_following_its_part_past_a_gap_it_can_pass() -> None:
+    """Two pillars 9 m apart (surface to surface): an agent following pillar 0 at the 5 m
+    standoff is 4 m from pillar 1, nearer than its own; it keeps following pillar 0 round
+    (through the gap) rather than pillar 1, until pillar 1 comes within the join distance (3 m,
+    the exclusion radius): closer than that the two are one obstacle."""
+    pos = np.array([[0.0, 0.0, 20.0], [0.0, 0.0, 20.0], [0.0, 0.0, 20.0], [0.0, 0.0, 20.0]])
+    far = np.array([-5.0, 0.0, 20.0])  # pillar 0's nearest point, 5 m away
+    points = np.stack([np.stack([far, np.array([d, 0.0, 20.0])]) for d in (4.0, 2.5, 4.0, 4.0)])
+    mask = np.ones((4, 2), dtype=np.bool_)
+    mask[2, 0] = False  # row 2: pillar 0 no longer known
+    nearest = np.array([1, 1, 1, 1])
+    d_near = np.array([4.0, 2.5, 4.0, 4.0])
+    part = np.array([0, 0, 0, -1])
+    out = followed_part(part, pos, points, mask, nearest, d_near, 3.0)
+    np.testing.assert_array_equal(out, [0, 1, 1, 1])
