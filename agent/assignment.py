@@ -52,6 +52,7 @@ __all__ = [
     "exchange_gain",
     "initiators",
     "peer_slots",
+    "phase_length",
     "reslot",
     "swap_tick",
 ]
@@ -67,11 +68,19 @@ class SwapTiming:
     exchange must beat (m for the bottleneck, m^2 for the sum of squares), and how many rounds
     to sit out after a membership change (the tables settle on the new slots first)."""
 
-    phase_s: float = 0.04
+    phase_s: float = 0.02
     objective: SlotObjective = SlotObjective.SUM_SQUARES
     margin_m: float = 0.5
     margin_m2: float = 1.0
     holdoff_rounds: int = 2
+
+
+def phase_length(slot_phase_s: float, dt_s: float, latency_s: float) -> float:
+    """The phase the agents use (s): `slot_phase_s`, but at least the ticks a broadcast needs to
+    arrive over a link of `latency_s` (the next tick, one more per tick of latency), so that
+    a claim made in one phase is heard in the next. Alike in every agent of one configuration."""
+    ticks = 1 + int(np.floor(max(latency_s, 0.0) / dt_s + 1e-9))
+    return max(slot_phase_s, ticks * dt_s)
 
 
 @dataclass(frozen=True)
@@ -370,7 +379,8 @@ def _initiate(
     eligible: np.ndarray,
     may_initiate: np.ndarray,
 ) -> tuple[SwapState, np.ndarray]:
-    """Phase 0: note the peers' slots; an initiator claims its best receiver's slot."""
+    """Phase 0: note the peers' slots; an initiator claims its best receiver's slot, among the
+    receivers heard in the last phase (a link slower than a phase exchanges nothing)."""
     sender = peers.entries.sender
     waiting = act & (state.holdoff > 0)
     free = act & (state.role == NONE)
@@ -385,6 +395,9 @@ def _initiate(
     if not go.any():
         return s, slot
     cand = eligible & ~initiators(sender, rnd) & (claims != slot[:, None])
+    # A receiver whose latest message is older than a phase would answer too late for this
+    # round: claiming its slot would only be undone (the claimant's target flickering).
+    cand &= peers.entries.stamp_s >= (rnd * PHASES - 1) * timing.phase_s - 1e-9
     rows = np.arange(slot.shape[0])
     own_slot = slots_world_m.world(rows, slot)
     peer_slot = slots_world_m.world(rows[:, None], np.maximum(claims, 0))
@@ -421,12 +434,16 @@ def _respond(
     claims: np.ndarray,
 ) -> tuple[SwapState, np.ndarray]:
     """Phase 1: a receiver whose slot an initiator claims (in a message of this round) takes
-    that initiator's former slot, as the receiver heard it at the round's start."""
+    that initiator's former slot, as the receiver heard it at the round's start (not in the
+    rounds it sits out after a membership change)."""
     rnd = k // PHASES
     before = _lookup(sender, state.snap_sender, state.snap_slot)
     asks = live & (claims == slot[:, None]) & initiators(sender, rnd)
     asks &= (before >= 0) & (before != slot[:, None])
-    take = act & ~initiators(ids, rnd) & (state.role == NONE) & asks.any(axis=1)
+    # Not while sitting out a membership change: the claim and the snapshot may be in the old
+    # numbering.
+    idle = (state.role == NONE) & (state.holdoff == 0)
+    take = act & ~initiators(ids, rnd) & idle & asks.any(axis=1)
     if not take.any():
         return state, slot
     first = np.where(asks, sender, np.iinfo(np.int64).max).argmin(axis=1)

@@ -38,7 +38,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from agent.assignment import SwapState, SwapTiming, assign_tick, members_changed
+from agent.assignment import (
+    SwapState,
+    SwapTiming,
+    assign_tick,
+    members_changed,
+    phase_length,
+)
 from agent.braking import brake_first
 from agent.fence import Fence, floor_stopped, limit_command, prefer_open
 from agent.formation import slot_offsets, to_world
@@ -147,7 +153,9 @@ class Brains:
             algorithm.slot_assignment == SlotAssignment.SWAP and not self.leader_follower
         )
         self.swaps = SwapState.empty(b, comms.table_capacity)
-        self.swap_timing = SwapTiming(max(algorithm.slot_phase_s, dt_s), algorithm.slot_objective)
+        link_s = (comms.latency_ms + comms.jitter_ms) / 1000.0
+        phase_s = phase_length(algorithm.slot_phase_s, dt_s, link_s)
+        self.swap_timing = SwapTiming(phase_s, algorithm.slot_objective)
         self.last_mode = np.zeros(b, dtype=np.int8)
         self.members = np.unique(self.ids)
         self.slot = np.searchsorted(self.members, self.ids)

@@ -553,7 +553,7 @@ class AlgorithmConfig:
     # Slot assignment (agent.assignment, docs/algorithm.md "Slot assignment").
     slot_assignment: SlotAssignment = SlotAssignment.SWAP
     slot_objective: SlotObjective = SlotObjective.SUM_SQUARES
-    slot_phase_s: Positive = 0.04
+    slot_phase_s: Positive = 0.02  # one tick at 50 Hz (agent.assignment.phase_length)
 
 
 # What each preset sets (docs/algorithm.md, "The paper's algorithm as printed", says why). Both

@@ -21,6 +21,7 @@ from agent.assignment import (
     assign_tick,
     exchange_gain,
     peer_slots,
+    phase_length,
     reslot,
 )
 from agent.brain import Brains, TickInput
@@ -97,14 +98,16 @@ def _fly_rounds(
     ticks: int,
     objective: SlotObjective,
     delay_ticks: int = 1,
+    phase_ticks: int = 2,
 ) -> list[np.ndarray]:
     """The exchanges alone: still agents, one structure, each row hearing the rows of `view`
-    through messages `delay_ticks` old. Returns the slots after every tick."""
+    through messages `delay_ticks` old, phases of `phase_ticks` ticks. Returns the slots after
+    every tick."""
     n = pos.shape[0]
     offsets = slot_offsets(shape, np.arange(n), np.full(n, n), D)
     formation = FormationConfig(shape=shape, spacing_m=D)
     centre, heading = np.zeros((n, 3)), np.full(n, 0.3)
-    timing = SwapTiming(phase_s=2 * DT, objective=objective)
+    timing = SwapTiming(phase_s=phase_ticks * DT, objective=objective)
     state, slot = SwapState.empty(n, n), np.arange(n)
     sent = [(slot.copy(), 0.0)] * delay_ticks
     history = []
@@ -151,14 +154,16 @@ def _connected_view(rng: np.random.Generator, n: int, extra: float) -> np.ndarra
     st.sampled_from(list(Shape)),
     st.sampled_from(list(SlotObjective)),
     st.integers(1, 2),
+    st.integers(0, 1),
 )
 def test_exchanges_from_partial_views_settle_on_one_permutation(
-    n: int, seed: int, extra: float, shape: Shape, objective: SlotObjective, delay: int
+    n: int, seed: int, extra: float, shape: Shape, objective: SlotObjective, delay: int, more: int
 ) -> None:
     rng = np.random.default_rng(seed)
     pos = rng.uniform(-30, 30, (n, 3)) * [1, 1, 0.2]
     view = _connected_view(rng, n, extra)
-    history = _fly_rounds(pos, view, shape, 600, objective, delay)
+    # Phases as long as the messages are old (the agents' `phase_length`), or a tick longer.
+    history = _fly_rounds(pos, view, shape, 600, objective, delay, delay + more)
     final = history[-1]
     assert sorted(final) == list(range(n))  # conflict-free
     # Settled: nothing changed over the last 25 rounds (no oscillation).
@@ -424,3 +429,27 @@ def test_the_paper_formation_table_puts_both_assignments_side_by_side() -> None:
     assert table["id/line"]["median_ratio_to_bound"] == pytest.approx(2.0)
     assert table["swap/line"]["median_ratio_to_bound"] == pytest.approx(1.1)
     assert table["swap/line"]["per_agents"][4]["median_frames"] == 110
+
+
+def test_the_phase_is_one_tick_unless_the_link_needs_more() -> None:
+    assert phase_length(0.02, DT, 0.0) == pytest.approx(DT)
+    assert phase_length(0.0, DT, 0.005) == pytest.approx(DT)  # heard by the next tick
+    assert phase_length(0.02, DT, 0.02) == pytest.approx(2 * DT)
+    assert phase_length(0.02, DT, 0.045) == pytest.approx(3 * DT)
+    assert phase_length(0.1, DT, 0.0) == pytest.approx(0.1)  # a longer phase asked for stays
+    s = load_scenario("formation")
+    comms = replace(s.comms, latency_ms=30.0, jitter_ms=5.0)
+    brain = Brains(np.arange(3), s.algorithm, s.formation, s.route, comms, DT, 1)
+    assert brain.swap_timing.phase_s == pytest.approx(2 * DT)
+
+
+def test_messages_older_than_a_phase_start_no_exchange() -> None:
+    rng = np.random.default_rng(5)
+    n = 8
+    pos = rng.uniform(-30, 30, (n, 3)) * [1, 1, 0.2]
+    view = ~np.eye(n, dtype=np.bool_)
+    fast = _fly_rounds(pos, view, Shape.LINE, 200, SlotObjective.SUM_SQUARES, 1, 1)
+    late = _fly_rounds(pos, view, Shape.LINE, 200, SlotObjective.SUM_SQUARES, 3, 1)
+    assert not np.array_equal(fast[-1], np.arange(n))  # in time, the swarm exchanges
+    for h in late:  # too late to answer: nobody claims a slot it could not keep (no flicker)
+        np.testing.assert_array_equal(h, np.arange(n))
