@@ -78,7 +78,11 @@ CHOICES: list[tuple[str, str, str, list[dict[str, Any]]]] = [
             f"Slot assignment, {name}",
             name,
             "slot_assignment",
-            [{"slot_assignment": "swap"}, {"slot_assignment": "id"}],
+            [
+                {"slot_assignment": "swap"},
+                {"slot_assignment": "swap", "slot_phase_s": 0.04},
+                {"slot_assignment": "id"},
+            ],
         )
         for name in ("formation", "recovery", "cross", "obstacles", "figure-eight")
     ],
