@@ -3,7 +3,8 @@ time against the bottleneck-assignment bound.
 
 Run: python bench/slot_assignment.py --leave [--agents 9] [--seeds 2]
      python bench/slot_assignment.py [--agents 3-18] [--shapes line,circle,triangle]
-     [--seeds 10] [--assignments id,swap] [--objectives bottleneck] [--jobs 1] [--out FILE.json]
+     [--seeds 10] [--assignments id,swap] [--objectives sum-squares,bottleneck] [--jobs 1]
+     [--out FILE.json] [--rows FILE.jsonl]
      python bench/slot_assignment.py --agents 50,100 --shapes line,circle,triangle --seeds 1
 
 The bound of a run (`deploy.paper.formation_bound`, as `skyflock paper formation` reports
@@ -244,7 +245,7 @@ def main() -> None:
     ap.add_argument("--shapes", default="line,circle,triangle")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--assignments", default="id,swap")
-    ap.add_argument("--objectives", default="bottleneck")
+    ap.add_argument("--objectives", default="sum-squares")  # the agents' default
     ap.add_argument("--phase-s", type=float, default=None, help="slot_phase_s (default: its)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--first-seed", type=int, default=0)
