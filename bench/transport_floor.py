@@ -180,7 +180,7 @@ def stop(p: subprocess.Popen[bytes]) -> None:
             p.wait()
 
 
-def run(n: int, seconds: float, rate: float) -> dict[str, float]:
+def run(n: int, seconds: float, rate: float, settle_s: float = 3.0) -> dict[str, float]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     # What the launcher gives the router, the world and each agent (ZENOH_RUNTIME, if set,
@@ -202,7 +202,7 @@ def run(n: int, seconds: float, rate: float) -> dict[str, float]:
                 "router", [sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint], env
             )
             wait_listening(router, port)
-            start_at = time.time() + 3.0 + 0.12 * n  # every process connected by then
+            start_at = time.time() + settle_s + 0.12 * n  # every process connected by then
             common = ["--connect", endpoint, "--swarm", f"floor{os.getpid()}", "--n", str(n),
                       "--start-at", str(start_at), "--seconds", str(seconds),
                       "--rate", str(rate)]  # fmt: skip
@@ -246,6 +246,9 @@ def main() -> None:
     ap.add_argument("--agents", type=int, nargs="+", default=[10, 30, 60, 100])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=20.0)
+    ap.add_argument(
+        "--settle", type=float, default=3.0, help="seconds (plus 0.12 s a process) to start up"
+    )
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--world", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
@@ -269,7 +272,7 @@ def main() -> None:
         f"{'in-R loss':>9} {'CPU/proc':>8} {'router CPU':>10}"
     )
     for n in args.agents:
-        r = run(n, args.seconds, args.rate)
+        r = run(n, args.seconds, args.rate, args.settle)
         print(
             f"{n:>5} {r['peers']:>5.1f} {r['ticks']:>6.3f} {r['p50_ms']:>10.1f} "
             f"{r['p99_ms']:>10.1f} {r['loss']:>9.4f} {r['cpu']:>8.1%} {r['router_cpu']:>10.1%}",
