@@ -12,7 +12,11 @@ What is left out: the kernel and the tables, the liveliness token, mission and c
 subscriptions and the 1 Hz status. So whatever this costs, an agent costs more.
 It prints the peers received per tick, ticks achieved (over 20 Hz x the flight), message age
 p50/p99 (sender's stamp to the tick that reads it, as processes_scale.py measures it), in-radius
-loss, CPU per process (all its threads) and the router's CPU. Nothing here is a test.
+loss, CPU per process (all its threads) and the router's CPU; then, per tick of a process, the
+CPU and the wake-ups (voluntary context switches) of each kind of thread: the Python thread and
+each of Zenoh's pools (from /proc/self/task). Nothing here is a test.
+`FLOOR_AGENT_ZENOH` / `FLOOR_ROUTER_ZENOH` name a Zenoh JSON5 config for the processes / the
+router (an experiment with a Zenoh setting).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from processes_scale import cpu_s, side_m
@@ -59,6 +64,24 @@ def ticks(start_at: float, end_at: float, rate: float) -> Iterator[int]:
         next_tick = max(next_tick + dt, time.monotonic())
         k += 1
         yield k
+
+
+def threads() -> dict[str, tuple[float, int]]:
+    """This process's threads by kind ("python", or Zenoh's pool: "rx", "tx", "app", "net",
+    "acc"): (CPU seconds, voluntary context switches, i.e. sleeps that ended in a wake-up)."""
+    out: dict[str, tuple[float, int]] = {}
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            comm = (task / "comm").read_text().strip()
+            cpu = int((task / "schedstat").read_text().split()[0]) / 1e9
+            status = (task / "status").read_text().splitlines()
+        except OSError:  # a thread that ended meanwhile
+            continue
+        wakes = next(int(x.split()[1]) for x in status if x.startswith("voluntary_ctxt"))
+        kind = comm.split("-")[0] if "-" in comm else "python"
+        c, w = out.get(kind, (0.0, 0))
+        out[kind] = (c + cpu, w + wakes)
+    return out
 
 
 def world(args: argparse.Namespace) -> None:
@@ -93,7 +116,8 @@ def child(args: argparse.Namespace) -> None:
     from protocol.zenoh_bus import ZenohBus
 
     pos = position(args.id, args.n)
-    bus = ZenohBus([args.connect])
+    conf = os.environ.get("FLOOR_AGENT_ZENOH")  # an experiment's Zenoh config for the processes
+    bus = ZenohBus([args.connect], config_file=Path(conf) if conf else None)
     keys = Keys(args.swarm)
     cell = cell_of(pos, cell_size_for(RADIUS_M))
     subs = [bus.subscribe(keys.peer_cell_sub(c)) for c in neighbour_cells(cell)]
@@ -103,9 +127,11 @@ def child(args: argparse.Namespace) -> None:
     done, got, gaps, beyond = 0, 0, 0, 0
     last: dict[int, int] = {}
     ages: list[float] = []
-    c0 = time.process_time()
+    c0, t0 = time.process_time(), threads()
     for done in ticks(args.start_at, args.start_at + args.seconds, args.rate):
         wall = time.time()
+        if done == 1:
+            c0, t0 = time.process_time(), threads()
         for _, data in state_sub.drain():
             decode(data, VehicleState)
         for sub in subs:
@@ -151,7 +177,8 @@ def child(args: argparse.Namespace) -> None:
             heading_rad=0.0,
         )
         cmd_pub.put(encode(cmd))
-    cpu = time.process_time() - c0
+    cpu, t1 = time.process_time() - c0, threads()
+    per = {k: (t1[k][0] - c[0], t1[k][1] - c[1]) for k, c in t0.items() if k in t1}
     print(
         json.dumps(
             {
@@ -160,6 +187,7 @@ def child(args: argparse.Namespace) -> None:
                 "gaps": gaps,
                 "beyond": beyond,
                 "cpu": cpu / args.seconds,
+                "threads": {k: (c / max(done, 1), w / max(done, 1)) for k, (c, w) in per.items()},
                 "p50": float(np.percentile(ages, 50)) if ages else None,
                 "p99": float(np.percentile(ages, 99)) if ages else None,
             }
@@ -180,7 +208,7 @@ def stop(p: subprocess.Popen[bytes]) -> None:
             p.wait()
 
 
-def run(n: int, seconds: float, rate: float, settle_s: float = 3.0) -> dict[str, float]:
+def run(n: int, seconds: float, rate: float, settle_s: float = 3.0) -> dict[str, Any]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     # What the launcher gives the router, the world and each agent (ZENOH_RUNTIME, if set,
@@ -198,9 +226,10 @@ def run(n: int, seconds: float, rate: float, settle_s: float = 3.0) -> dict[str,
             return p
 
         try:
-            router = spawn(
-                "router", [sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint], env
-            )
+            conf = os.environ.get("FLOOR_ROUTER_ZENOH")  # an experiment's config for the router
+            more = ["--zenoh-config", conf] if conf else []
+            argv = [sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint, *more]
+            router = spawn("router", argv, env)
             wait_listening(router, port)
             start_at = time.time() + settle_s + 0.12 * n  # every process connected by then
             common = ["--connect", endpoint, "--swarm", f"floor{os.getpid()}", "--n", str(n),
@@ -230,7 +259,13 @@ def run(n: int, seconds: float, rate: float, settle_s: float = 3.0) -> dict[str,
     gaps = sum(r["gaps"] for r in rows)
     p99 = [r["p99"] for r in rows if r["p99"] is not None]
     p50 = [r["p50"] for r in rows if r["p50"] is not None]
+    kinds = sorted({k for r in rows for k in r["threads"]})
+    per_tick = {
+        k: tuple(float(np.mean([r["threads"].get(k, (0.0, 0.0))[j] for r in rows])) for j in (0, 1))
+        for k in kinds
+    }
     return {
+        "threads": per_tick,
         "ticks": float(np.mean([r["ticks"] for r in rows])) / (seconds * rate),
         "peers": got / n / (seconds * rate),
         "p50_ms": 1e3 * float(np.median(p50)) if p50 else math.nan,
@@ -276,6 +311,14 @@ def main() -> None:
         print(
             f"{n:>5} {r['peers']:>5.1f} {r['ticks']:>6.3f} {r['p50_ms']:>10.1f} "
             f"{r['p99_ms']:>10.1f} {r['loss']:>9.4f} {r['cpu']:>8.1%} {r['router_cpu']:>10.1%}",
+            flush=True,
+        )
+        print(
+            "      per tick, CPU ms (wake-ups): "
+            + ", ".join(
+                f"{k} {1e3 * c:.3f} ({w:.1f})" for k, (c, w) in sorted(r["threads"].items())
+            )
+            + f"; all {1e3 * sum(c for c, _ in r['threads'].values()):.3f}",
             flush=True,
         )
 
