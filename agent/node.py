@@ -21,10 +21,14 @@ while the bus is down: a lost router is waited out, like a lost MAVLink link.
 Clocks: the node reads time and sleeps through its `Clock` only. Under `Pacing.LOCKSTEP` it
 answers each tick the world announces (its vehicle state carries the tick number) and uses
 simulated time, so runs are reproducible; under `Pacing.REALTIME` it ticks at the control rate
-(scheduled on `clock.monotonic()`; a late tick is skipped, never made up in a burst) with the
-latest vehicle state, and stamps its broadcasts and ages its peers' on `clock.wall()`: on
-companion computers the hosts' wall clocks are kept in step (chrony), their monotonic clocks
-have no common origin.
+(scheduled on `clock.monotonic()`; a tick late by a tick or more is skipped, never made up in a
+burst) with the latest vehicle state, and stamps its broadcasts and ages its peers' on
+`clock.wall()`: on companion computers the hosts' wall clocks are kept in step (chrony), their
+monotonic clocks have no common origin. Realtime ticks are placed on the wall clock's grid of
+`dt_s` (the first one and the first after a skip; the others follow every `dt_s`): a swarm
+broadcasts at about one instant, so the router forwards each receiver a tick's broadcasts in a
+few batches, with fewer wake-ups of its receive thread (docs/results.md, "The agent process's
+transport").
 """
 
 from __future__ import annotations
@@ -341,7 +345,7 @@ class AgentNode:
     def _loop(self, idle_timeout_s: float, start_timeout_s: float) -> None:
         clock = self.clock
         last = clock.monotonic() + start_timeout_s - idle_timeout_s
-        next_tick = clock.monotonic()
+        next_tick: float | None = None  # realtime: the first tick is on the grid too
         while not self.done:
             state = self._latest_state()
             self._missions()
@@ -366,7 +370,9 @@ class AgentNode:
                 continue
             if state is not None:
                 self._last_state, last = state, clock.monotonic()
-            if self._last_state is None or clock.monotonic() < next_tick:
+            if next_tick is None and self._last_state is not None:
+                next_tick = self._grid_after(clock.monotonic())
+            if next_tick is None or clock.monotonic() < next_tick:
                 # A lost MAVLink link is waited out: the autopilot's failsafe holds meanwhile;
                 # so is a lost bus (its state is polled in `membership`).
                 if not self.link.bus_up:
@@ -375,16 +381,22 @@ class AgentNode:
                     return
                 # Sleep to the tick (everything that arrives meanwhile waits in its queue):
                 # waking more often costs every agent CPU that a crowded host does not have.
-                if self._last_state is None:
-                    wait = FIRST_STATE_POLL_S
-                else:
-                    wait = next_tick - clock.monotonic()
+                wait = FIRST_STATE_POLL_S if next_tick is None else next_tick - clock.monotonic()
                 clock.sleep(min(REALTIME_MAX_SLEEP_S, max(0.0, wait)))
                 continue
+            assert self._last_state is not None
             next_tick += self.dt_s
-            if next_tick <= clock.monotonic():  # a tick or more late: skip, no burst of ticks
-                next_tick = clock.monotonic() + self.dt_s
+            if next_tick <= clock.monotonic():  # a tick or more late: skip to the grid, no burst
+                next_tick = self._grid_after(clock.monotonic())
+                continue
             self.step(self._last_state)
+
+    def _grid_after(self, t_s: float) -> float:
+        """The first instant after monotonic time `t_s` that is a multiple of the tick on the
+        wall clock (see the module's docstring), on the monotonic clock."""
+        clock, dt = self.clock, self.dt_s
+        wall = clock.wall() + (t_s - clock.monotonic())
+        return t_s + dt - wall % dt
 
     def _service(self) -> None:
         """The bus side while the vehicle prepares: control and missions, membership."""

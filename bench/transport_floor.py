@@ -57,6 +57,8 @@ def ticks(start_at: float, end_at: float, rate: float) -> Iterator[int]:
     while time.time() < start_at:
         time.sleep(0.01)
     dt, next_tick, k = 1.0 / rate, time.monotonic(), 0
+    if os.environ.get("FLOOR_ALIGN"):  # an experiment: every process ticks at the same instant
+        next_tick += dt - time.time() % dt
     while time.time() < end_at:
         now = time.monotonic()
         if now < next_tick:

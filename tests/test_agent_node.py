@@ -117,10 +117,30 @@ def test_a_late_tick_is_skipped_not_made_up_in_a_burst() -> None:
     gaps = np.diff(world.tick_stamps_s())
     late = np.flatnonzero(gaps > dt + 1e-3)
     assert late.size == 1  # one long gap: the stall
-    assert gaps[late[0]] == pytest.approx(dt + 0.25, abs=2e-3)
+    # The tick after the stall is the next one on the grid: 1.02 s + 0.25 s, rounded up to dt.
+    assert gaps[late[0]] == pytest.approx(14 * dt, abs=2e-4)
     assert gaps.min() >= dt - 2e-4  # and no two ticks closer than a tick after it
-    # 50 ticks before the stall, then one every dt from its end (1.25 s) to 3 s.
-    assert node.stats.ticks == 50 + 88
+    # 50 ticks before the stall, then one every dt from 1.28 s to 3 s.
+    assert node.stats.ticks == 50 + 87
+
+
+@pytest.mark.parametrize("phase", [0.0, 0.3, 0.9])
+def test_realtime_ticks_fall_on_the_wall_clocks_grid(phase: float) -> None:
+    """Every agent ticks at the same instants of the wall clock (multiples of dt), whatever
+    the phase at which it starts, also after a skipped tick."""
+    dt = 0.02
+    clock = FakeClock(Pacing.REALTIME, wall_offset_s=1.7e9 + phase * dt)
+    bus = MemoryHub().client()
+    node = AgentNode(0, scenario(3), bus, swarm=SWARM, clock=clock)
+    world = FakeWorld(clock, node, bus, end_s=1.0, stall_at_s=0.5, stall_s=0.123)
+    node.run()
+    stamps = world.tick_stamps_s()
+    assert len(stamps) > 30
+    off_grid = np.abs((stamps + dt / 2) % dt - dt / 2)  # distance to the nearest multiple of dt
+    assert off_grid.max() < 2e-4
+    # The first tick is the first grid instant after the first vehicle state, not later.
+    assert stamps[0] - clock.wall() + clock.monotonic() - world.t0 < dt + 2e-4
+    node.close()
 
 
 @pytest.mark.parametrize("pacing", [Pacing.REALTIME, Pacing.LOCKSTEP])
