@@ -3,7 +3,8 @@
 Run: python bench/transport_floor.py [--agents 10 30 60 100] [--seconds 20]
 It starts a router (`skyflock router`, as `skyflock run` does), a stub world and N processes
 placed as bench/processes_scale.py places its agents (the same square, so about the same peers
-within the broadcast radius R). Each process does at 20 Hz (its own phase, monotonic clock) what
+within the broadcast radius R). Each process does at 20 Hz (on the wall clock's grid, as an
+agent ticks; each at its own phase with `FLOOR_OWN_PHASE=1`; monotonic clock) what
 an agent process does on the bus: it drains its vehicle state and the 27 spatial cells around
 its own, decodes every message (the real `AgentBroadcast` and `VehicleState`), drops what is
 beyond R, and publishes one broadcast on its cell's declared publisher and one `VelocityCommand`
@@ -57,7 +58,7 @@ def ticks(start_at: float, end_at: float, rate: float) -> Iterator[int]:
     while time.time() < start_at:
         time.sleep(0.01)
     dt, next_tick, k = 1.0 / rate, time.monotonic(), 0
-    if os.environ.get("FLOOR_ALIGN"):  # an experiment: every process ticks at the same instant
+    if not os.environ.get("FLOOR_OWN_PHASE"):  # on the wall clock's grid, as agents tick
         next_tick += dt - time.time() % dt
     while time.time() < end_at:
         now = time.monotonic()
