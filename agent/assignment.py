@@ -24,10 +24,14 @@ each agent's own tables only, with no central assigner and no extra message:
   slot order (each survivor keeps its rank among the survivors' slots), from the departed
   agents' last slots; a join, or a departure whose slot the row never heard, re-ranks by id. A
   shape or spacing change keeps every slot index; the exchanges then re-optimise.
+- Two agents on one slot (one missed a departure and the rejoin after it, so it kept its old
+  slot while the others re-ranked) are parted (`_resolve_clash`): after two rounds of hearing a
+  lower id on its slot, the higher id takes the nearest slot nobody it hears holds.
 
 The centralised optima and the time bound the benchmarks compare against are in
 deploy.slot_bound. Batch-first: B rows, the peer tables (B, C).
 
+It is about 560 lines: the rounds' phases share one state and are one protocol, read together.
 This module imports numpy, the standard library, agent's pure modules and protocol's pure type
 modules only.
 """
@@ -52,6 +56,7 @@ __all__ = [
     "exchange_gain",
     "initiators",
     "peer_slots",
+    "stamped_since",
     "phase_length",
     "reslot",
     "swap_tick",
@@ -60,6 +65,7 @@ __all__ = [
 NONE, INITIATOR, RECEIVER = 0, 1, 2
 _READ_ONCE_FROM = 256  # peer entries above which `peer_slots` reads each broadcast once
 PHASES = 4
+CLASH_ROUNDS = 2  # rounds a clash lasts before the higher id moves (`_resolve_clash`)
 
 
 @dataclass(frozen=True)
@@ -77,10 +83,20 @@ class SwapTiming:
 
 def phase_length(slot_phase_s: float, dt_s: float, latency_s: float) -> float:
     """The phase the agents use (s): `slot_phase_s`, but at least the ticks a broadcast needs to
-    arrive over a link of `latency_s` (the next tick, one more per tick of latency), so that
-    a claim made in one phase is heard in the next. Alike in every agent of one configuration."""
-    ticks = 1 + int(np.floor(max(latency_s, 0.0) / dt_s + 1e-9))
+    arrive over a link of `latency_s` (the next tick, one more per tick of latency, counting
+    half a tick of margin for the transport's own delay and the sender's step, so that a
+    latency just under a whole tick does not leave the claim one tick late on a real bus), so
+    that a claim made in one phase is heard in the next. Alike in every agent of one
+    configuration."""
+    ticks = 1 + int(np.floor(max(latency_s, 0.0) / dt_s + 0.5 + 1e-9))
     return max(slot_phase_s, ticks * dt_s)
+
+
+def stamped_since(stamp_s: np.ndarray, phase_index: int | np.ndarray, phase_s: float) -> np.ndarray:
+    """Whether messages stamped `stamp_s` were sent in phase `phase_index` or later: the one
+    rule every decision of the rounds rests on. The tolerance absorbs the rounding of
+    `phase_index * phase_s` against stamps that are whole ticks of simulated time."""
+    return np.asarray(stamp_s) >= np.asarray(phase_index) * phase_s - 1e-9
 
 
 @dataclass(frozen=True)
@@ -96,6 +112,8 @@ class SwapState:
     start_k: np.ndarray
     phase: np.ndarray
     holdoff: np.ndarray
+    sat_round: np.ndarray
+    clashes: np.ndarray
     snap_sender: np.ndarray
     snap_slot: np.ndarray
 
@@ -108,6 +126,8 @@ class SwapState:
             start_k=np.zeros(rows, dtype=np.int64),
             phase=np.full(rows, -1, dtype=np.int64),
             holdoff=np.zeros(rows, dtype=np.int64),
+            sat_round=np.full(rows, -1, dtype=np.int64),
+            clashes=np.zeros(rows, dtype=np.int64),
             snap_sender=np.full((rows, capacity), -1, dtype=np.int64),
             snap_slot=np.full((rows, capacity), -1, dtype=np.int64),
         )
@@ -311,6 +331,9 @@ def swap_tick(
     live = peers.valid & (claims >= 0)
     state, slot = _settle(state, slot, act, k, timing.phase_s, peers, live, claims)
     if phase == 0:
+        state, slot = _resolve_clash(
+            state, slot, act, k, timing.phase_s, ids, pos_m, slots_world_m, peers, live, claims
+        )
         return _initiate(
             state,
             slot,
@@ -326,7 +349,7 @@ def swap_tick(
             may_initiate,
         )
     if phase == 1:
-        fresh = peers.entries.stamp_s >= (k - 1) * timing.phase_s - 1e-9
+        fresh = stamped_since(peers.entries.stamp_s, k - 1, timing.phase_s)
         return _respond(state, slot, act, k, ids, peers.entries.sender, live & fresh, claims)
     return state, slot
 
@@ -356,13 +379,59 @@ def _settle(
     stamp = np.where(heard.any(axis=1), peers.entries.stamp_s[rows, col], -np.inf)
     begun = state.start_k
     initiator = act & (state.role == INITIATOR) & (k >= begun + 2)
-    followed = (partner_slot == state.prev) & (stamp >= (begun + 1) * phase_s - 1e-9)
-    receiver = act & (state.role == RECEIVER) & (stamp >= (begun + 2) * phase_s - 1e-9)
+    followed = (partner_slot == state.prev) & stamped_since(stamp, begun + 1, phase_s)
+    receiver = act & (state.role == RECEIVER) & stamped_since(stamp, begun + 2, phase_s)
     kept = np.where(initiator, followed, partner_slot == state.prev)
     done = initiator | receiver
     slot = np.where(done & ~kept, state.prev, slot)
     role = np.where(done, NONE, state.role)
     return replace(state, role=role, prev=np.where(done, slot, state.prev)), slot
+
+
+def _resolve_clash(
+    state: SwapState,
+    slot: np.ndarray,
+    act: np.ndarray,
+    k: int,
+    phase_s: float,
+    ids: np.ndarray,
+    pos_m: np.ndarray,
+    slots_world_m: SlotFrame,
+    peers: PeerTable,
+    live: np.ndarray,
+    claims: np.ndarray,
+) -> tuple[SwapState, np.ndarray]:
+    """Phase 0: two agents on one slot (an agent that missed a departure and the rejoin that
+    followed keeps its old slot while the others re-rank) are parted: a row that hears a lower
+    id on its own slot, at the start of `CLASH_ROUNDS` rounds running while it takes part in
+    no exchange (an exchange holds a slot twice for a phase or two, never a whole round), takes
+    the nearest slot that neither it nor any peer it hears holds. The lower id keeps the slot;
+    two rows that take the same free slot part again the same way, so the slots end one
+    permutation, and the exchanges then re-optimise it."""
+    sender = peers.entries.sender
+    recent = live & stamped_since(peers.entries.stamp_s, k - 1, phase_s)
+    clash = (recent & (claims == slot[:, None]) & (sender < ids[:, None])).any(axis=1)
+    idle = act & (state.role == NONE) & (state.holdoff == 0)
+    clashes = np.where(act, np.where(idle & clash, state.clashes + 1, 0), state.clashes)
+    move = clashes >= CLASH_ROUNDS
+    if not move.any():
+        return replace(state, clashes=clashes), slot
+    rows = np.flatnonzero(move)
+    n = slots_world_m.offsets_m.shape[0]
+    held = np.zeros((rows.shape[0], n), dtype=np.bool_)
+    r, c = np.nonzero(live[rows])
+    held[r, claims[rows][r, c]] = True
+    held[np.arange(rows.shape[0]), slot[rows]] = True
+    dist = np.linalg.norm(
+        slots_world_m.world(rows[:, None], np.arange(n)[None, :]) - pos_m[rows, None, :], axis=-1
+    )
+    dist = np.where(held, np.inf, dist)
+    best = dist.argmin(axis=1)
+    found = np.isfinite(dist[np.arange(rows.shape[0]), best])
+    slot = slot.copy()
+    slot[rows[found]] = best[found]
+    clashes[rows[found]] = 0
+    return replace(state, clashes=clashes), slot
 
 
 def _initiate(
@@ -388,6 +457,7 @@ def _initiate(
         state,
         prev=np.where(free, slot, state.prev),
         holdoff=np.where(waiting, state.holdoff - 1, state.holdoff),
+        sat_round=np.where(waiting, rnd, state.sat_round),
         snap_sender=np.where(act[:, None], np.where(peers.valid, sender, -1), state.snap_sender),
         snap_slot=np.where(act[:, None], claims, state.snap_slot),
     )
@@ -397,7 +467,7 @@ def _initiate(
     cand = eligible & ~initiators(sender, rnd) & (claims != slot[:, None])
     # A receiver whose latest message is older than a phase would answer too late for this
     # round: claiming its slot would only be undone (the claimant's target flickering).
-    cand &= peers.entries.stamp_s >= (rnd * PHASES - 1) * timing.phase_s - 1e-9
+    cand &= stamped_since(peers.entries.stamp_s, rnd * PHASES - 1, timing.phase_s)
     rows = np.arange(slot.shape[0])
     own_slot = slots_world_m.world(rows, slot)
     peer_slot = slots_world_m.world(rows[:, None], np.maximum(claims, 0))
@@ -441,8 +511,9 @@ def _respond(
     asks = live & (claims == slot[:, None]) & initiators(sender, rnd)
     asks &= (before >= 0) & (before != slot[:, None])
     # Not while sitting out a membership change: the claim and the snapshot may be in the old
-    # numbering.
-    idle = (state.role == NONE) & (state.holdoff == 0)
+    # numbering. A row sits out as receiver exactly the rounds it sits out as initiator (the
+    # count falls at phase 0, so the round it reaches zero in is still one sat out).
+    idle = (state.role == NONE) & (state.holdoff == 0) & (state.sat_round != rnd)
     take = act & ~initiators(ids, rnd) & idle & asks.any(axis=1)
     if not take.any():
         return state, slot

@@ -228,9 +228,11 @@ def followed_part(
     following its own part round, out of a ring of parts whose gaps it can pass. A row that
     follows nothing (-1), or whose part is no longer known, takes the nearest (`nearest`, at
     `d_nearest_m`)."""
+    if points_m.shape[1] == 0:  # no obstacle points at all: nothing to keep following
+        return np.asarray(nearest)
     rows = np.arange(pos_m.shape[0])
     k = np.clip(part, 0, None)
-    known = (part >= 0) & mask[rows, k] if points_m.shape[1] else np.zeros(len(rows), bool)
+    known = (part >= 0) & mask[rows, k]
     d_part = np.where(known, np.linalg.norm(points_m[rows, k] - pos_m, axis=-1), np.inf)
     switch = ~known | ((nearest != part) & (d_nearest_m < np.minimum(d_part, join_m)))
     return np.where(switch, nearest, part)

@@ -25,7 +25,8 @@ simulated time, so runs are reproducible; under `Pacing.REALTIME` it ticks at th
 burst) with the latest vehicle state, and stamps its broadcasts and ages its peers' on
 `clock.wall()`: on companion computers the hosts' wall clocks are kept in step (chrony), their
 monotonic clocks have no common origin. Realtime ticks are placed on the wall clock's grid of
-`dt_s` (the first one and the first after a skip; the others follow every `dt_s`): a swarm
+`dt_s` (the first one, the first after a skip and the first after the wall clock is stepped by
+more than `GRID_RESYNC_S`; the others follow every `dt_s`): a swarm
 broadcasts at about one instant, so the router forwards each receiver a tick's broadcasts in a
 few batches, with fewer wake-ups of its receive thread (docs/results.md, "The agent process's
 transport").
@@ -61,6 +62,7 @@ HOLD_POLL_S = 0.002  # loop period while holding
 LOCKSTEP_POLL_S = 0.0005  # loop period while waiting for the world's next tick
 REALTIME_MAX_SLEEP_S = 0.05  # longest sleep towards the next realtime tick
 FIRST_STATE_POLL_S = 0.01  # loop period in realtime before the first vehicle state
+GRID_RESYNC_S = 0.001  # a wall clock stepped by more than this puts the ticks back on its grid
 LOST_TIMEOUT_S = 2.0  # no peer heard for this long, bus down: the vehicle holds
 
 
@@ -141,6 +143,7 @@ class AgentNode:
             agent_id, bus, self.keys, extent_m=self._extent_m, drop=self._drop
         )
         self._last_state: VehicleState | None = None
+        self._grid_offset_s = 0.0  # wall minus monotonic clock when the tick grid was placed
         self._cmd_seq = 0
         self._tick = -1
         self._last_answered = -1
@@ -389,13 +392,18 @@ class AgentNode:
             if next_tick <= clock.monotonic():  # a tick or more late: skip to the grid, no burst
                 next_tick = self._grid_after(clock.monotonic())
                 continue
+            if abs(clock.wall() - clock.monotonic() - self._grid_offset_s) > GRID_RESYNC_S:
+                # The wall clock was stepped (a time daemon): back onto its grid, skipping a tick.
+                next_tick = self._grid_after(clock.monotonic())
+                continue
             self.step(self._last_state)
 
     def _grid_after(self, t_s: float) -> float:
         """The first instant after monotonic time `t_s` that is a multiple of the tick on the
         wall clock (see the module's docstring), on the monotonic clock."""
         clock, dt = self.clock, self.dt_s
-        wall = clock.wall() + (t_s - clock.monotonic())
+        self._grid_offset_s = clock.wall() - clock.monotonic()
+        wall = t_s + self._grid_offset_s
         return t_s + dt - wall % dt
 
     def _service(self) -> None:

@@ -197,7 +197,9 @@ class PeerTable:
             arr = getattr(self.entries, name)
             if not in_place:
                 arr = arr.copy()
-            _items(arr, 2)[flat] = _items(getattr(msgs, name), 1).take(all_msg)
+            # Values, not bytes: a message field of another dtype is converted first.
+            src = np.asarray(getattr(msgs, name), dtype=arr.dtype)
+            _items(arr, 2)[flat] = _items(src, 1).take(all_msg)
             entries[name] = arr
         valid.reshape(-1)[flat] = True
         received = self.received_s if in_place else self.received_s.copy()

@@ -120,6 +120,11 @@ class FakeClock:
     def wall(self) -> float:
         return self._now_s + self._wall_offset_s
 
+    def step_wall(self, seconds: float) -> None:
+        """Step the wall clock alone by `seconds` (either way), as a time daemon's step does;
+        the monotonic clock goes on."""
+        self._wall_offset_s += float(seconds)
+
     def advance(self, seconds: float) -> None:
         """Move time forward by `seconds` without running the callbacks."""
         if seconds < 0.0:

@@ -143,6 +143,32 @@ def test_realtime_ticks_fall_on_the_wall_clocks_grid(phase: float) -> None:
     node.close()
 
 
+@pytest.mark.parametrize("step_s", [0.0073, -0.0131, 2.5])
+def test_ticks_go_back_onto_the_grid_after_the_wall_clock_is_stepped(step_s: float) -> None:
+    """A time daemon steps the wall clock in mid-flight: the ticks after it fall on the new
+    wall clock's grid again (within a tick or two), not on the old schedule."""
+    dt = 0.02
+    clock = FakeClock(Pacing.REALTIME)
+    bus = MemoryHub().client()
+    node = AgentNode(0, scenario(3), bus, swarm=SWARM, clock=clock)
+    world = FakeWorld(clock, node, bus, end_s=1.0)
+    stepped = []
+
+    def step(now_s: float) -> None:
+        if not stepped and now_s - world.t0 >= 0.5:
+            stepped.append(now_s)
+            clock.step_wall(step_s)
+
+    clock.on_sleep(step)
+    node.run()
+    stamps = world.tick_stamps_s()
+    after = stamps[stamps > stamps.max() - 0.3]  # the last 0.3 s, well after the step
+    off_grid = np.abs((after + dt / 2) % dt - dt / 2)
+    assert stepped and len(after) > 10
+    assert off_grid.max() < 2e-4
+    node.close()
+
+
 @pytest.mark.parametrize("pacing", [Pacing.REALTIME, Pacing.LOCKSTEP])
 def test_the_start_timeout_ends_the_loop_when_no_state_comes(pacing: Pacing) -> None:
     clock = FakeClock(pacing)

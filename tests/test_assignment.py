@@ -20,6 +20,7 @@ from agent.assignment import (
     SwapTiming,
     assign_tick,
     exchange_gain,
+    initiators,
     peer_slots,
     phase_length,
     reslot,
@@ -99,6 +100,7 @@ def _fly_rounds(
     objective: SlotObjective,
     delay_ticks: int = 1,
     phase_ticks: int = 2,
+    start: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """The exchanges alone: still agents, one structure, each row hearing the rows of `view`
     through messages `delay_ticks` old, phases of `phase_ticks` ticks. Returns the slots after
@@ -108,7 +110,8 @@ def _fly_rounds(
     formation = FormationConfig(shape=shape, spacing_m=D)
     centre, heading = np.zeros((n, 3)), np.full(n, 0.3)
     timing = SwapTiming(phase_s=phase_ticks * DT, objective=objective)
-    state, slot = SwapState.empty(n, n), np.arange(n)
+    state = SwapState.empty(n, n)
+    slot = np.arange(n) if start is None else np.asarray(start, dtype=np.int64).copy()
     sent = [(slot.copy(), 0.0)] * delay_ticks
     history = []
     for t in range(1, ticks + 1):
@@ -437,8 +440,10 @@ def test_the_phase_is_one_tick_unless_the_link_needs_more() -> None:
     assert phase_length(0.02, DT, 0.02) == pytest.approx(2 * DT)
     assert phase_length(0.02, DT, 0.045) == pytest.approx(3 * DT)
     assert phase_length(0.1, DT, 0.0) == pytest.approx(0.1)  # a longer phase asked for stays
+    # Half a tick of margin: a latency just under a tick leaves the transport's own delay no room.
+    assert phase_length(0.02, DT, 0.019) == pytest.approx(2 * DT)
     s = load_scenario("formation")
-    comms = replace(s.comms, latency_ms=30.0, jitter_ms=5.0)
+    comms = replace(s.comms, latency_ms=20.0, jitter_ms=5.0)
     brain = Brains(np.arange(3), s.algorithm, s.formation, s.route, comms, DT, 1)
     assert brain.swap_timing.phase_s == pytest.approx(2 * DT)
 
@@ -453,3 +458,56 @@ def test_messages_older_than_a_phase_start_no_exchange() -> None:
     assert not np.array_equal(fast[-1], np.arange(n))  # in time, the swarm exchanges
     for h in late:  # too late to answer: nobody claims a slot it could not keep (no flicker)
         np.testing.assert_array_equal(h, np.arange(n))
+
+
+@pytest.mark.parametrize("start", [[0, 1, 1], [0, 0, 0], [2, 2, 0, 1, 1]])
+def test_two_agents_on_one_slot_part_and_end_on_one_permutation(start: list[int]) -> None:
+    # An agent that missed a departure and the rejoin after it keeps its old slot while the
+    # others re-rank: the higher id moves to a free slot, and the slots end a permutation.
+    n = len(start)
+    rng = np.random.default_rng(11)
+    pos = rng.uniform(-30, 30, (n, 3)) * [1, 1, 0.2]
+    view = ~np.eye(n, dtype=np.bool_)
+    history = _fly_rounds(pos, view, Shape.LINE, 300, SlotObjective.SUM_SQUARES, 1, 1, start)
+    assert sorted(history[-1]) == list(range(n))
+    assert all(np.array_equal(h, history[-1]) for h in history[-100:])
+
+
+def test_a_receiver_sitting_out_answers_no_claim_in_that_round() -> None:
+    # Initiators free, receivers sitting out their last round (the round their count falls to
+    # zero in): the claims of round 0 go unanswered, so every initiator returns and no slot has
+    # changed when the round ends; from round 1 on the exchanges run.
+    n = 8
+    rng = np.random.default_rng(5)
+    pos = rng.uniform(-30, 30, (n, 3)) * [1, 1, 0.2]
+    offsets = slot_offsets(Shape.LINE, np.arange(n), np.full(n, n), D)
+    formation = FormationConfig(shape=Shape.LINE, spacing_m=D)
+    centre, heading = np.zeros((n, 3)), np.full(n, 0.3)
+    timing = SwapTiming(phase_s=DT, objective=SlotObjective.SUM_SQUARES)
+    ids, view = np.arange(n), ~np.eye(n, dtype=np.bool_)
+    receivers = ~initiators(ids, 0)
+    state = replace(SwapState.empty(n, n), holdoff=receivers.astype(np.int64))
+    slot, sent = np.arange(n), np.arange(n)
+    history = []
+    for t in range(0, 40):
+        peers = _table(pos, sent, offsets, view, (t - 1) * DT, centre, heading)
+        state, slot = assign_tick(
+            state,
+            slot,
+            t * DT,
+            timing,
+            ids,
+            pos,
+            centre,
+            heading,
+            np.ones(n, dtype=np.bool_),
+            offsets,
+            formation,
+            peers,
+            np.ones(n, dtype=np.bool_),
+        )
+        sent = slot.copy()
+        history.append(slot.copy())
+    np.testing.assert_array_equal(history[3], np.arange(n))  # the end of round 0
+    assert not np.array_equal(history[-1], np.arange(n))  # then they exchange
+    assert sorted(history[-1]) == list(range(n))
