@@ -101,6 +101,8 @@ def _fly_rounds(
     delay_ticks: int = 1,
     phase_ticks: int = 2,
     start: np.ndarray | None = None,
+    state: SwapState | None = None,
+    first_tick: int = 1,
 ) -> list[np.ndarray]:
     """The exchanges alone: still agents, one structure, each row hearing the rows of `view`
     through messages `delay_ticks` old, phases of `phase_ticks` ticks. Returns the slots after
@@ -110,11 +112,11 @@ def _fly_rounds(
     formation = FormationConfig(shape=shape, spacing_m=D)
     centre, heading = np.zeros((n, 3)), np.full(n, 0.3)
     timing = SwapTiming(phase_s=phase_ticks * DT, objective=objective)
-    state = SwapState.empty(n, n)
+    state = SwapState.empty(n, n) if state is None else state
     slot = np.arange(n) if start is None else np.asarray(start, dtype=np.int64).copy()
     sent = [(slot.copy(), 0.0)] * delay_ticks
     history = []
-    for t in range(1, ticks + 1):
+    for t in range(first_tick, ticks + 1):
         seen, stamp = sent[-delay_ticks]
         peers = _table(pos, seen, offsets, view, stamp, centre, heading)
         state, slot = assign_tick(
@@ -480,34 +482,12 @@ def test_a_receiver_sitting_out_answers_no_claim_in_that_round() -> None:
     n = 8
     rng = np.random.default_rng(5)
     pos = rng.uniform(-30, 30, (n, 3)) * [1, 1, 0.2]
-    offsets = slot_offsets(Shape.LINE, np.arange(n), np.full(n, n), D)
-    formation = FormationConfig(shape=Shape.LINE, spacing_m=D)
-    centre, heading = np.zeros((n, 3)), np.full(n, 0.3)
-    timing = SwapTiming(phase_s=DT, objective=SlotObjective.SUM_SQUARES)
     ids, view = np.arange(n), ~np.eye(n, dtype=np.bool_)
     receivers = ~initiators(ids, 0)
     state = replace(SwapState.empty(n, n), holdoff=receivers.astype(np.int64))
-    slot, sent = np.arange(n), np.arange(n)
-    history = []
-    for t in range(0, 40):
-        peers = _table(pos, sent, offsets, view, (t - 1) * DT, centre, heading)
-        state, slot = assign_tick(
-            state,
-            slot,
-            t * DT,
-            timing,
-            ids,
-            pos,
-            centre,
-            heading,
-            np.ones(n, dtype=np.bool_),
-            offsets,
-            formation,
-            peers,
-            np.ones(n, dtype=np.bool_),
-        )
-        sent = slot.copy()
-        history.append(slot.copy())
+    history = _fly_rounds(
+        pos, view, Shape.LINE, 39, SlotObjective.SUM_SQUARES, 1, 1, state=state, first_tick=0
+    )
     np.testing.assert_array_equal(history[3], np.arange(n))  # the end of round 0
     assert not np.array_equal(history[-1], np.arange(n))  # then they exchange
     assert sorted(history[-1]) == list(range(n))
