@@ -295,11 +295,40 @@ def exchange_gain(
 
 
 def _lookup(senders: np.ndarray, keys: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """(B, C): per row, values[b, k] where keys[b, k] == senders[b, c]; -1 if none."""
-    hit = keys[:, None, :] == senders[:, :, None]
-    hit &= keys[:, None, :] >= 0
-    found = hit.any(axis=-1)
-    return np.where(found, np.take_along_axis(values, hit.argmax(axis=-1), axis=1), -1)
+    """(B, C): per row, values[b, k] at the first k where keys[b, k] == senders[b, c] (keys < 0
+    are no entry); -1 if none. The keys, tagged by row and column, are sorted once, and so are
+    the senders; one binary search of the sorted senders in the sorted keys finds each match:
+    O(B (C + K) log) instead of the (B, C, K) comparison."""
+    rows, width = keys.shape
+    cols = senders.shape[1]
+    out = np.full(senders.shape, -1, dtype=np.result_type(values.dtype, -1))
+    valid = keys >= 0
+    if not valid.any() or senders.size == 0:
+        return out
+    at = np.flatnonzero(valid)
+    k = keys.reshape(-1)[at]
+    lo, hi = int(k.min()), int(k.max())
+    s = senders.reshape(-1)
+    if rows * (hi - lo + 1) * max(width, cols) >= 2**62:  # the tags would overflow: rank first
+        u, inv = np.unique(k, return_inverse=True)
+        k, lo, hi = inv.reshape(-1).astype(np.int64), 0, u.shape[0] - 1
+        s = np.searchsorted(u, s)
+        s = np.where(
+            (s < u.shape[0]) & (u[np.minimum(s, u.shape[0] - 1)] == senders.reshape(-1)), s, -1
+        )
+    else:
+        s = np.where((s >= lo) & (s <= hi), s - lo, -1)
+    span = hi - lo + 1
+    # Entry (b, key, k) as one integer, sorted: equal keys of a row sort by column, first first.
+    have = np.sort(((at // width) * span + (k - lo)) * width + at % width)
+    ask = np.flatnonzero(s >= 0)
+    want = np.sort(((ask // cols) * span + s[ask]) * cols + ask % cols)
+    key = want // cols
+    pos = np.minimum(np.searchsorted(have, key * width), have.shape[0] - 1)
+    hit = have[pos] // width == key
+    b, c = key[hit] // span, want[hit] % cols
+    out[b, c] = values[b, have[pos[hit]] % width]
+    return out
 
 
 def swap_tick(
