@@ -43,6 +43,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent.formation import nearest_slot, slot_offsets
+from agent.order import unique_first
 from agent.tables import PeerTable
 from protocol.scenario import FormationConfig, LineAxis, Shape, SlotObjective
 from protocol.types import Mode
@@ -252,7 +253,7 @@ def peer_slots(
     if at.shape[0] > _READ_ONCE_FROM:
         sender, seq = e.sender.reshape(-1)[at], e.seq.reshape(-1)[at]
         key = sender * (int(seq.max()) + 1) + seq
-        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        first, inverse = unique_first(key)
         at = at[first]
     pos, err, centre = (x.reshape(-1, 3)[at] for x in (e.pos_m, e.error_m, e.centre_m))
     rel = pos + err - centre

@@ -13,7 +13,8 @@ The three private tables (neighbours, collision-risk agents, collision-risk obst
 over those tables, derived each tick from the owner's position by `classify` (Algorithm 1, lines
 2-4). A process agent has B = 1; the in-process runner has B = N. There is one implementation.
 
-This module imports numpy, the standard library and protocol's pure type modules only.
+This module imports numpy, the standard library, agent.order and protocol's pure type modules
+only.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from agent.order import stable_order
 from protocol.vec import norm
 
 __all__ = ["ObstacleTable", "PeerState", "PeerTable", "PrivateTables", "classify", "compact"]
@@ -240,7 +242,7 @@ def _find_entries(
     the valid entries of a (B, C) table."""
     flat = np.flatnonzero(valid)
     ekey = (flat // valid.shape[1]) * span + sender.reshape(-1)[flat]
-    order = np.argsort(ekey, kind="stable")  # sorted by row already: nearly sorted
+    order = stable_order(ekey)  # sorted by row already: nearly sorted
     ekey = ekey[order]
     if ekey.shape[0] == 0:
         return np.zeros(keys.shape, dtype=np.bool_), np.zeros(0, dtype=np.int64)
@@ -305,7 +307,7 @@ class ObstacleTable:
             if (key[1:] > key[:-1]).all():  # one offer per key (an agent's own sensor)
                 pick = np.arange(key.shape[0])
             else:
-                order = np.argsort(key, kind="stable")
+                order = stable_order(key)
                 key, d_sorted = key[order], d[order]
                 change = key[1:] != key[:-1]
                 least = np.minimum.reduceat(d_sorted, np.flatnonzero(np.append(True, change)))
