@@ -53,6 +53,7 @@ from agent.leader import choose_leader, follow_reference, follower_structure
 from agent.liveness import (
     EscapeState,
     WaitState,
+    any_lagging,
     escape_tick,
     never_heard,
     rally_input,
@@ -552,9 +553,7 @@ class Brains:
         cfg, st = self.cfg, self.structure
         speed_dest = np.linalg.norm(v_dest, axis=-1)
         held = st.formed & (speed_dest > 0.5) & (np.linalg.norm(v_c, axis=-1) < 0.5 * speed_dest)
-        _, lagging = restore_error(
-            self.peers.entries.error_m, known, own_error_m, np.ones_like(held), cfg.lag_m
-        )
+        lagging = any_lagging(self.peers.entries.error_m, known, own_error_m, cfg.lag_m)
         self.wait = update_wait(self.wait, held, lagging, self.dt_s, cfg.bounded_wait_s)
         if not self.wait.released.any():
             return v_c  # no row released: the released rows' V_c is not needed

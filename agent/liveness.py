@@ -59,6 +59,7 @@ __all__ = [
     "SLOT_MOVING_M_S",
     "EscapeState",
     "WaitState",
+    "any_lagging",
     "boundary_velocity",
     "choose_side",
     "escape_command",
@@ -141,9 +142,7 @@ def restore_error(
 
     The mean is over the own error and the `known` peers' errors; in a `released` row the
     agents whose error exceeds `lag_m` are left out (the mean of none is zero)."""
-    lag2 = lag_m**2
-    peer_lag = known & (np.einsum("bki,bki->bk", peer_error_m, peer_error_m) > lag2)
-    own_lag = np.einsum("bi,bi->b", own_error_m, own_error_m) > lag2
+    peer_lag, own_lag = _lags(peer_error_m, known, own_error_m, lag_m)
     count_peer = known & ~(released[:, None] & peer_lag)
     count_own = ~(released & own_lag)
     w = count_peer.astype(np.float64)
@@ -153,6 +152,23 @@ def restore_error(
     n = w.sum(axis=1) + count_own
     mean = total / np.maximum(n, 1.0)[:, None]
     return mean, peer_lag.any(axis=1) | own_lag
+
+
+def any_lagging(
+    peer_error_m: np.ndarray, known: np.ndarray, own_error_m: np.ndarray, lag_m: float
+) -> np.ndarray:
+    """(B,) whether any counted agent lags: `restore_error`'s second value, without its mean."""
+    peer_lag, own_lag = _lags(peer_error_m, known, own_error_m, lag_m)
+    return peer_lag.any(axis=1) | own_lag
+
+
+def _lags(
+    peer_error_m: np.ndarray, known: np.ndarray, own_error_m: np.ndarray, lag_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """((B, K) known peers whose error exceeds `lag_m`, (B,) whether the own error does)."""
+    lag2 = lag_m**2
+    peer_lag = known & (np.einsum("bki,bki->bk", peer_error_m, peer_error_m) > lag2)
+    return peer_lag, np.einsum("bi,bi->b", own_error_m, own_error_m) > lag2
 
 
 def update_wait(
