@@ -138,11 +138,19 @@ def limit_command(
         umax = umax - np.maximum(np.einsum("bi,bci->bc", drift, n), 0.0)
     out = cmd
     for _ in range(2):
+        moved = False
         for c in range(s.shape[1]):
             u = np.einsum("bi,bi->b", out, n[:, c])
             excess = u - umax[:, c]
-            amount = np.where(excess > 0.0, excess, 0.0)  # -inf far from a boundary
-            out = np.where((excess > 0.0)[:, None], out - amount[:, None] * n[:, c], out)
+            over = excess > 0.0  # -inf far from a boundary
+            if over.any():  # else the command stays as it is
+                amount = np.where(over, excess, 0.0)
+                out = np.where(over[:, None], out - amount[:, None] * n[:, c], out)
+                moved = True
+        if not moved:  # a second pass over an unchanged command changes nothing either
+            break
+    if not breached.any():
+        return (out.copy() if out is cmd else out), breached
     inward = -np.einsum("bc,bci->bi", beyond.astype(np.float64), n)
     inward = inward / np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-12)
     # Back in at least at return_speed_m_s; faster if the agent was already heading in faster.

@@ -458,6 +458,14 @@ def escape_tick(
 ) -> tuple[EscapeState, np.ndarray, np.ndarray]:
     """One tick of the rule for the rows of `k` (Algorithm 1's input; `cmd_m_s`, `mode` its
     output): the new state, and the commands and modes with the escaping rows replaced."""
+    if not k.sensed_obstacles.any() and not (state.side != 0).any():
+        # No obstacle known and no escape under way: nothing is near, every way is open, no
+        # episode starts and no command changes; only the progress clock runs.
+        none, rows = np.zeros(k.pos_m.shape[0], dtype=np.bool_), k.pos_m.shape[0]
+        state = update_escape(
+            state, k.pos_m, k.error_m, none, ~none, np.zeros(rows, np.int8), active, none, dt_s, cfg
+        )
+        return state, cmd_m_s, mode
     point, d_obs, nearest = _nearest(k.pos_m, k.obstacle_points_m, k.sensed_obstacles)
     near = d_obs <= cfg.obstacle_radius_m
     _, d_slot = nearest_point(k.pos_m + k.error_m, k.obstacle_points_m, k.sensed_obstacles)
