@@ -494,25 +494,31 @@ def _initiate(
     go = free & ~waiting & may_initiate & initiators(ids, rnd)
     if not go.any():
         return s, slot
-    cand = eligible & ~initiators(sender, rnd) & (claims != slot[:, None])
+    # Only the rows that may start an exchange (`g`): every value is per row.
+    g = np.flatnonzero(go)
+    sender_g, claims_g = sender[g], claims[g]
+    cand = eligible[g] & ~initiators(sender_g, rnd) & (claims_g != slot[g, None])
     # A receiver whose latest message is older than a phase would answer too late for this
     # round: claiming its slot would only be undone (the claimant's target flickering).
-    cand &= stamped_since(peers.entries.stamp_s, rnd * PHASES - 1, timing.phase_s)
-    rows = np.arange(slot.shape[0])
-    own_slot = slots_world_m.world(rows, slot)
-    peer_slot = slots_world_m.world(rows[:, None], np.maximum(claims, 0))
+    cand &= stamped_since(peers.entries.stamp_s[g], rnd * PHASES - 1, timing.phase_s)
+    own_slot = slots_world_m.world(g, slot[g])
+    peer_slot = slots_world_m.world(g[:, None], np.maximum(claims_g, 0))
     gain = exchange_gain(
         timing.objective,
-        pos_m,
+        pos_m[g],
         own_slot,
-        peers.entries.pos_m,
+        peers.entries.pos_m[g],
         peer_slot,
         timing.margin_m,
         timing.margin_m2,
     )
     gain = np.where(cand, gain, 0.0)
-    best = gain.argmax(axis=1)
-    go &= gain[rows, best] > 0.0
+    best_g = gain.argmax(axis=1)
+    go = go.copy()
+    go[g] = gain[np.arange(g.shape[0]), best_g] > 0.0
+    rows = np.arange(slot.shape[0])
+    best = np.zeros(slot.shape[0], dtype=best_g.dtype)
+    best[g] = best_g
     slot = np.where(go, claims[rows, best], slot)
     s = replace(
         s,
@@ -537,26 +543,36 @@ def _respond(
     that initiator's former slot, as the receiver heard it at the round's start (not in the
     rounds it sits out after a membership change)."""
     rnd = k // PHASES
-    before = _lookup(sender, state.snap_sender, state.snap_slot)
-    asks = live & (claims == slot[:, None]) & initiators(sender, rnd)
-    asks &= (before >= 0) & (before != slot[:, None])
     # Not while sitting out a membership change: the claim and the snapshot may be in the old
     # numbering. A row sits out as receiver exactly the rounds it sits out as initiator (the
     # count falls at phase 0, so the round it reaches zero in is still one sat out).
     idle = (state.role == NONE) & (state.holdoff == 0) & (state.sat_round != rnd)
-    take = act & ~initiators(ids, rnd) & idle & asks.any(axis=1)
+    # Only the rows that may take a slot (`r`): every value is per row.
+    r = np.flatnonzero(act & ~initiators(ids, rnd) & idle)
+    if not r.shape[0]:
+        return state, slot
+    sender_r = sender[r]
+    before = _lookup(sender_r, state.snap_sender[r], state.snap_slot[r])
+    asks = live[r] & (claims[r] == slot[r, None]) & initiators(sender_r, rnd)
+    asks &= (before >= 0) & (before != slot[r, None])
+    take = np.zeros(slot.shape[0], dtype=np.bool_)
+    take[r] = asks.any(axis=1)
     if not take.any():
         return state, slot
-    first = np.where(asks, sender, np.iinfo(np.int64).max).argmin(axis=1)
-    rows = np.arange(slot.shape[0])
+    first = np.where(asks, sender_r, np.iinfo(np.int64).max).argmin(axis=1)
+    at = np.arange(r.shape[0])
+    partner = np.zeros(slot.shape[0], dtype=sender.dtype)
+    partner[r] = sender_r[at, first]
+    taken = np.zeros(slot.shape[0], dtype=before.dtype)
+    taken[r] = before[at, first]
     s = replace(
         state,
         prev=np.where(take, slot, state.prev),
         role=np.where(take, RECEIVER, state.role),
-        partner=np.where(take, sender[rows, first], state.partner),
+        partner=np.where(take, partner, state.partner),
         start_k=np.where(take, rnd * PHASES, state.start_k),
     )
-    return s, np.where(take, before[rows, first], slot)
+    return s, np.where(take, taken, slot)
 
 
 def reslot(
