@@ -1,6 +1,7 @@
 """Cost of one agent process's tick, without the transport: where an agent's CPU goes.
 
 Run: python bench/agent_tick.py [--agents 10 30] [--ticks 200] [--profile]
+                                 [--against DIR [--rounds K]]
 It builds N agent nodes (the same `AgentNode` an agent process runs, each with its own B = 1
 kernel and tables) on the in-memory bus in this one process, starts them spread so that every
 agent has its peers within R, and ticks them together for `--ticks` ticks, each on its own
@@ -10,7 +11,10 @@ agent tick, so that the machine's other load does not count:
 in total, in the receive path (drain, decode, checks, impairment), in `Brains.tick` (table
 merge and classification, structure, kernel) and the rest (encoding and publishing, which here
 includes the in-memory hub copying each message into its subscribers' queues). `--profile`
-adds a cProfile table of the hottest functions. Nothing here is a test.
+adds a cProfile table of the hottest functions. `--against DIR` measures every row in fresh
+processes taking turns, K turns each: this tree's agent code, then the agent code of the tree at
+DIR (this script either way), and prints the median of each and their ratio. Nothing here is a
+test.
 """
 
 from __future__ import annotations
@@ -20,8 +24,11 @@ import cProfile
 import os
 import platform
 import pstats
+import subprocess
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -100,12 +107,17 @@ def main() -> None:
     ap.add_argument("--agents", type=int, nargs="+", default=[10, 30, 60])
     ap.add_argument("--ticks", type=int, default=200)
     ap.add_argument("--profile", action="store_true", help="print a cProfile table as well")
+    ap.add_argument("--against", type=Path, help="a second tree's agent code to measure too")
+    ap.add_argument("--rounds", type=int, default=1, help="turns per tree with --against")
     args = ap.parse_args()
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
         f"{platform.python_version()}, numpy {np.__version__}"
     )
     print(f"{'agents':>6} {'peers':>5} {'tick ms':>8} {'receive':>8} {'brains':>8} {'rest':>8}")
+    if args.against is not None:
+        against(args)
+        return
     for n in args.agents:
         nodes, pos = build(n)
         flight = Flight(nodes, pos)
@@ -126,6 +138,29 @@ def main() -> None:
             pstats.Stats(prof).sort_stats("tottime").print_stats(25)
         for node in nodes:
             node.close()
+
+
+def against(args: argparse.Namespace) -> None:
+    """`--against DIR`: each row in fresh processes, this tree and DIR taking turns."""
+    here = Path(__file__).resolve().parent.parent
+    for n in args.agents:
+        turns: dict[str, list[list[float]]] = {"this": [], "against": []}
+        for _ in range(max(args.rounds, 1)):
+            for label, tree in (("this", here), ("against", args.against.resolve())):
+                env = dict(os.environ, PYTHONPATH=str(tree))
+                cmd = [sys.executable, __file__, "--agents", str(n), "--ticks", str(args.ticks)]
+                out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
+                turns[label].append([float(x) for x in out.stdout.strip().splitlines()[-1].split()])
+        for label in ("this", "against"):
+            rows = sorted(turns[label], key=lambda r: r[2])  # the median by tick ms
+            r = rows[len(rows) // 2]
+            print(f"{int(r[0]):>6} {r[1]:>5.1f} " + " ".join(f"{x:>8.3f}" for x in r[2:]), label)
+        mid = {k: sorted(v, key=lambda r: r[2])[len(v) // 2] for k, v in turns.items()}
+        print(
+            f"{'':>6} tick {mid['against'][2] / mid['this'][2]:.2f} x faster, Brains.tick "
+            f"{mid['against'][4] / mid['this'][4]:.2f} x (median of {len(turns['this'])})",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":
