@@ -43,6 +43,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent.formation import nearest_slot, slot_offsets
+from agent.order import unique_first
 from agent.tables import PeerTable
 from protocol.scenario import FormationConfig, LineAxis, Shape, SlotObjective
 from protocol.types import Mode
@@ -252,7 +253,7 @@ def peer_slots(
     if at.shape[0] > _READ_ONCE_FROM:
         sender, seq = e.sender.reshape(-1)[at], e.seq.reshape(-1)[at]
         key = sender * (int(seq.max()) + 1) + seq
-        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        first, inverse = unique_first(key)
         at = at[first]
     pos, err, centre = (x.reshape(-1, 3)[at] for x in (e.pos_m, e.error_m, e.centre_m))
     rel = pos + err - centre
@@ -295,11 +296,40 @@ def exchange_gain(
 
 
 def _lookup(senders: np.ndarray, keys: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """(B, C): per row, values[b, k] where keys[b, k] == senders[b, c]; -1 if none."""
-    hit = keys[:, None, :] == senders[:, :, None]
-    hit &= keys[:, None, :] >= 0
-    found = hit.any(axis=-1)
-    return np.where(found, np.take_along_axis(values, hit.argmax(axis=-1), axis=1), -1)
+    """(B, C): per row, values[b, k] at the first k where keys[b, k] == senders[b, c] (keys < 0
+    are no entry); -1 if none. The keys, tagged by row and column, are sorted once, and so are
+    the senders; one binary search of the sorted senders in the sorted keys finds each match:
+    O(B (C + K) log) instead of the (B, C, K) comparison."""
+    rows, width = keys.shape
+    cols = senders.shape[1]
+    out = np.full(senders.shape, -1, dtype=np.result_type(values.dtype, -1))
+    valid = keys >= 0
+    if not valid.any() or senders.size == 0:
+        return out
+    at = np.flatnonzero(valid)
+    k = keys.reshape(-1)[at]
+    lo, hi = int(k.min()), int(k.max())
+    s = senders.reshape(-1)
+    if rows * (hi - lo + 1) * max(width, cols) >= 2**62:  # the tags would overflow: rank first
+        u, inv = np.unique(k, return_inverse=True)
+        k, lo, hi = inv.reshape(-1).astype(np.int64), 0, u.shape[0] - 1
+        s = np.searchsorted(u, s)
+        s = np.where(
+            (s < u.shape[0]) & (u[np.minimum(s, u.shape[0] - 1)] == senders.reshape(-1)), s, -1
+        )
+    else:
+        s = np.where((s >= lo) & (s <= hi), s - lo, -1)
+    span = hi - lo + 1
+    # Entry (b, key, k) as one integer, sorted: equal keys of a row sort by column, first first.
+    have = np.sort(((at // width) * span + (k - lo)) * width + at % width)
+    ask = np.flatnonzero(s >= 0)
+    want = np.sort(((ask // cols) * span + s[ask]) * cols + ask % cols)
+    key = want // cols
+    pos = np.minimum(np.searchsorted(have, key * width), have.shape[0] - 1)
+    hit = have[pos] // width == key
+    b, c = key[hit] // span, want[hit] % cols
+    out[b, c] = values[b, have[pos[hit]] % width]
+    return out
 
 
 def swap_tick(
@@ -464,25 +494,31 @@ def _initiate(
     go = free & ~waiting & may_initiate & initiators(ids, rnd)
     if not go.any():
         return s, slot
-    cand = eligible & ~initiators(sender, rnd) & (claims != slot[:, None])
+    # Only the rows that may start an exchange (`g`): every value is per row.
+    g = np.flatnonzero(go)
+    sender_g, claims_g = sender[g], claims[g]
+    cand = eligible[g] & ~initiators(sender_g, rnd) & (claims_g != slot[g, None])
     # A receiver whose latest message is older than a phase would answer too late for this
     # round: claiming its slot would only be undone (the claimant's target flickering).
-    cand &= stamped_since(peers.entries.stamp_s, rnd * PHASES - 1, timing.phase_s)
-    rows = np.arange(slot.shape[0])
-    own_slot = slots_world_m.world(rows, slot)
-    peer_slot = slots_world_m.world(rows[:, None], np.maximum(claims, 0))
+    cand &= stamped_since(peers.entries.stamp_s[g], rnd * PHASES - 1, timing.phase_s)
+    own_slot = slots_world_m.world(g, slot[g])
+    peer_slot = slots_world_m.world(g[:, None], np.maximum(claims_g, 0))
     gain = exchange_gain(
         timing.objective,
-        pos_m,
+        pos_m[g],
         own_slot,
-        peers.entries.pos_m,
+        peers.entries.pos_m[g],
         peer_slot,
         timing.margin_m,
         timing.margin_m2,
     )
     gain = np.where(cand, gain, 0.0)
-    best = gain.argmax(axis=1)
-    go &= gain[rows, best] > 0.0
+    best_g = gain.argmax(axis=1)
+    go = go.copy()
+    go[g] = gain[np.arange(g.shape[0]), best_g] > 0.0
+    rows = np.arange(slot.shape[0])
+    best = np.zeros(slot.shape[0], dtype=best_g.dtype)
+    best[g] = best_g
     slot = np.where(go, claims[rows, best], slot)
     s = replace(
         s,
@@ -507,26 +543,36 @@ def _respond(
     that initiator's former slot, as the receiver heard it at the round's start (not in the
     rounds it sits out after a membership change)."""
     rnd = k // PHASES
-    before = _lookup(sender, state.snap_sender, state.snap_slot)
-    asks = live & (claims == slot[:, None]) & initiators(sender, rnd)
-    asks &= (before >= 0) & (before != slot[:, None])
     # Not while sitting out a membership change: the claim and the snapshot may be in the old
     # numbering. A row sits out as receiver exactly the rounds it sits out as initiator (the
     # count falls at phase 0, so the round it reaches zero in is still one sat out).
     idle = (state.role == NONE) & (state.holdoff == 0) & (state.sat_round != rnd)
-    take = act & ~initiators(ids, rnd) & idle & asks.any(axis=1)
+    # Only the rows that may take a slot (`r`): every value is per row.
+    r = np.flatnonzero(act & ~initiators(ids, rnd) & idle)
+    if not r.shape[0]:
+        return state, slot
+    sender_r = sender[r]
+    before = _lookup(sender_r, state.snap_sender[r], state.snap_slot[r])
+    asks = live[r] & (claims[r] == slot[r, None]) & initiators(sender_r, rnd)
+    asks &= (before >= 0) & (before != slot[r, None])
+    take = np.zeros(slot.shape[0], dtype=np.bool_)
+    take[r] = asks.any(axis=1)
     if not take.any():
         return state, slot
-    first = np.where(asks, sender, np.iinfo(np.int64).max).argmin(axis=1)
-    rows = np.arange(slot.shape[0])
+    first = np.where(asks, sender_r, np.iinfo(np.int64).max).argmin(axis=1)
+    at = np.arange(r.shape[0])
+    partner = np.zeros(slot.shape[0], dtype=sender.dtype)
+    partner[r] = sender_r[at, first]
+    taken = np.zeros(slot.shape[0], dtype=before.dtype)
+    taken[r] = before[at, first]
     s = replace(
         state,
         prev=np.where(take, slot, state.prev),
         role=np.where(take, RECEIVER, state.role),
-        partner=np.where(take, sender[rows, first], state.partner),
+        partner=np.where(take, partner, state.partner),
         start_k=np.where(take, rnd * PHASES, state.start_k),
     )
-    return s, np.where(take, before[rows, first], slot)
+    return s, np.where(take, taken, slot)
 
 
 def reslot(
