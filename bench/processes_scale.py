@@ -196,10 +196,13 @@ def measured(n: int, args: argparse.Namespace, nice: int, tree: str | None) -> d
             if args.clock == "lockstep":
                 return fly_lockstep(n, args.seconds, args.rate, Path(tmp))
             return fly(n, args.seconds, args.rate, Path(tmp), nice)
-    cmd = [sys.executable, __file__, "--agents", str(n), "--nice", str(nice), "--json"]
+    here = str(Path(__file__).resolve())
+    cmd = [sys.executable, here, "--agents", str(n), "--nice", str(nice), "--json"]
     cmd += ["--seconds", str(args.seconds), "--rate", str(args.rate), "--clock", args.clock]
     env = {**os.environ, "PYTHONPATH": str(Path(tree).resolve())}
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    # In the tree's own folder: the processes it starts run `python -m`, which puts the working
+    # folder ahead of PYTHONPATH, so from another folder they would run that folder's code.
+    done = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
