@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections.abc import Callable
 from typing import Any, Final
 
@@ -165,6 +166,7 @@ class MavlinkVehicle:
         self.climb_timeout_s = climb_timeout_s
         self.phase = Phase.GROUND
         self.status = status_of(self.phase)  # the seam's "ok", "lost" or "degraded"; set by _on
+        self.state_event: threading.Event | None = None  # a socket: polled (`Vehicle`)
         self._beneath = Phase.GROUND  # the flight phase under a lost link (see mavlink_phase)
         self._recover_from_s = -math.inf  # when the current recovery began
         self.climb_vel: np.ndarray | None = None  # what TAKING_OFF streams (ENU m/s), if any

@@ -59,7 +59,10 @@ log = logging.getLogger(__name__)
 
 DROP_LOG_PERIOD_S = 5.0  # at most one warning about dropped messages per this many seconds
 HOLD_POLL_S = 0.002  # loop period while holding
-LOCKSTEP_POLL_S = 0.0005  # loop period while waiting for the world's next tick
+LOCKSTEP_POLL_S = 0.0005  # loop period while waiting for the world's next tick (polled vehicle)
+# The longest sleep while waiting for it on a vehicle that wakes the loop (`state_event`): the
+# loop still serves missions, control and the idle timeout at least this often.
+LOCKSTEP_WAIT_S = 0.02
 REALTIME_MAX_SLEEP_S = 0.05  # longest sleep towards the next realtime tick
 FIRST_STATE_POLL_S = 0.01  # loop period in realtime before the first vehicle state
 GRID_RESYNC_S = 0.001  # a wall clock stepped by more than this puts the ticks back on its grid
@@ -140,7 +143,12 @@ class AgentNode:
         )
         self._owns_vehicle = vehicle is None
         self.vehicle: Vehicle = vehicle or BusVehicle(
-            agent_id, bus, self.keys, extent_m=self._extent_m, drop=self._drop
+            agent_id,
+            bus,
+            self.keys,
+            extent_m=self._extent_m,
+            drop=self._drop,
+            wake=self.clock.pacing is Pacing.LOCKSTEP,
         )
         self._last_state: VehicleState | None = None
         self._grid_offset_s = 0.0  # wall minus monotonic clock when the tick grid was placed
@@ -365,7 +373,11 @@ class AgentNode:
                             "agent %d: no vehicle state for %.0f s", self.id, idle_timeout_s
                         )
                         return
-                    clock.sleep(LOCKSTEP_POLL_S)
+                    event = self.vehicle.state_event
+                    if event is None:
+                        clock.sleep(LOCKSTEP_POLL_S)
+                    else:
+                        clock.wait(event, LOCKSTEP_WAIT_S)
                     continue
                 last = clock.monotonic()
                 self.step(state)

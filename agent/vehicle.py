@@ -21,6 +21,7 @@ commanding: it still broadcasts (degraded), so its peers keep clear of it.
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
 from typing import Protocol
 
@@ -41,6 +42,9 @@ class VehicleError(SkyflockError):
 
 class Vehicle(Protocol):
     status: str
+    # Set when a vehicle state arrives (`poll` clears it), for a loop that waits for the next
+    # one; None: the vehicle must be polled (a MAVLink link is read from its socket).
+    state_event: threading.Event | None
 
     def degrade(self, reason: str) -> None: ...
 
@@ -65,7 +69,8 @@ class Vehicle(Protocol):
 
 class BusVehicle:
     """The world node's simulated vehicle: its state on `vehicle_state(id)`, commands on
-    `vehicle_cmd(id)`. Nothing to arm or take off; the world starts and ends the flight."""
+    `vehicle_cmd(id)`. Nothing to arm or take off; the world starts and ends the flight. With
+    `wake` (lockstep) each arriving state sets `state_event`, so the loop sleeps until one comes."""
 
     def __init__(
         self,
@@ -75,12 +80,17 @@ class BusVehicle:
         *,
         extent_m: float,
         drop: Callable[[str, str], None],
+        wake: bool = False,
     ) -> None:
         self.id = vehicle_id
         self.status = "ok"
         self._extent_m = extent_m
         self._drop = drop
-        self._sub = bus.subscribe(keys.vehicle_state(vehicle_id), capacity=64)
+        # Lockstep waits for each state (`wake`); realtime ticks on the clock and drains then.
+        self.state_event: threading.Event | None = threading.Event() if wake else None
+        self._sub = bus.subscribe(
+            keys.vehicle_state(vehicle_id), capacity=64, wake=self.state_event
+        )
         self._pub = bus.publisher(keys.vehicle_cmd(vehicle_id))
 
     def prepare(self, service: Callable[[], None], started: Callable[[], bool]) -> None:
@@ -91,6 +101,8 @@ class BusVehicle:
 
     def poll(self) -> VehicleState | None:
         newest = None
+        if self.state_event is not None:  # before the drain: a later state sets it again
+            self.state_event.clear()
         for key, data in self._sub.drain():
             try:
                 msg = decode(data, VehicleState)

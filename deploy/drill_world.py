@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 import re
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -91,13 +92,16 @@ class SplitBus:
         for b in [own] if own else self.buses:
             b.put(key, payload)
 
-    def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription:
+    def subscribe(
+        self, keyexpr: str, capacity: int = 4096, wake: threading.Event | None = None
+    ) -> Subscription:
         if keyexpr == self.keys.vehicle_cmd_all():
             parts = [
-                b.subscribe(self.keys.vehicle_cmd(i), capacity) for i, b in enumerate(self.buses)
+                b.subscribe(self.keys.vehicle_cmd(i), capacity, wake)
+                for i, b in enumerate(self.buses)
             ]
             return _Many(parts)
-        return _Many([b.subscribe(keyexpr, capacity) for b in self.buses])
+        return _Many([b.subscribe(keyexpr, capacity, wake) for b in self.buses])
 
     def token(self, key: str) -> Token:
         return _Many([b.token(key) for b in self.buses])

@@ -3,7 +3,10 @@
 `Bus` is what agent and world nodes use; `protocol.zenoh_bus.ZenohBus` is the real one (the only
 module that imports zenoh) and `MemoryBus` below runs everything in one process for unit tests.
 Subscriptions queue samples until the owner drains them once per tick: no user code runs in a
-transport callback (measured: callbacks that do work collapse past about 60 processes).
+transport callback (measured: callbacks that do work collapse past about 60 processes). A
+subscription given a `wake` event is the one exception: the transport's thread queues the sample
+and sets the event, nothing else, so that a node waiting for one message (lockstep's next tick)
+sleeps until it comes instead of polling.
 
 Key expressions follow Zenoh's: chunks separated by '/', `*` matches one chunk, `**` any number.
 `MemoryBus.open_handles()` lists what a client opened and has not closed yet, so a test can check
@@ -45,6 +48,9 @@ class Publisher(Protocol):
 
 
 class Subscription(Protocol):
+    """What a subscription queued; with a `wake` event given to `Bus.subscribe`, the event is
+    set whenever a sample arrives, so that its owner can sleep until there is something."""
+
     def drain(self) -> list[tuple[str, bytes]]:
         """Every (key, payload) received since the last drain, oldest first."""
         ...
@@ -69,7 +75,9 @@ class Bus(Protocol):
 
     def put(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription: ...
+    def subscribe(
+        self, keyexpr: str, capacity: int = 4096, wake: threading.Event | None = None
+    ) -> Subscription: ...
 
     def token(self, key: str) -> Token: ...
 
@@ -145,6 +153,7 @@ class _MemQueue(Generic[T]):
     capacity: int = 1 << 30
     queue: deque[T] = field(default_factory=deque)
     owner: MemoryBus | None = None  # the client that opened it
+    wake: threading.Event | None = None  # set on every arrival (`Bus.subscribe`)
 
     def drain(self) -> list[T]:
         with self.hub.lock:
@@ -211,6 +220,8 @@ class MemoryHub:
                     sub.queue.popleft()  # a ring: the oldest sample goes
                 sub.queue.append((key, bytes(payload)))
                 self.deliveries += 1
+                if sub.wake is not None:
+                    sub.wake.set()
 
     def attach(self, sub: _MemQueue[tuple[str, bytes]]) -> None:
         """A new subscription: listed, and added to the routes of the keys it matches."""
@@ -271,9 +282,11 @@ class MemoryBus:
     def put(self, key: str, payload: bytes) -> None:
         self.hub.publish(key, payload)
 
-    def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription:
+    def subscribe(
+        self, keyexpr: str, capacity: int = 4096, wake: threading.Event | None = None
+    ) -> Subscription:
         sub: _MemQueue[tuple[str, bytes]] = _MemQueue(
-            self.hub, keyexpr, self.hub.subs, capacity, owner=self
+            self.hub, keyexpr, self.hub.subs, capacity, owner=self, wake=wake
         )
         self.hub.attach(sub)
         self._opened[id(sub)] = (sub, "subscription", keyexpr)

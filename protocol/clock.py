@@ -21,6 +21,7 @@ This module imports the standard library only; it is the one place outside `depl
 from __future__ import annotations
 
 import enum
+import threading
 import time
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
@@ -54,6 +55,11 @@ class Clock(Protocol):
         """Wait `seconds` (nothing for a value <= 0)."""
         ...
 
+    def wait(self, event: threading.Event, seconds: float) -> bool:
+        """Wait up to `seconds` for `event` (set by another thread, e.g. a bus subscription's
+        `wake`); whether it is set. One wake-up instead of a polling loop's many."""
+        ...
+
 
 class SystemClock:
     """The host's clocks; `sleep` really sleeps."""
@@ -75,6 +81,9 @@ class SystemClock:
         if seconds > 0.0:
             time.sleep(seconds)
 
+    def wait(self, event: threading.Event, seconds: float) -> bool:
+        return event.wait(max(seconds, 0.0))
+
     def __repr__(self) -> str:
         return f"SystemClock({self._pacing.value!r})"
 
@@ -92,6 +101,8 @@ class FakeClock:
     A sleep of zero or less still runs the callbacks (a busy-wait loop then makes progress), and
     advances time by `min_step_s` so that no loop can spin forever at a frozen instant.
     """
+
+    WAIT_STEP_S = 2e-4  # how late after its event is set a fake `wait` returns, at most
 
     def __init__(
         self,
@@ -136,6 +147,17 @@ class FakeClock:
         self._now_s += max(seconds, self._min_step_s)
         for callback in list(self._callbacks):
             callback(self._now_s)
+
+    def wait(self, event: threading.Event, seconds: float) -> bool:
+        """At once if `event` is set; otherwise time moves in steps of `WAIT_STEP_S` (running
+        the callbacks after each) until a callback sets it, as a real wait wakes when it is
+        set, or `seconds` have passed."""
+        end = self._now_s + max(seconds, 0.0)
+        while not event.is_set():
+            if self._now_s >= end:
+                return False
+            self.sleep(min(self.WAIT_STEP_S, end - self._now_s))
+        return True
 
     def on_sleep(self, callback: Callable[[float], None]) -> None:
         """Call `callback(monotonic_s)` after every sleep."""

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Generic, TypeVar
@@ -138,6 +140,31 @@ class _Drain(Generic[T]):
         self._sub.undeclare()
 
 
+class _WakeDrain:
+    """A subscriber whose samples the transport's thread queues (a ring of `capacity`, like
+    `RingChannel`), setting `wake` on each: the only work done in Zenoh's callback."""
+
+    def __init__(self, capacity: int, wake: threading.Event) -> None:
+        self._queue: deque[zenoh.Sample] = deque(maxlen=capacity)
+        self._wake = wake
+        self._sub: zenoh.Subscriber | None = None
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        self._queue.append(sample)
+        self._wake.set()
+
+    def drain(self) -> list[tuple[str, bytes]]:
+        out: list[tuple[str, bytes]] = []
+        queue = self._queue
+        while queue:
+            out.append(_data(queue.popleft()))
+        return out
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+
+
 def _data(s: zenoh.Sample) -> tuple[str, bytes]:
     return str(s.key_expr), s.payload.to_bytes()
 
@@ -196,8 +223,14 @@ class ZenohBus:
         except Exception as exc:
             raise BusError(f"cannot put on {key!r}: {exc}") from exc
 
-    def subscribe(self, keyexpr: str, capacity: int = 4096) -> Subscription:
+    def subscribe(
+        self, keyexpr: str, capacity: int = 4096, wake: threading.Event | None = None
+    ) -> Subscription:
         try:
+            if wake is not None:
+                queued = _WakeDrain(capacity, wake)
+                queued._sub = self.session.declare_subscriber(keyexpr, queued)
+                return queued
             handler: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(capacity)
             return _Drain(self.session.declare_subscriber(keyexpr, handler), _data)
         except Exception as exc:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -76,3 +78,17 @@ def test_open_handles_lists_what_a_client_has_not_closed() -> None:
         handle.close()  # closing twice is harmless
     assert bus.open_handles() == []
     assert other.open_handles() == [("subscription", "a/**")]
+
+
+def test_a_wake_event_is_set_by_every_sample_its_subscription_gets_and_no_other() -> None:
+    hub = MemoryHub()
+    bus = hub.client()
+    event, other = threading.Event(), threading.Event()
+    sub = bus.subscribe("swarm/vehicle/1/state", wake=event)
+    bus.subscribe("swarm/vehicle/2/state", wake=other)
+    bus.put("swarm/vehicle/1/state", b"a")
+    assert event.is_set() and not other.is_set()
+    event.clear()
+    assert sub.drain() == [("swarm/vehicle/1/state", b"a")]
+    bus.put("swarm/vehicle/3/state", b"b")
+    assert not event.is_set()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import pytest
 
 from protocol.clock import Clock, FakeClock, Pacing, SystemClock, system_clock
@@ -44,3 +46,34 @@ def test_fake_clock_never_freezes() -> None:
     assert clock.monotonic() == pytest.approx(t0 + 0.01)
     with pytest.raises(ValueError, match="seconds"):
         clock.advance(-1.0)
+
+
+def test_system_clock_wait_wakes_when_the_event_is_set_and_times_out_otherwise() -> None:
+    clock = SystemClock("lockstep")
+    event = threading.Event()
+    timer = threading.Timer(0.05, event.set)
+    t0 = clock.monotonic()
+    timer.start()
+    try:
+        assert clock.wait(event, 5.0)
+    finally:
+        timer.cancel()
+    assert clock.monotonic() - t0 < 4.0  # woken by the event, long before the timeout
+    event.clear()
+    t1 = clock.monotonic()
+    assert not clock.wait(event, 0.02)
+    assert clock.monotonic() - t1 >= 0.015
+
+
+def test_fake_clock_wait_returns_at_once_if_set_else_sleeps_and_runs_the_callbacks() -> None:
+    clock = FakeClock(start_s=0.0)
+    event = threading.Event()
+    event.set()
+    assert clock.wait(event, 1.0)
+    assert clock.monotonic() == 0.0 and clock.sleeps == 0
+    event.clear()
+    clock.on_sleep(lambda now_s: event.set() if now_s >= 0.15 else None)  # a peer acting
+    assert not clock.wait(event, 0.1)
+    assert clock.monotonic() == pytest.approx(0.1)
+    assert clock.wait(event, 0.1)  # woken when the callback sets it, not at the timeout
+    assert 0.15 <= clock.monotonic() <= 0.15 + FakeClock.WAIT_STEP_S + 1e-9

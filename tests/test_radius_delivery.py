@@ -4,6 +4,7 @@ and on the in-memory bus."""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -119,3 +120,30 @@ def test_zenoh_delivers_exactly_the_peers_within_r(router: str) -> None:
     expected = truth(pos)
     assert sum(len(s) for s in expected) > 10  # the case is not trivial
     assert got == expected
+
+
+def test_a_zenoh_subscription_with_a_wake_event_sets_it_and_queues_like_a_ring(
+    router: str,
+) -> None:
+    """The lockstep wait's subscription (`wake`): each sample sets the event; the queue keeps
+    the newest `capacity` samples in order, as the ring channel does."""
+    sender, receiver = ZenohBus([router]), ZenohBus([router])
+    event = threading.Event()
+    try:
+        sub = receiver.subscribe("wake/test/*", capacity=3, wake=event)
+        time.sleep(0.5)  # the subscription reaches the router
+        assert not event.wait(0.1)
+        for i in range(5):
+            sender.put(f"wake/test/{i}", bytes([i]))
+        assert event.wait(5.0)
+        deadline = time.monotonic() + 5.0
+        got: list[tuple[str, bytes]] = []
+        while time.monotonic() < deadline and (not got or got[-1][0] != "wake/test/4"):
+            event.wait(0.1)
+            event.clear()
+            got = (got + sub.drain())[-3:]
+        assert got == [(f"wake/test/{i}", bytes([i])) for i in (2, 3, 4)]
+        sub.close()
+    finally:
+        sender.close()
+        receiver.close()

@@ -23,6 +23,7 @@ their old commands' timeout (realtime) or wait for their answers (lockstep).
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -45,6 +46,7 @@ log = logging.getLogger(__name__)
 
 
 MAX_MISSES = 3
+ANSWER_WAIT_S = 0.01  # the longest sleep while waiting for answers: membership is read as often
 MEMBERSHIP_GRACE_S = 1.0  # as the agents' (agent.peers): a departure counts after this long
 
 
@@ -115,7 +117,12 @@ class WorldNode:
         self.seen = np.zeros(self.n, dtype=np.bool_)
         self.departures = Departures(membership_grace_s)
         self.drops: dict[str, int] = {}
-        self._cmd_sub = bus.subscribe(self.keys.vehicle_cmd_all(), capacity=65536)
+        # Lockstep waits for every answer: a command wakes the wait (no polling loop).
+        lockstep = self.clock.pacing is Pacing.LOCKSTEP
+        self._cmd_event = threading.Event() if lockstep else None
+        self._cmd_sub = bus.subscribe(
+            self.keys.vehicle_cmd_all(), capacity=65536, wake=self._cmd_event
+        )
         self._watch = bus.watch(self.keys.alive_all())
         self._state_pubs = [bus.publisher(self.keys.vehicle_state(i)) for i in range(self.n)]
         self._control = bus.publisher(self.keys.world_control())
@@ -307,6 +314,8 @@ class WorldNode:
         boot_s = self.boot0_s + tick * self.s.dt_s
         boot_ms = int(round(boot_s * 1000))
         while True:
+            if self._cmd_event is not None:
+                self._cmd_event.clear()  # before the drain: a later command sets it again
             self._commands()
             self._membership()
             answered = self.cmd_tick >= tick
@@ -326,7 +335,11 @@ class WorldNode:
                     np.flatnonzero(waiting).tolist(),
                 )
                 return
-            self.clock.sleep(0.0002)
+            if self.fleet is None and self._cmd_event is not None:
+                left = deadline - self.clock.monotonic()
+                self.clock.wait(self._cmd_event, min(ANSWER_WAIT_S, max(left, 0.0)))
+            else:  # MAVLink autopilots answer on their sockets: polled
+                self.clock.sleep(0.0002)
 
     def _tick_commands(self, k: int, t0: float) -> np.ndarray:
         """Tick k's commands, once they are in: lockstep waits for the answers to tick k;
