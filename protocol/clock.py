@@ -151,12 +151,13 @@ class FakeClock:
     def wait(self, event: threading.Event, seconds: float) -> bool:
         """At once if `event` is set; otherwise time moves in steps of `WAIT_STEP_S` (running
         the callbacks after each) until a callback sets it, as a real wait wakes when it is
-        set, or `seconds` have passed."""
+        set, or `seconds` have passed. Like `sleep`, a wait for an unset event always moves
+        time (by at least `min_step_s`), so that no loop can spin at a frozen instant."""
         end = self._now_s + max(seconds, 0.0)
         while not event.is_set():
-            if self._now_s >= end:
-                return False
             self.sleep(min(self.WAIT_STEP_S, end - self._now_s))
+            if self._now_s >= end:
+                return event.is_set()
         return True
 
     def on_sleep(self, callback: Callable[[float], None]) -> None:

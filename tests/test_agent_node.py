@@ -348,3 +348,21 @@ def test_lockstep_answers_each_announced_tick_once_on_simulated_time() -> None:
     assert [c.stamp_s for c in cmds] == [t * node.dt_s for t in range(4)]
     assert node.stats.drops["out_of_range"] == 1
     node.close()
+
+
+def test_under_lockstep_the_vehicle_state_wakes_the_loop_and_in_realtime_it_does_not() -> None:
+    """Lockstep waits on the state's event (no polling); realtime ticks on the clock."""
+    for pacing, wakes in ((Pacing.LOCKSTEP, True), (Pacing.REALTIME, False)):
+        bus = MemoryHub().client()
+        node = AgentNode(0, scenario(3), bus, swarm=SWARM, clock=FakeClock(pacing))
+        try:
+            event = node.vehicle.state_event
+            assert (event is not None) is wakes
+            if event is not None:
+                assert not event.is_set()
+                bus.put(Keys(SWARM).vehicle_state(0), b"anything")
+                assert event.is_set()
+                node.vehicle.poll()  # the bad message is dropped; the event is cleared
+                assert not event.is_set()
+        finally:
+            node.close()

@@ -77,3 +77,15 @@ def test_fake_clock_wait_returns_at_once_if_set_else_sleeps_and_runs_the_callbac
     assert clock.monotonic() == pytest.approx(0.1)
     assert clock.wait(event, 0.1)  # woken when the callback sets it, not at the timeout
     assert 0.15 <= clock.monotonic() <= 0.15 + FakeClock.WAIT_STEP_S + 1e-9
+
+
+def test_fake_clock_wait_for_an_unset_event_always_moves_time() -> None:
+    """A wait of zero (a deadline reached exactly) still steps, or a loop waiting for an
+    answer that never comes would spin at a frozen instant."""
+    clock = FakeClock(start_s=0.0, min_step_s=1e-4)
+    event = threading.Event()
+    seen: list[float] = []
+    clock.on_sleep(seen.append)
+    assert not clock.wait(event, 0.0)
+    assert not clock.wait(event, -1.0)
+    assert clock.monotonic() == pytest.approx(2e-4) and len(seen) == 2

@@ -136,13 +136,11 @@ def test_a_zenoh_subscription_with_a_wake_event_sets_it_and_queues_like_a_ring(
         for i in range(5):
             sender.put(f"wake/test/{i}", bytes([i]))
         assert event.wait(5.0)
+        queue = sub._queue  # type: ignore[attr-defined]  # wait for the last, not draining
         deadline = time.monotonic() + 5.0
-        got: list[tuple[str, bytes]] = []
-        while time.monotonic() < deadline and (not got or got[-1][0] != "wake/test/4"):
-            event.wait(0.1)
-            event.clear()
-            got = (got + sub.drain())[-3:]
-        assert got == [(f"wake/test/{i}", bytes([i])) for i in (2, 3, 4)]
+        while time.monotonic() < deadline and not (queue and str(queue[-1].key_expr)[-1] == "4"):
+            time.sleep(0.02)
+        assert sub.drain() == [(f"wake/test/{i}", bytes([i])) for i in (2, 3, 4)]  # a ring of 3
         sub.close()
     finally:
         sender.close()

@@ -255,3 +255,30 @@ def test_close_leaves_a_fleet_it_was_given_to_its_owner() -> None:
     node.close()
     assert not fleet.closed
     assert bus.open_handles() == []
+
+
+def test_under_lockstep_a_command_wakes_the_world_waiting_for_answers() -> None:
+    for pacing, wakes in ((Pacing.LOCKSTEP, True), (Pacing.REALTIME, False)):
+        hub = MemoryHub()
+        node = WorldNode(tiny(0.1), hub.client(), clock=FakeClock(pacing), swarm=SWARM)
+        try:
+            event = node._cmd_event
+            assert (event is not None) is wakes
+            if event is not None:
+                hub.client().put(Keys(SWARM).vehicle_cmd(1), b"anything")
+                assert event.is_set()
+        finally:
+            node.close()
+
+
+@pytest.mark.parametrize("timeout_s", [0.123, 0.2, 0.3, 0.37])
+def test_a_lockstep_wait_for_a_silent_agent_ends_at_its_timeout_whatever_the_timeout(
+    timeout_s: float,
+) -> None:
+    """A wait whose last slice lands exactly on the deadline still moves the fake clock on
+    (0.123 s froze it at the deadline for good before)."""
+    result, _, node, _ = fly(
+        tiny(0.3), Pacing.LOCKSTEP, [0.05, 0.0, None], lockstep_timeout_s=timeout_s
+    )
+    assert result.recording.frames == tiny(0.3).frames
+    assert node.misses.tolist() == [0, 0, MAX_MISSES]
