@@ -291,10 +291,10 @@ class AgentNode:
             seq=self._cmd_seq,
             tick=tick,
             stamp_s=sim_now,
-            vel_m_s=tuple(map(float, out.command_m_s[0])),  # type: ignore[arg-type]
+            vel_m_s=tuple(out.command_m_s[0].tolist()),
             mode=int(out.mode[0]),
-            ideal_m=tuple(map(float, out.ideal_m[0])),  # type: ignore[arg-type]
-            centre_m=tuple(map(float, st.centre_m[0])),  # type: ignore[arg-type]
+            ideal_m=tuple(out.ideal_m[0].tolist()),
+            centre_m=tuple(st.centre_m[0].tolist()),
             heading_rad=float(st.heading_rad[0]),
             route_done=bool(self.brains.route_done()[0]),
         )

@@ -54,24 +54,31 @@ MOVE_TICKS = 2  # a cell subscription must cover where the node is this many tic
 
 
 def peer_state(msgs: list[AgentBroadcast]) -> PeerState:
-    """The broadcasts as the (M,) arrays the tables merge."""
+    """The broadcasts as the (M,) arrays the tables merge.
+
+    One pass over the messages: their integer fields into one (M, 5) int64 array, their float
+    fields into one (M, 14) float64 array (the wire's values, exactly), then a contiguous copy
+    of each field's columns."""
     m = len(msgs)
-
-    def vec(name: str) -> np.ndarray:
-        return np.array([getattr(b, name) for b in msgs], dtype=np.float64).reshape(m, 3)
-
+    ints = np.array(
+        [(b.sender, b.seq, b.mode, b.structure_ok, b.formed) for b in msgs], dtype=np.int64
+    ).reshape(m, 5)
+    floats = np.array(
+        [(b.stamp_s, *b.pos_m, *b.vel_m_s, *b.error_m, *b.centre_m, b.heading_rad) for b in msgs],
+        dtype=np.float64,
+    ).reshape(m, 14)
     return PeerState(
-        sender=np.array([b.sender for b in msgs], dtype=np.int64),
-        seq=np.array([b.seq for b in msgs], dtype=np.int64),
-        stamp_s=np.array([b.stamp_s for b in msgs], dtype=np.float64),
-        pos_m=vec("pos_m"),
-        vel_m_s=vec("vel_m_s"),
-        error_m=vec("error_m"),
-        centre_m=vec("centre_m"),
-        heading_rad=np.array([b.heading_rad for b in msgs], dtype=np.float64),
-        mode=np.array([b.mode for b in msgs], dtype=np.int8),
-        structure_ok=np.array([b.structure_ok for b in msgs], dtype=np.bool_),
-        formed=np.array([b.formed for b in msgs], dtype=np.bool_),
+        sender=ints[:, 0].copy(),
+        seq=ints[:, 1].copy(),
+        stamp_s=floats[:, 0].copy(),
+        pos_m=floats[:, 1:4].copy(),
+        vel_m_s=floats[:, 4:7].copy(),
+        error_m=floats[:, 7:10].copy(),
+        centre_m=floats[:, 10:13].copy(),
+        heading_rad=floats[:, 13].copy(),
+        mode=ints[:, 2].astype(np.int8),
+        structure_ok=ints[:, 3].astype(np.bool_),
+        formed=ints[:, 4].astype(np.bool_),
     )
 
 

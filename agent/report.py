@@ -50,25 +50,25 @@ def worse_status(node_status: str, vehicle_status: str) -> str:
 def to_broadcast(out: TickOutput, tick: int, stamp_s: float, status: str) -> AgentBroadcast:
     """Row 0 of a tick's output as the agent's broadcast."""
     b = out.broadcast
-    obs = tuple(
-        (int(p), *map(float, out.obstacle_points_m[0, p]))
-        for p in np.flatnonzero(out.obstacle_mask[0])
-    )
+    parts = np.flatnonzero(out.obstacle_mask[0])
+    # `tolist()`: the same Python floats as `float()` on each element, in one call.
+    points = out.obstacle_points_m[0, parts].tolist()
+    obs = tuple((p, *xyz) for p, xyz in zip(parts.tolist(), points, strict=True))
     return AgentBroadcast(
         sender=int(b.sender[0]),
         seq=int(b.seq[0]),
         tick=tick,
         stamp_s=stamp_s,
-        pos_m=tuple(map(float, b.pos_m[0])),  # type: ignore[arg-type]
-        vel_m_s=tuple(map(float, b.vel_m_s[0])),  # type: ignore[arg-type]
-        error_m=tuple(map(float, b.error_m[0])),  # type: ignore[arg-type]
-        centre_m=tuple(map(float, b.centre_m[0])),  # type: ignore[arg-type]
+        pos_m=tuple(b.pos_m[0].tolist()),
+        vel_m_s=tuple(b.vel_m_s[0].tolist()),
+        error_m=tuple(b.error_m[0].tolist()),
+        centre_m=tuple(b.centre_m[0].tolist()),
         heading_rad=float(b.heading_rad[0]),
         mode=int(b.mode[0]),
         structure_ok=bool(b.structure_ok[0]),
         formed=bool(b.formed[0]),
         status=status,
-        obstacles=obs,  # type: ignore[arg-type]
+        obstacles=obs,
     )
 
 
