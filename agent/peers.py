@@ -146,13 +146,13 @@ class PeerLink:
     def follow_cell(self, pos_m: np.ndarray) -> None:
         """Subscribe to the cells around our own (and, near a border, around the neighbouring
         ones within `move_margin_m`) and publish on our own cell's key."""
+        x, y, z = pos_m.tolist()
+        finite = math.isfinite(x + y + z)  # else `cell_of` below says what is wrong
+        if finite and self._span_of(x, y, z) == self._span:
+            return  # most ticks: the cells and the key stay
         cell = tuple(int(c) for c in cell_of(pos_m, self.cell_size_m))  # checks the position
-        d, size = self.move_margin_m, self.cell_size_m
-        lo = tuple(math.floor((float(p) - d) / size) for p in pos_m)
-        hi = tuple(math.floor((float(p) + d) / size) for p in pos_m)
-        span = (lo, hi)
-        if span == self._span:
-            return
+        span = self._span_of(x, y, z)
+        lo, hi = span
         wanted: set[tuple[int, int, int]] = set()
         for cx in range(lo[0] - 1, hi[0] + 2):
             for cy in range(lo[1] - 1, hi[1] + 2):
@@ -171,6 +171,13 @@ class PeerLink:
             self.publisher.close()
         self.publisher = self.bus.publisher(self.keys.peer(cell, self.id))
         self._cell = cell  # type: ignore[assignment]
+
+    def _span_of(self, x: float, y: float, z: float) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The lowest and highest cells within `move_margin_m` of (x, y, z)."""
+        d, size = self.move_margin_m, self.cell_size_m
+        lo = (math.floor((x - d) / size), math.floor((y - d) / size), math.floor((z - d) / size))
+        hi = (math.floor((x + d) / size), math.floor((y + d) / size), math.floor((z + d) / size))
+        return lo, hi
 
     # Who the members are -------------------------------------------------------------------
     def membership(self) -> tuple[list[int], bool]:
