@@ -9,8 +9,11 @@ vehicle state (a first-order vehicle integrating the agent's command), after a 2
 it continues from. It prints the mean peers received per tick and the CPU time (this thread) per
 agent tick, so that the machine's other load does not count:
 in total, in the receive path (drain, decode, checks, impairment), in `Brains.tick` (table
-merge and classification, structure, kernel) and the rest (encoding and publishing, which here
-includes the in-memory hub copying each message into its subscribers' queues). `--profile`
+merge and classification, structure, kernel), in the in-memory bus (the hub copying each message
+into its subscribers' queues, and the cell subscriptions declared as an agent moves: a real
+process's transport does this instead) and the node's own work, the rest (membership, mission
+and control drains, the peers' arrays, the obstacle readings and the chart, the broadcast, the
+command and the status, their encoding). `--profile`
 adds a cProfile table of the hottest functions. `--against DIR` measures every row in fresh
 processes taking turns, K turns each: this tree's agent code, then the agent code of the tree at
 DIR (this script either way), and prints the median of each and their ratio. Nothing here is a
@@ -36,7 +39,7 @@ from processes_scale import scale_scenario
 
 from agent.node import AgentNode
 from agent.peers import PeerLink
-from protocol.bus import MemoryHub
+from protocol.bus import MemoryBus, MemoryHub
 from protocol.messages import VehicleState
 from world.spawn import spawn
 
@@ -58,8 +61,8 @@ class Flight:
         """Continue for `ticks` ticks: (peers received per agent tick, seconds per agent tick)."""
         nodes, pos, vel = self.nodes, self.pos, self.vel
         n, dt = len(nodes), nodes[0].dt_s
-        phases = {"receive": 0.0, "brains": 0.0, "total": 0.0}
-        recv0 = PeerLink.receive
+        phases = {"receive": 0.0, "brains": 0.0, "bus": 0.0, "total": 0.0}
+        recv0, publish0, subscribe0 = PeerLink.receive, MemoryHub.publish, MemoryBus.subscribe
         brains_cls = type(nodes[0].brains)
         tick0 = brains_cls.tick
 
@@ -76,6 +79,8 @@ class Flight:
         got0 = sum(nd.stats.in_radius_received for nd in nodes)
         PeerLink.receive = timed(recv0, "receive")  # type: ignore[method-assign]
         brains_cls.tick = timed(tick0, "brains")  # type: ignore[method-assign]
+        MemoryHub.publish = timed(publish0, "bus")  # type: ignore[method-assign]
+        MemoryBus.subscribe = timed(subscribe0, "bus")  # type: ignore[method-assign]
         try:
             for k in range(self.tick, self.tick + ticks):
                 cmds = np.zeros_like(pos)
@@ -97,6 +102,8 @@ class Flight:
         finally:
             PeerLink.receive = recv0  # type: ignore[method-assign]
             brains_cls.tick = tick0  # type: ignore[method-assign]
+            MemoryHub.publish = publish0  # type: ignore[method-assign]
+            MemoryBus.subscribe = subscribe0  # type: ignore[method-assign]
         self.tick += ticks
         peers = (sum(nd.stats.in_radius_received for nd in nodes) - got0) / (n * ticks)
         return peers, {k: v / (n * ticks) for k, v in phases.items()}
@@ -114,7 +121,10 @@ def main() -> None:
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
         f"{platform.python_version()}, numpy {np.__version__}"
     )
-    print(f"{'agents':>6} {'peers':>5} {'tick ms':>8} {'receive':>8} {'brains':>8} {'rest':>8}")
+    print(
+        f"{'agents':>6} {'peers':>5} {'tick ms':>8} {'receive':>8} {'brains':>8} {'bus':>8} "
+        f"{'node':>8}"
+    )
     if args.against is not None:
         against(args)
         return
@@ -128,10 +138,10 @@ def main() -> None:
         peers, per = flight.fly(args.ticks)
         if prof:
             prof.disable()
-        rest = per["total"] - per["receive"] - per["brains"]
+        rest = per["total"] - per["receive"] - per["brains"] - per["bus"]
         print(
             f"{n:>6} {peers:>5.1f} {1e3 * per['total']:>8.3f} {1e3 * per['receive']:>8.3f} "
-            f"{1e3 * per['brains']:>8.3f} {1e3 * rest:>8.3f}",
+            f"{1e3 * per['brains']:>8.3f} {1e3 * per['bus']:>8.3f} {1e3 * rest:>8.3f}",
             flush=True,
         )
         if prof:
