@@ -54,24 +54,31 @@ MOVE_TICKS = 2  # a cell subscription must cover where the node is this many tic
 
 
 def peer_state(msgs: list[AgentBroadcast]) -> PeerState:
-    """The broadcasts as the (M,) arrays the tables merge."""
+    """The broadcasts as the (M,) arrays the tables merge.
+
+    One pass over the messages: their integer fields into one (M, 5) int64 array, their float
+    fields into one (M, 14) float64 array (the wire's values, exactly), then a contiguous copy
+    of each field's columns."""
     m = len(msgs)
-
-    def vec(name: str) -> np.ndarray:
-        return np.array([getattr(b, name) for b in msgs], dtype=np.float64).reshape(m, 3)
-
+    ints = np.array(
+        [(b.sender, b.seq, b.mode, b.structure_ok, b.formed) for b in msgs], dtype=np.int64
+    ).reshape(m, 5)
+    floats = np.array(
+        [(b.stamp_s, *b.pos_m, *b.vel_m_s, *b.error_m, *b.centre_m, b.heading_rad) for b in msgs],
+        dtype=np.float64,
+    ).reshape(m, 14)
     return PeerState(
-        sender=np.array([b.sender for b in msgs], dtype=np.int64),
-        seq=np.array([b.seq for b in msgs], dtype=np.int64),
-        stamp_s=np.array([b.stamp_s for b in msgs], dtype=np.float64),
-        pos_m=vec("pos_m"),
-        vel_m_s=vec("vel_m_s"),
-        error_m=vec("error_m"),
-        centre_m=vec("centre_m"),
-        heading_rad=np.array([b.heading_rad for b in msgs], dtype=np.float64),
-        mode=np.array([b.mode for b in msgs], dtype=np.int8),
-        structure_ok=np.array([b.structure_ok for b in msgs], dtype=np.bool_),
-        formed=np.array([b.formed for b in msgs], dtype=np.bool_),
+        sender=ints[:, 0].copy(),
+        seq=ints[:, 1].copy(),
+        stamp_s=floats[:, 0].copy(),
+        pos_m=floats[:, 1:4].copy(),
+        vel_m_s=floats[:, 4:7].copy(),
+        error_m=floats[:, 7:10].copy(),
+        centre_m=floats[:, 10:13].copy(),
+        heading_rad=floats[:, 13].copy(),
+        mode=ints[:, 2].astype(np.int8),
+        structure_ok=ints[:, 3].astype(np.bool_),
+        formed=ints[:, 4].astype(np.bool_),
     )
 
 
@@ -139,13 +146,13 @@ class PeerLink:
     def follow_cell(self, pos_m: np.ndarray) -> None:
         """Subscribe to the cells around our own (and, near a border, around the neighbouring
         ones within `move_margin_m`) and publish on our own cell's key."""
+        x, y, z = pos_m.tolist()
+        finite = math.isfinite(x + y + z)  # else `cell_of` below says what is wrong
+        if finite and self._span_of(x, y, z) == self._span:
+            return  # most ticks: the cells and the key stay
         cell = tuple(int(c) for c in cell_of(pos_m, self.cell_size_m))  # checks the position
-        d, size = self.move_margin_m, self.cell_size_m
-        lo = tuple(math.floor((float(p) - d) / size) for p in pos_m)
-        hi = tuple(math.floor((float(p) + d) / size) for p in pos_m)
-        span = (lo, hi)
-        if span == self._span:
-            return
+        span = self._span_of(x, y, z)
+        lo, hi = span
         wanted: set[tuple[int, int, int]] = set()
         for cx in range(lo[0] - 1, hi[0] + 2):
             for cy in range(lo[1] - 1, hi[1] + 2):
@@ -164,6 +171,13 @@ class PeerLink:
             self.publisher.close()
         self.publisher = self.bus.publisher(self.keys.peer(cell, self.id))
         self._cell = cell  # type: ignore[assignment]
+
+    def _span_of(self, x: float, y: float, z: float) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The lowest and highest cells within `move_margin_m` of (x, y, z)."""
+        d, size = self.move_margin_m, self.cell_size_m
+        lo = (math.floor((x - d) / size), math.floor((y - d) / size), math.floor((z - d) / size))
+        hi = (math.floor((x + d) / size), math.floor((y + d) / size), math.floor((z + d) / size))
+        return lo, hi
 
     # Who the members are -------------------------------------------------------------------
     def membership(self) -> tuple[list[int], bool]:
