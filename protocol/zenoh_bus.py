@@ -144,10 +144,12 @@ class _WakeDrain:
     """A subscriber whose samples the transport's thread queues (a ring of `capacity`, like
     `RingChannel`), setting `wake` on each: the only work done in Zenoh's callback."""
 
-    def __init__(self, capacity: int, wake: threading.Event) -> None:
+    def __init__(
+        self, session: zenoh.Session, keyexpr: str, capacity: int, wake: threading.Event
+    ) -> None:
         self._queue: deque[zenoh.Sample] = deque(maxlen=capacity)
         self._wake = wake
-        self._sub: zenoh.Subscriber | None = None
+        self._sub = session.declare_subscriber(keyexpr, self)
 
     def __call__(self, sample: zenoh.Sample) -> None:
         self._queue.append(sample)
@@ -161,8 +163,7 @@ class _WakeDrain:
         return out
 
     def close(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
+        self._sub.undeclare()
 
 
 def _data(s: zenoh.Sample) -> tuple[str, bytes]:
@@ -228,9 +229,7 @@ class ZenohBus:
     ) -> Subscription:
         try:
             if wake is not None:
-                queued = _WakeDrain(capacity, wake)
-                queued._sub = self.session.declare_subscriber(keyexpr, queued)
-                return queued
+                return _WakeDrain(self.session, keyexpr, capacity, wake)
             handler: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(capacity)
             return _Drain(self.session.declare_subscriber(keyexpr, handler), _data)
         except Exception as exc:

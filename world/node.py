@@ -117,9 +117,10 @@ class WorldNode:
         self.seen = np.zeros(self.n, dtype=np.bool_)
         self.departures = Departures(membership_grace_s)
         self.drops: dict[str, int] = {}
-        # Lockstep waits for every answer: a command wakes the wait (no polling loop).
-        lockstep = self.clock.pacing is Pacing.LOCKSTEP
-        self._cmd_event = threading.Event() if lockstep else None
+        # Lockstep waits for every answer: a command on the bus wakes the wait (no polling
+        # loop). MAVLink autopilots answer on their sockets: polled.
+        wakes = self.clock.pacing is Pacing.LOCKSTEP and self.fleet is None
+        self._cmd_event = threading.Event() if wakes else None
         self._cmd_sub = bus.subscribe(
             self.keys.vehicle_cmd_all(), capacity=65536, wake=self._cmd_event
         )
@@ -335,10 +336,10 @@ class WorldNode:
                     np.flatnonzero(waiting).tolist(),
                 )
                 return
-            if self.fleet is None and self._cmd_event is not None:
+            if self._cmd_event is not None:
                 left = deadline - self.clock.monotonic()
                 self.clock.wait(self._cmd_event, min(ANSWER_WAIT_S, max(left, 0.0)))
-            else:  # MAVLink autopilots answer on their sockets: polled
+            else:
                 self.clock.sleep(0.0002)
 
     def _tick_commands(self, k: int, t0: float) -> np.ndarray:
